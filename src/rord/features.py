@@ -1,0 +1,290 @@
+"""Feature extraction: image → keypoints (x, y, scale), scores, L2-normalised descriptors.
+
+``DenseExtractor`` runs a detect-and-describe network (D2-Net, RoRD, the compact net) single- or
+multi-scale the way D2-Net does; ``OpenCVExtractor`` wraps SIFT / ORB behind the same interface.
+Every extractor returns ``{head_name: Features}`` so dual-head models feed the correspondence
+ensemble directly.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from rord.detection import hard_detection, refine, sample_descriptors
+from rord.errors import RordError
+from rord.image_io import to_rgb_uint8
+from rord.utils import atomic_write_bytes, merge_conf
+
+CAFFE_MEAN_BGR = np.array([103.939, 116.779, 123.68], dtype=np.float32)
+TORCH_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
+TORCH_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
+
+
+@dataclass
+class Features:
+    """Local features of one image. keypoints: N×3 (x right, y down, scale), pixels."""
+
+    keypoints: np.ndarray
+    scores: np.ndarray
+    descriptors: np.ndarray
+    image_size: tuple[int, int] = (0, 0)  # (width, height)
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.keypoints = np.asarray(self.keypoints, np.float32).reshape(-1, 3)
+        self.scores = np.asarray(self.scores, np.float32).reshape(-1)
+        n = len(self.keypoints)
+        self.descriptors = np.asarray(self.descriptors, np.float32).reshape(n, -1)
+        if len(self.scores) != n:
+            raise ValueError("keypoints and scores differ in length")
+
+    def __len__(self) -> int:
+        return len(self.keypoints)
+
+    @property
+    def xy(self) -> np.ndarray:
+        return self.keypoints[:, :2]
+
+    def subset(self, idx: np.ndarray) -> Features:
+        return Features(
+            self.keypoints[idx], self.scores[idx], self.descriptors[idx], self.image_size
+        )
+
+    def top_k(self, k: int | None) -> Features:
+        if k is None or len(self) <= k:
+            return self
+        return self.subset(np.argsort(-self.scores, kind="stable")[:k])
+
+    def save_npz(self, path: str | Path) -> None:
+        """Write D2-Net's extract_features.py layout (keypoints, scores, descriptors)."""
+        import io
+
+        buf = io.BytesIO()
+        np.savez(
+            buf,
+            keypoints=self.keypoints,
+            scores=self.scores,
+            descriptors=self.descriptors,
+            image_size=np.array(self.image_size, np.int32),
+        )
+        atomic_write_bytes(path, buf.getvalue())
+
+    @classmethod
+    def load_npz(cls, path: str | Path) -> Features:
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                kp = z["keypoints"]
+                if kp.ndim == 2 and kp.shape[1] == 2:
+                    kp = np.concatenate([kp, np.ones((len(kp), 1), kp.dtype)], 1)
+                scores = z["scores"] if "scores" in z else np.ones(len(kp), np.float32)
+                size = tuple(int(v) for v in z["image_size"]) if "image_size" in z else (0, 0)
+                return cls(kp[:, :3], scores, z["descriptors"], size)
+        except (OSError, KeyError, ValueError) as e:
+            raise RordError(f"cannot read features from {path}: {e}") from None
+
+
+def concat_heads(feats: dict[str, Features]) -> tuple[Features, np.ndarray]:
+    """All heads' features in one set, and the head index of each keypoint (for output files)."""
+    names = list(feats)
+    parts = [feats[n] for n in names]
+    kp = np.concatenate([p.keypoints for p in parts]) if parts else np.zeros((0, 3))
+    sc = np.concatenate([p.scores for p in parts]) if parts else np.zeros(0)
+    dims = {p.descriptors.shape[1] for p in parts if len(p)}
+    if len(dims) > 1:
+        desc = np.zeros((len(kp), 0), np.float32)
+    else:
+        desc = np.concatenate([p.descriptors for p in parts]) if parts else np.zeros((0, 0))
+    head = np.concatenate([np.full(len(p), i, np.int16) for i, p in enumerate(parts)])
+    size = parts[0].image_size if parts else (0, 0)
+    return Features(kp, sc, desc, size), head
+
+
+def preprocess(rgb: np.ndarray, mode: str) -> np.ndarray:
+    """uint8 RGB → C×H×W float32 network input, following each network's convention."""
+    if mode == "caffe":
+        x = rgb[:, :, ::-1].astype(np.float32) - CAFFE_MEAN_BGR
+    elif mode == "torch":
+        x = (rgb.astype(np.float32) / 255.0 - TORCH_MEAN) / TORCH_STD
+    elif mode == "gray":
+        g = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32)
+        x = ((g - g.mean()) / (g.std() + 1e-3))[:, :, None]
+    else:
+        raise ValueError(f"unknown preprocessing {mode!r}")
+    return np.ascontiguousarray(x.transpose(2, 0, 1))
+
+
+def resolve_device(device: str) -> torch.device:
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise RordError("--device cuda requested but no CUDA GPU is available")
+    return torch.device(device)
+
+
+def bounded_size(w: int, h: int, max_edge: int | None, max_sum_edges: int | None) -> float:
+    """Resize factor (≤ 1) that keeps the longer edge and the sum of edges within bounds."""
+    f = 1.0
+    if max_edge and max(w, h) * f > max_edge:
+        f = max_edge / max(w, h)
+    if max_sum_edges and (w + h) * f > max_sum_edges:
+        f = max_sum_edges / (w + h)
+    return f
+
+
+class DenseExtractor:
+    """D2-Net-style extraction with any ``DenseNet`` (single- or multi-scale)."""
+
+    default_conf = {
+        "heads": None,  # which heads to run (None: all)
+        "max_edge": 1600,
+        "max_sum_edges": 2800,
+        "multiscale": False,
+        "scales": [0.5, 1.0, 2.0],
+        "edge_threshold": 5.0,
+        "max_keypoints": None,  # top-k by score per head
+        "device": "auto",
+        "precision": "auto",  # 'fp32' | 'bf16' | 'fp16' | 'auto' (bf16 on CPU, fp16 on GPU)
+        "preprocessing": None,  # default: the network's own
+    }
+
+    def __init__(self, net: torch.nn.Module, conf: dict | None = None) -> None:
+        self.conf = merge_conf(self.default_conf, conf)
+        self.device = resolve_device(self.conf["device"])
+        self.net = net.eval().to(self.device)
+        if self.device.type == "cpu":
+            self.net = self.net.to(memory_format=torch.channels_last)
+        self.heads = self.conf["heads"] or list(net.head_names)
+        prec = self.conf["precision"]
+        if prec == "auto":
+            prec = "bf16" if self.device.type == "cpu" else "fp16"
+        self.precision = prec
+        self.timings: dict[str, float] = {}
+
+    # -- network -------------------------------------------------------------------------
+    def _dense(self, x: np.ndarray) -> dict[str, torch.Tensor]:
+        t = torch.from_numpy(x)[None].to(self.device)
+        if self.device.type == "cpu":
+            t = t.contiguous(memory_format=torch.channels_last)
+        dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(self.precision)
+        with torch.inference_mode():
+            if dtype is not None:
+                with torch.autocast(self.device.type, dtype=dtype):
+                    out = self.net(t, self.heads)
+            else:
+                out = self.net(t, self.heads)
+        # h×w×C views: channels-last memory makes this permute free
+        return {k: v[0].permute(1, 2, 0) for k, v in out.items()}
+
+    # -- public --------------------------------------------------------------------------
+    def extract(self, image: np.ndarray) -> dict[str, Features]:
+        t0 = time.perf_counter()
+        rgb = to_rgb_uint8(image)
+        h0, w0 = rgb.shape[:2]
+        f = bounded_size(w0, h0, self.conf["max_edge"], self.conf["max_sum_edges"])
+        if f < 1.0:
+            rgb = cv2.resize(rgb, (round(w0 * f), round(h0 * f)), interpolation=cv2.INTER_AREA)
+        scales = sorted(self.conf["scales"]) if self.conf["multiscale"] else [1.0]
+        mode = self.conf["preprocessing"] or self.net.preprocessing
+        per_head: dict[str, list] = {h: [] for h in self.heads}
+        prev: dict[str, torch.Tensor] = {}
+        banned: dict[str, torch.Tensor] = {}
+        h1, w1 = rgb.shape[:2]
+        for level, s in enumerate(scales):
+            img = rgb if s == 1.0 else _resize(rgb, s)
+            hs, ws = img.shape[:2]
+            if min(hs, ws) < 2 * self.net.stride + 1:
+                continue
+            dense = self._dense(preprocess(img, mode))
+            for name, fmap in dense.items():
+                if name in prev:  # D2-Net accumulates coarser levels into finer ones
+                    up = F.interpolate(
+                        prev[name].permute(2, 0, 1)[None].float(), size=fmap.shape[:2],
+                        mode="bilinear", align_corners=True,
+                    )[0]
+                    fmap = fmap.float() + up.permute(1, 2, 0)
+                det = hard_detection(fmap, self.conf["edge_threshold"])
+                if name in banned:
+                    b = F.interpolate(banned[name][None, None].float(), size=fmap.shape[:2])[0, 0]
+                    det &= b < 0.5
+                    banned[name] = (b > 0.5) | det
+                else:
+                    banned[name] = det
+                prev[name] = fmap
+                ij = det.nonzero()
+                pos, keep = refine(fmap, ij)
+                pos, ij = pos[keep], ij[keep]
+                desc = sample_descriptors(fmap, pos)
+                score = fmap[ij[:, 0], ij[:, 1]].float().max(dim=1).values / (level + 1)
+                x = (pos[:, 1] * self.net.stride + self.net.offset) * (w0 / ws)
+                y = (pos[:, 0] * self.net.stride + self.net.offset) * (h0 / hs)
+                kp = torch.stack([x, y, torch.full_like(x, 1.0 / (s * f))], dim=1)
+                per_head[name].append((kp.cpu(), score.cpu(), desc.cpu()))
+        out = {}
+        for name, parts in per_head.items():
+            if parts:
+                kp = torch.cat([p[0] for p in parts]).numpy()
+                sc = torch.cat([p[1] for p in parts]).numpy()
+                de = torch.cat([p[2] for p in parts]).numpy()
+            else:
+                dim = getattr(self.net, "descriptor_dim", 0)
+                kp, sc, de = np.zeros((0, 3)), np.zeros(0), np.zeros((0, dim))
+            feats = Features(kp, sc, de, (w0, h0)).top_k(self.conf["max_keypoints"])
+            out[name] = feats
+        self.timings["extract"] = time.perf_counter() - t0
+        return out
+
+
+def _resize(rgb: np.ndarray, s: float) -> np.ndarray:
+    h, w = rgb.shape[:2]
+    interp = cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR
+    return cv2.resize(rgb, (max(1, round(w * s)), max(1, round(h * s))), interpolation=interp)
+
+
+class OpenCVExtractor:
+    """SIFT (RootSIFT-normalised) or ORB (bits as ±1 vectors) behind the DenseExtractor API."""
+
+    default_conf = {"max_keypoints": 4096, "root": True, "device": "cpu"}
+
+    def __init__(self, kind: str, conf: dict | None = None) -> None:
+        self.kind = kind
+        self.conf = merge_conf(self.default_conf, conf, strict=False)
+        self.heads = [kind]
+        self.timings: dict[str, float] = {}
+        n = self.conf["max_keypoints"] or 0
+        if kind == "sift":
+            self.cv = cv2.SIFT_create(nfeatures=n)
+        elif kind == "orb":
+            self.cv = cv2.ORB_create(nfeatures=n or 4096)
+        else:
+            raise ValueError(kind)
+
+    def extract(self, image: np.ndarray) -> dict[str, Features]:
+        t0 = time.perf_counter()
+        rgb = to_rgb_uint8(image)
+        gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+        kps, desc = self.cv.detectAndCompute(gray, None)
+        h, w = gray.shape
+        if desc is None or len(kps) == 0:
+            dim = 128 if self.kind == "sift" else 256
+            feats = Features(np.zeros((0, 3)), np.zeros(0), np.zeros((0, dim)), (w, h))
+        else:
+            kp = np.array([[k.pt[0], k.pt[1], k.size] for k in kps], np.float32)
+            sc = np.array([k.response for k in kps], np.float32)
+            if self.kind == "sift":
+                d = desc.astype(np.float32)
+                if self.conf["root"]:
+                    d = np.sqrt(d / (np.abs(d).sum(1, keepdims=True) + 1e-8))
+                d /= np.linalg.norm(d, axis=1, keepdims=True) + 1e-8
+            else:
+                bits = np.unpackbits(desc, axis=1).astype(np.float32) * 2 - 1
+                d = bits / np.sqrt(bits.shape[1])
+            feats = Features(kp, sc, d, (w, h))
+        self.timings["extract"] = time.perf_counter() - t0
+        return {self.kind: feats}

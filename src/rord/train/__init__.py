@@ -1,0 +1,1 @@
+"""Training: the RoRD recipe (self-supervised homography pairs, D2-Net loss, frozen backbone)."""

@@ -1,0 +1,109 @@
+"""D2-Net's loss: soft detection scores × hardest-negative margin ranking loss.
+
+For each ground-truth correspondence (cell in A ↔ cell in B), the positive distance
+2 − 2·cos(d_A, d_B) must beat the hardest negative (the closest descriptor in the other image
+outside a safe radius) by a margin, weighted by the product of the two soft detection scores.
+The hardest negative is searched without gradient and its distance recomputed with gradient:
+full pairwise position tensors are what made a naïve version slow.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from rord.geometry import warp_points
+
+
+def soft_detection_scores(fmap: torch.Tensor, window: int = 3) -> torch.Tensor:
+    """B×h×w soft detection score (soft local max × channel ratio), summing to 1 per image."""
+    x = F.relu(fmap.float())
+    b = x.shape[0]
+    peak = x.reshape(b, -1).max(dim=1).values.clamp(min=1e-6).view(b, 1, 1, 1)
+    e = torch.exp(x / peak)
+    pad = window // 2
+    sum_e = window**2 * F.avg_pool2d(F.pad(e, [pad] * 4, mode="constant", value=1.0), window, stride=1)
+    local = e / sum_e
+    depth = x / x.max(dim=1, keepdim=True).values.clamp(min=1e-6)
+    score = (local * depth).max(dim=1).values
+    return score / score.reshape(b, -1).sum(dim=1).clamp(min=1e-12).view(b, 1, 1)
+
+
+def correspondences(
+    H: np.ndarray, shape_a: tuple[int, int], shape_b: tuple[int, int], stride: int, offset: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Cells of A (flat index) and the cells of B they land on under H; those outside B dropped."""
+    ha, wa = shape_a
+    hb, wb = shape_b
+    ii, jj = np.meshgrid(np.arange(ha), np.arange(wa), indexing="ij")
+    xy = np.stack([jj.ravel() * stride + offset, ii.ravel() * stride + offset], 1)
+    q = warp_points(H, xy)
+    cj = np.round((q[:, 0] - offset) / stride)
+    ci = np.round((q[:, 1] - offset) / stride)
+    ok = np.isfinite(ci) & np.isfinite(cj) & (ci >= 0) & (ci < hb) & (cj >= 0) & (cj < wb)
+    src = np.flatnonzero(ok)
+    dst = (ci[ok] * wb + cj[ok]).astype(np.int64)
+    return src, dst
+
+
+def _hardest_negative(
+    d: torch.Tensor, others: torch.Tensor, pos_cells: torch.Tensor, w: int, radius: int
+) -> torch.Tensor:
+    """Index of the most similar descriptor in ``others`` (M×C) outside the safe radius."""
+    with torch.no_grad():
+        sim = d.to(torch.bfloat16) @ others.to(torch.bfloat16).t()
+        m = others.shape[0]
+        ci = torch.div(torch.arange(m, device=d.device), w, rounding_mode="floor")
+        cj = torch.arange(m, device=d.device) % w
+        pi = torch.div(pos_cells, w, rounding_mode="floor")
+        pj = pos_cells % w
+        near = ((ci[None] - pi[:, None]).abs() <= radius) & ((cj[None] - pj[:, None]).abs() <= radius)
+        sim = sim.float().masked_fill(near, -4.0)
+        return sim.argmax(dim=1)
+
+
+def d2_loss(
+    fa: torch.Tensor,
+    fb: torch.Tensor,
+    Hs: list[np.ndarray],
+    stride: int,
+    offset: float,
+    rng: np.random.Generator,
+    margin: float = 1.0,
+    safe_radius: int = 4,
+    max_corr: int = 1024,
+) -> tuple[torch.Tensor, dict]:
+    """Mean over the batch of D2-Net's score-weighted margin loss. fa, fb: B×C×h×w."""
+    sa, sb = soft_detection_scores(fa), soft_detection_scores(fb)
+    losses, accs = [], []
+    for k, H in enumerate(Hs):
+        ha, wa = fa.shape[2:]
+        hb, wb = fb.shape[2:]
+        src, dst = correspondences(H, (ha, wa), (hb, wb), stride, offset)
+        if len(src) < 16:
+            continue
+        if len(src) > max_corr:
+            sel = rng.choice(len(src), max_corr, replace=False)
+            src, dst = src[sel], dst[sel]
+        src_t = torch.from_numpy(src).to(fa.device)
+        dst_t = torch.from_numpy(dst).to(fa.device)
+        all_a = F.normalize(fa[k].float().reshape(fa.shape[1], -1).t(), dim=1)
+        all_b = F.normalize(fb[k].float().reshape(fb.shape[1], -1).t(), dim=1)
+        da, db = all_a[src_t], all_b[dst_t]
+        pos = 2 - 2 * (da * db).sum(1)
+        nb = _hardest_negative(da, all_b, dst_t, wb, safe_radius)
+        na = _hardest_negative(db, all_a, src_t, wa, safe_radius)
+        neg_b = 2 - 2 * (da * all_b[nb]).sum(1)
+        neg_a = 2 - 2 * (db * all_a[na]).sum(1)
+        neg = torch.minimum(neg_a, neg_b)
+        wgt = sa[k].reshape(-1)[src_t] * sb[k].reshape(-1)[dst_t]
+        losses.append((wgt * F.relu(margin + pos - neg)).sum() / wgt.sum().clamp(min=1e-12))
+        accs.append((pos < neg).float().mean())
+    if not losses:
+        zero = (fa.sum() + fb.sum()) * 0.0
+        return zero, {"acc": 0.0, "pairs": 0}
+    return torch.stack(losses).mean(), {
+        "acc": float(torch.stack(accs).mean()),
+        "pairs": len(losses),
+    }

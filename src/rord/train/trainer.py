@@ -1,0 +1,262 @@
+"""`rord train`: resumable training runs (checkpoints written atomically, exact resume).
+
+A run folder holds config.json, checkpoint.pt (weights, optimiser, step, RNG), log.jsonl and,
+at the end, model.safetensors (loadable by the registry). Pairs are a function of (seed, step), so
+a killed run resumed from its last checkpoint continues with exactly the data it would have seen.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from rord.errors import RordError
+from rord.models.compact import CompactNet
+from rord.train.loss import d2_loss
+from rord.train.pairs import batch_pairs, list_images, load_gray_images, make_pair
+from rord.utils import atomic_write_bytes, atomic_write_json, merge_conf
+
+TRAIN_CONF = {
+    "data": [],
+    "out": "runs/default",
+    "width": [32, 64, 128, 128],
+    "descriptor_dim": 128,
+    "init": None,  # rord .safetensors model or run folder to start from
+    "mode": "standard",  # 'standard' | 'rord' | 'combined'
+    "train_head": "vanilla",
+    "freeze_backbone": False,  # the RoRD recipe: True, train only the head's last layer
+    "copy_head_from": None,  # e.g. 'vanilla': the rord head starts as a copy (as RoRD from D2-Net)
+    "steps": 2000,
+    "batch": 4,
+    "crop": 256,
+    "lr": 1e-3,
+    "min_lr": 1e-4,
+    "warmup": 50,
+    "clip": 5.0,
+    "margin": 1.0,
+    "safe_radius": 4,
+    "max_corr": 1024,
+    "ckpt_every": 100,
+    "val_every": 250,
+    "val_pairs": 8,
+    "holdout_every": 20,  # every n-th image is kept out of training for validation
+    "seed": 0,
+    "threads": None,
+    "bf16": True,
+    "plot_every": 0,
+}
+
+
+def lr_at(step: int, conf: dict) -> float:
+    if step < conf["warmup"]:
+        return conf["lr"] * (step + 1) / conf["warmup"]
+    t = (step - conf["warmup"]) / max(1, conf["steps"] - conf["warmup"])
+    return conf["min_lr"] + 0.5 * (conf["lr"] - conf["min_lr"]) * (1 + math.cos(math.pi * min(t, 1.0)))
+
+
+def build_net(conf: dict) -> CompactNet:
+    net = CompactNet(("vanilla", "rord"), tuple(conf["width"]), conf["descriptor_dim"])
+    if conf["init"]:
+        from rord.models.weights import load_model_file
+
+        p = Path(conf["init"])
+        src, _ = load_model_file(p / "model.safetensors" if p.is_dir() else p)
+        missing, unexpected = net.load_state_dict(src.state_dict(), strict=False)
+        if missing or unexpected:
+            raise RordError(f"--init {p}: missing {missing[:3]}, unexpected {unexpected[:3]}")
+    if conf["copy_head_from"]:
+        net.heads[conf["train_head"]].load_state_dict(net.heads[conf["copy_head_from"]].state_dict())
+    return net
+
+
+def trainable_parameters(net: CompactNet, conf: dict) -> list[torch.nn.Parameter]:
+    for p in net.parameters():
+        p.requires_grad_(False)
+    mods = [net.heads[conf["train_head"]]]
+    if not conf["freeze_backbone"]:
+        mods.append(net.backbone)
+    params = [p for m in mods for p in m.parameters()]
+    for p in params:
+        p.requires_grad_(True)
+    return params
+
+
+def set_train_mode(net: CompactNet, conf: dict) -> None:
+    net.eval()  # frozen parts keep their BatchNorm statistics
+    net.heads[conf["train_head"]].train()
+    if not conf["freeze_backbone"]:
+        net.backbone.train()
+
+
+def _to_tensor(imgs: list[np.ndarray]) -> torch.Tensor:
+    x = np.stack(imgs).astype(np.float32)
+    mean = x.mean(axis=(1, 2), keepdims=True)
+    std = x.std(axis=(1, 2), keepdims=True) + 1e-3
+    t = torch.from_numpy((x - mean) / std)[:, None]
+    return t.contiguous(memory_format=torch.channels_last)
+
+
+def save_checkpoint(path: Path, net, opt, step: int, conf: dict) -> None:
+    buf = io.BytesIO()
+    torch.save(
+        {
+            "model": net.state_dict(),
+            "optim": opt.state_dict(),
+            "step": step,
+            "torch_rng": torch.get_rng_state(),
+            "config": json.dumps(conf),
+        },
+        buf,
+    )
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def load_checkpoint(path: Path) -> dict:
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:
+        raise RordError(f"cannot resume from {path}: {str(e).splitlines()[0]}") from None
+
+
+def validation_mma(net: CompactNet, head: str, images: list[np.ndarray], conf: dict, mode: str) -> float:
+    """MMA@3 of MNN matches on seeded held-out pairs (384 px crops)."""
+    from rord.features import DenseExtractor
+    from rord.geometry import warp_points
+    from rord.matching import mutual_nn
+
+    if not images:
+        return float("nan")
+    ex = DenseExtractor(net, {"heads": [head], "max_keypoints": 1024, "device": "cpu"})
+    rng = np.random.default_rng(12345)
+    correct = total = 0
+    for k in range(conf["val_pairs"]):
+        pair = make_pair(images[k % len(images)], rng, 384, mode)
+        fa = ex.extract(pair.a)[head]
+        fb = ex.extract(pair.b)[head]
+        i0, i1, _ = mutual_nn(fa.descriptors, fb.descriptors)
+        if len(i0):
+            err = np.linalg.norm(warp_points(pair.H, fa.xy[i0]) - fb.xy[i1], axis=1)
+            correct += int((err <= 3).sum())
+            total += len(i0)
+    return correct / max(total, 1)
+
+
+def train(user_conf: dict, progress: bool = True) -> Path:
+    """Run (or resume) a training run; returns the path of the exported model."""
+    out = Path(user_conf.get("out", TRAIN_CONF["out"]))
+    resume = (out / "checkpoint.pt").is_file()
+    if resume:
+        saved = json.loads((out / "config.json").read_text())
+        # a resumed run keeps its recipe; only the length and logging cadence may change
+        overrides = {k: user_conf[k] for k in ("steps", "ckpt_every", "val_every", "threads") if k in user_conf}
+        conf = merge_conf(TRAIN_CONF, saved | overrides)
+    else:
+        conf = merge_conf(TRAIN_CONF, user_conf)
+    if conf["threads"]:
+        torch.set_num_threads(int(conf["threads"]))
+    if not conf["data"]:
+        raise RordError("no training data given (--data FOLDER)")
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out / "config.json", conf)
+    paths = list_images(conf["data"])
+    images = load_gray_images(paths, progress=progress)
+    n = conf["holdout_every"]
+    val_images = images[::n] if n else []
+    train_images = [im for i, im in enumerate(images) if not n or i % n] or images
+
+    net = build_net(conf if not resume else conf | {"init": None, "copy_head_from": None})
+    params = trainable_parameters(net, conf)
+    opt = torch.optim.Adam(params, lr=conf["lr"])
+    step = 0
+    if resume:
+        ck = load_checkpoint(out / "checkpoint.pt")
+        net.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optim"])
+        step = int(ck["step"])
+        torch.set_rng_state(ck["torch_rng"])
+    net = net.to(memory_format=torch.channels_last)
+    modes = ["standard", "rord"] if conf["mode"] == "combined" else [conf["mode"]]
+    head = conf["train_head"]
+    log = (out / "log.jsonl").open("a")
+    bar = tqdm(total=conf["steps"], initial=step, desc=f"train {head}", disable=not progress)
+    t_start = time.time()
+    while step < conf["steps"]:
+        set_train_mode(net, conf)
+        pairs = batch_pairs(train_images, conf["seed"], step, conf["batch"], conf["crop"], modes)
+        xa = _to_tensor([p.a for p in pairs])
+        xb = _to_tensor([p.b for p in pairs])
+        for g in opt.param_groups:
+            g["lr"] = lr_at(step, conf)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=conf["bf16"]):
+            shared = net.backbone(torch.cat([xa, xb]))
+            f = net.heads[head](shared)
+        fa, fb = f.float().chunk(2)
+        rng = np.random.default_rng([conf["seed"], step, 1])
+        loss, stats = d2_loss(
+            fa, fb, [p.H for p in pairs], net.stride, net.offset, rng,
+            conf["margin"], conf["safe_radius"], conf["max_corr"],
+        )
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, conf["clip"])
+        opt.step()
+        step += 1
+        zero_share = float((f.detach() == 0).float().mean())
+        rec = {"step": step, "loss": float(loss.detach()), "acc": stats["acc"], "zeros": zero_share,
+               "lr": lr_at(step - 1, conf), "time": time.time() - t_start}
+        if conf["val_every"] and step % conf["val_every"] == 0:
+            rec["val_mma3"] = validation_mma(net, head, val_images, conf, modes[-1])
+        log.write(json.dumps(rec) + "\n")
+        log.flush()
+        bar.update(1)
+        bar.set_postfix(loss=f"{rec['loss']:.3f}", acc=f"{rec['acc']:.2f}", zeros=f"{zero_share:.2f}")
+        if step % conf["ckpt_every"] == 0 or step == conf["steps"]:
+            save_checkpoint(out / "checkpoint.pt", net, opt, step, conf)
+        if conf["plot_every"] and step % conf["plot_every"] == 0:
+            plot_pair(pairs[0], net, out / f"pair_{step:06d}.png")
+    bar.close()
+    log.close()
+    return export(out)
+
+
+def export(run: str | Path, dest: str | Path | None = None) -> Path:
+    """A run's weights → model.safetensors with its config and provenance."""
+    from rord.models.weights import save_model
+
+    run = Path(run)
+    if not (run / "checkpoint.pt").is_file():
+        raise RordError(f"{run} is not a training run (no checkpoint.pt)")
+    ck = load_checkpoint(run / "checkpoint.pt")
+    conf = json.loads(ck["config"])
+    net = CompactNet(("vanilla", "rord"), tuple(conf["width"]), conf["descriptor_dim"])
+    net.load_state_dict(ck["model"])
+    dest = Path(dest) if dest else run / "model.safetensors"
+    meta = {"training": conf, "steps": int(ck["step"]), "preprocessing": "gray, per-image normalised"}
+    save_model(net, dest, meta)
+    return dest
+
+
+def plot_pair(pair, net, path: Path) -> None:
+    """Picture of a training pair with a sample of its ground-truth correspondences."""
+    import cv2
+
+    from rord.geometry import warp_points
+    from rord.image_io import write_image
+
+    s = pair.a.shape[0]
+    canvas = np.concatenate([pair.a, pair.b], 1)
+    canvas = cv2.cvtColor(canvas, cv2.COLOR_GRAY2RGB)
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(0, s, (30, 2))
+    q = warp_points(pair.H, pts)
+    for p, r in zip(pts, q):
+        if np.all(np.isfinite(r)) and 0 <= r[0] < s and 0 <= r[1] < s:
+            cv2.line(canvas, (int(p[0]), int(p[1])), (int(r[0] + s), int(r[1])), (0, 255, 0), 1)
+    write_image(path, canvas)
