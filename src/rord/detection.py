@@ -73,9 +73,7 @@ def refine(fmap: torch.Tensor, ij: torch.Tensor) -> tuple[torch.Tensor, torch.Te
         return ij.float().reshape(0, 2), torch.zeros(0, dtype=torch.bool, device=fmap.device)
     i, j = ij[:, 0], ij[:, 1]
     ch = fmap[i, j].argmax(dim=1)
-    n = torch.stack(
-        [fmap[i + di, j + dj, ch] for di in (-1, 0, 1) for dj in (-1, 0, 1)]
-    ).float()
+    n = torch.stack([fmap[i + di, j + dj, ch] for di in (-1, 0, 1) for dj in (-1, 0, 1)]).float()
     gi, gj, hii, hjj, hij = _derivatives(n)
     det = hii * hjj - hij * hij
     safe = det.abs() > 1e-12

@@ -41,7 +41,8 @@ class Features:
         self.keypoints = np.asarray(self.keypoints, np.float32).reshape(-1, 3)
         self.scores = np.asarray(self.scores, np.float32).reshape(-1)
         n = len(self.keypoints)
-        self.descriptors = np.asarray(self.descriptors, np.float32).reshape(n, -1)
+        d = np.asarray(self.descriptors, np.float32)
+        self.descriptors = d if d.ndim == 2 and len(d) == n else d.reshape(n, -1)
         if len(self.scores) != n:
             raise ValueError("keypoints and scores differ in length")
 
@@ -205,8 +206,10 @@ class DenseExtractor:
             for name, fmap in dense.items():
                 if name in prev:  # D2-Net accumulates coarser levels into finer ones
                     up = F.interpolate(
-                        prev[name].permute(2, 0, 1)[None].float(), size=fmap.shape[:2],
-                        mode="bilinear", align_corners=True,
+                        prev[name].permute(2, 0, 1)[None].float(),
+                        size=fmap.shape[:2],
+                        mode="bilinear",
+                        align_corners=True,
                     )[0]
                     fmap = fmap.float() + up.permute(1, 2, 0)
                 det = hard_detection(fmap, self.conf["edge_threshold"])

@@ -24,7 +24,9 @@ def corner_error(H_est: np.ndarray | None, H_gt: np.ndarray, width: int, height:
     return float(np.mean(d)) if np.all(np.isfinite(d)) else float("inf")
 
 
-def rotation_homography(angle_deg: float, width: int, height: int) -> tuple[np.ndarray, tuple[int, int]]:
+def rotation_homography(
+    angle_deg: float, width: int, height: int
+) -> tuple[np.ndarray, tuple[int, int]]:
     """In-plane rotation about the image centre on a canvas enlarged so nothing is cut off.
 
     Returns H (source → rotated pixels) and the (width, height) of the new canvas.
@@ -61,11 +63,23 @@ def random_homography(
 ) -> np.ndarray:
     """H = H_rot · H_shear · H_persp · H_scale about the image centre (the RoRD recipe's order)."""
     cx, cy = width / 2, height / 2
-    theta = rng.uniform(0, 2 * np.pi) if full_rotation else np.deg2rad(rng.uniform(-max_angle, max_angle))
+    theta = (
+        rng.uniform(0, 2 * np.pi)
+        if full_rotation
+        else np.deg2rad(rng.uniform(-max_angle, max_angle))
+    )
     c, s = np.cos(theta), np.sin(theta)
     Hr = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
-    Hsh = np.array([[1, rng.uniform(-shear, shear), 0], [rng.uniform(-shear, shear), 1, 0], [0, 0, 1.0]])
-    Hp = np.array([[1, 0, 0], [0, 1, 0], [rng.uniform(-perspective, perspective), rng.uniform(-perspective, perspective), 1.0]])
+    Hsh = np.array(
+        [[1, rng.uniform(-shear, shear), 0], [rng.uniform(-shear, shear), 1, 0], [0, 0, 1.0]]
+    )
+    Hp = np.array(
+        [
+            [1, 0, 0],
+            [0, 1, 0],
+            [rng.uniform(-perspective, perspective), rng.uniform(-perspective, perspective), 1.0],
+        ]
+    )
     sc = np.exp(rng.uniform(np.log(scale[0]), np.log(scale[1])))
     Hs = np.diag([sc, sc, 1.0])
     tx, ty = rng.uniform(-translation, translation, 2) * np.array([width, height])

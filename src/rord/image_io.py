@@ -9,7 +9,9 @@ import numpy as np
 
 from rord.errors import RordError
 
-MIN_SIDE = 16  # smaller than this cannot hold a single 4-pixel feature cell with its 3x3 neighbourhood
+MIN_SIDE = (
+    16  # smaller than this cannot hold a single 4-pixel feature cell with its 3x3 neighbourhood
+)
 MAX_PIXELS = 20000 * 20000
 
 

@@ -42,8 +42,12 @@ class Matches:
 
     def subset(self, keep: np.ndarray) -> Matches:
         return Matches(
-            self.pts0[keep], self.pts1[keep], self.idx0[keep], self.idx1[keep],
-            self.distance[keep], self.head[keep],
+            self.pts0[keep],
+            self.pts1[keep],
+            self.idx0[keep],
+            self.idx1[keep],
+            self.distance[keep],
+            self.head[keep],
         )
 
     @property
@@ -107,8 +111,12 @@ def match_heads(
         off1 += len(b)
     if not parts:
         return Matches.empty()
-    m = Matches(*[np.concatenate([getattr(p, k) for p in parts]) for k in
-                  ("pts0", "pts1", "idx0", "idx1", "distance", "head")])
+    m = Matches(
+        *[
+            np.concatenate([getattr(p, k) for p in parts])
+            for k in ("pts0", "pts1", "idx0", "idx1", "distance", "head")
+        ]
+    )
     if len(heads) > 1 and len(m) > 0:
         m = m.subset(np.argsort(m.distance, kind="stable"))
         if conf["dedup"]:
@@ -148,7 +156,11 @@ def verify(m: Matches, conf: dict | None = None) -> Matches:
     p1 = m.pts1.astype(np.float64)
     if g == "homography":
         M, mask = cv2.findHomography(
-            p0, p1, cv2.USAC_MAGSAC, conf["threshold"], maxIters=conf["max_iters"],
+            p0,
+            p1,
+            cv2.USAC_MAGSAC,
+            conf["threshold"],
+            maxIters=conf["max_iters"],
             confidence=conf["confidence"],
         )
     else:

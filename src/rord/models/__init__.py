@@ -31,16 +31,27 @@ class ModelSpec:
 REGISTRY: dict[str, ModelSpec] = {
     s.name: s
     for s in [
-        ModelSpec("vanilla", "rord compact net, vanilla (upright-trained) head", "bundled", ("vanilla",)),
+        ModelSpec(
+            "vanilla", "rord compact net, vanilla (upright-trained) head", "bundled", ("vanilla",)
+        ),
         ModelSpec("rord", "rord compact net, rotation-robust head", "bundled", ("rord",)),
         ModelSpec(
-            "rord-ce", "rord compact net, correspondence ensemble of both heads", "bundled",
+            "rord-ce",
+            "rord compact net, correspondence ensemble of both heads",
+            "bundled",
             ("vanilla", "rord"),
         ),
-        ModelSpec("d2net-vgg16", "D2-Net VGG16, user weights (d2_tf.pth, d2_ots.pth …)", "user", ("vanilla",)),
+        ModelSpec(
+            "d2net-vgg16",
+            "D2-Net VGG16, user weights (d2_tf.pth, d2_ots.pth …)",
+            "user",
+            ("vanilla",),
+        ),
         ModelSpec("rord-vgg16", "RoRD VGG16, user weights (rord.pth)", "user", ("rord",)),
         ModelSpec(
-            "rord-ce-vgg16", "D2-Net + RoRD VGG16 ensemble, --weights D2NET --weights RORD", "user",
+            "rord-ce-vgg16",
+            "D2-Net + RoRD VGG16 ensemble, --weights D2NET --weights RORD",
+            "user",
             ("vanilla", "rord"),
         ),
         ModelSpec("sift", "OpenCV SIFT (RootSIFT descriptors)", "opencv", ("sift",)),
@@ -53,7 +64,11 @@ def list_models() -> list[dict]:
     rows = []
     for s in REGISTRY.values():
         if s.source == "bundled":
-            where = str(BUNDLED_WEIGHTS) if BUNDLED_WEIGHTS.is_file() else "not trained yet (falls back to sift)"
+            where = (
+                str(BUNDLED_WEIGHTS)
+                if BUNDLED_WEIGHTS.is_file()
+                else "not trained yet (falls back to sift)"
+            )
         elif s.source == "user":
             where = f"--weights PATH (×{s.n_weights})"
         else:
@@ -62,7 +77,9 @@ def list_models() -> list[dict]:
     return rows
 
 
-def load_model(name: str = DEFAULT_MODEL, weights: list[str] | None = None, conf: dict | None = None):
+def load_model(
+    name: str = DEFAULT_MODEL, weights: list[str] | None = None, conf: dict | None = None
+):
     """Build the extractor for a registered model name (see ``rord models``)."""
     from rord.features import DenseExtractor, OpenCVExtractor
 
@@ -80,7 +97,10 @@ def load_model(name: str = DEFAULT_MODEL, weights: list[str] | None = None, conf
         if len(weights) > 1:
             raise RordError(f"model '{name}' takes at most one --weights file")
         if not path.is_file() and not weights:
-            print(f"note: model '{name}' has no trained weights in this install; using sift", file=sys.stderr)
+            print(
+                f"note: model '{name}' has no trained weights in this install; using sift",
+                file=sys.stderr,
+            )
             return OpenCVExtractor("sift", {"max_keypoints": conf.get("max_keypoints") or 4096})
         from rord.models.weights import load_model_file
 

@@ -57,7 +57,9 @@ def check_original(sd: dict[str, torch.Tensor], path: str | Path) -> None:
     expected = expected_original_shapes()
     missing = [k for k in expected if k not in sd]
     if missing:
-        raise RordError(f"{path}: missing keys {', '.join(missing[:4])}" + (" …" if len(missing) > 4 else ""))
+        raise RordError(
+            f"{path}: missing keys {', '.join(missing[:4])}" + (" …" if len(missing) > 4 else "")
+        )
     extra = [k for k in sd if k.startswith(ORIGINAL_PREFIX) and k not in expected]
     if extra:
         raise RordError(f"{path}: unexpected keys {', '.join(extra[:4])}")
@@ -75,7 +77,9 @@ def load_d2net_vgg(
     serves all heads. Otherwise a second network is returned, and the caller runs both.
     """
     if len(weights) != len(heads):
-        raise RordError(f"this model needs {len(heads)} weight file(s) (--weights), got {len(weights)}")
+        raise RordError(
+            f"this model needs {len(heads)} weight file(s) (--weights), got {len(weights)}"
+        )
     sds = []
     for w in weights:
         sd = read_original_state_dict(w)
@@ -135,9 +139,14 @@ def save_model(net: DenseNet, path: str | Path, meta: dict | None = None) -> Non
     from rord.utils import atomic_write_bytes
 
     p = Path(path)
-    sd = {k: (v.half() if v.is_floating_point() else v).contiguous() for k, v in net.state_dict().items()}
+    sd = {
+        k: (v.half() if v.is_floating_point() else v).contiguous()
+        for k, v in net.state_dict().items()
+    }
     tmp = p.with_name(f".{p.name}.tmp")
-    save_file(sd, str(tmp), metadata={"config": json.dumps(net.config()), "meta": json.dumps(meta or {})})
+    save_file(
+        sd, str(tmp), metadata={"config": json.dumps(net.config()), "meta": json.dumps(meta or {})}
+    )
     atomic_write_bytes(p, tmp.read_bytes())
     tmp.unlink()
 

@@ -23,7 +23,9 @@ def soft_detection_scores(fmap: torch.Tensor, window: int = 3) -> torch.Tensor:
     peak = x.reshape(b, -1).max(dim=1).values.clamp(min=1e-6).view(b, 1, 1, 1)
     e = torch.exp(x / peak)
     pad = window // 2
-    sum_e = window**2 * F.avg_pool2d(F.pad(e, [pad] * 4, mode="constant", value=1.0), window, stride=1)
+    sum_e = window**2 * F.avg_pool2d(
+        F.pad(e, [pad] * 4, mode="constant", value=1.0), window, stride=1
+    )
     local = e / sum_e
     depth = x / x.max(dim=1, keepdim=True).values.clamp(min=1e-6)
     score = (local * depth).max(dim=1).values
@@ -58,7 +60,9 @@ def _hardest_negative(
         cj = torch.arange(m, device=d.device) % w
         pi = torch.div(pos_cells, w, rounding_mode="floor")
         pj = pos_cells % w
-        near = ((ci[None] - pi[:, None]).abs() <= radius) & ((cj[None] - pj[:, None]).abs() <= radius)
+        near = ((ci[None] - pi[:, None]).abs() <= radius) & (
+            (cj[None] - pj[:, None]).abs() <= radius
+        )
         sim = sim.float().masked_fill(near, -4.0)
         return sim.argmax(dim=1)
 

@@ -22,8 +22,12 @@ IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".ppm", ".pgm", ".bmp", ".tif", ".tiff", 
 
 MODES = {
     # rotation, scale range, shear, perspective (per pixel, for a 256 crop), translation
-    "standard": dict(max_angle=20.0, full_rotation=False, scale=(0.7, 1.4), shear=0.05, perspective=6e-4),
-    "rord": dict(max_angle=0.0, full_rotation=True, scale=(0.85, 1.15), shear=0.01, perspective=1e-4),
+    "standard": dict(
+        max_angle=20.0, full_rotation=False, scale=(0.7, 1.4), shear=0.05, perspective=6e-4
+    ),
+    "rord": dict(
+        max_angle=0.0, full_rotation=True, scale=(0.85, 1.15), shear=0.01, perspective=1e-4
+    ),
 }
 
 
@@ -43,7 +47,9 @@ def list_images(roots: list[str | Path]) -> list[Path]:
     return out
 
 
-def load_gray_images(paths: list[Path], max_side: int = 1024, progress: bool = True) -> list[np.ndarray]:
+def load_gray_images(
+    paths: list[Path], max_side: int = 1024, progress: bool = True
+) -> list[np.ndarray]:
     imgs = []
     for p in tqdm(paths, desc="loading images", disable=not progress, leave=False):
         g = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
@@ -84,7 +90,9 @@ def make_pair(img: np.ndarray, rng: np.random.Generator, crop: int, mode: str) -
     lo = min(1.0, crop * 1.25 / short)
     s = rng.uniform(lo, max(lo, min(1.0, 640 / short)))
     if abs(s - 1) > 1e-3:
-        img = cv2.resize(img, (max(crop, round(w * s)), max(crop, round(h * s))), interpolation=cv2.INTER_AREA)
+        img = cv2.resize(
+            img, (max(crop, round(w * s)), max(crop, round(h * s))), interpolation=cv2.INTER_AREA
+        )
         h, w = img.shape[:2]
     x0 = rng.integers(0, w - crop + 1)
     y0 = rng.integers(0, h - crop + 1)
@@ -93,7 +101,9 @@ def make_pair(img: np.ndarray, rng: np.random.Generator, crop: int, mode: str) -
     p = dict(MODES[mode])
     p["perspective"] = p["perspective"] * 256 / crop
     H = random_homography(rng, crop, crop, **p)
-    b = cv2.warpPerspective(img, H @ T, (crop, crop), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    b = cv2.warpPerspective(
+        img, H @ T, (crop, crop), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT
+    )
     return Pair(photometric(a, rng), photometric(b, rng), H)
 
 

@@ -58,7 +58,9 @@ def lr_at(step: int, conf: dict) -> float:
     if step < conf["warmup"]:
         return conf["lr"] * (step + 1) / conf["warmup"]
     t = (step - conf["warmup"]) / max(1, conf["steps"] - conf["warmup"])
-    return conf["min_lr"] + 0.5 * (conf["lr"] - conf["min_lr"]) * (1 + math.cos(math.pi * min(t, 1.0)))
+    return conf["min_lr"] + 0.5 * (conf["lr"] - conf["min_lr"]) * (
+        1 + math.cos(math.pi * min(t, 1.0))
+    )
 
 
 def build_net(conf: dict) -> CompactNet:
@@ -72,7 +74,9 @@ def build_net(conf: dict) -> CompactNet:
         if missing or unexpected:
             raise RordError(f"--init {p}: missing {missing[:3]}, unexpected {unexpected[:3]}")
     if conf["copy_head_from"]:
-        net.heads[conf["train_head"]].load_state_dict(net.heads[conf["copy_head_from"]].state_dict())
+        net.heads[conf["train_head"]].load_state_dict(
+            net.heads[conf["copy_head_from"]].state_dict()
+        )
     return net
 
 
@@ -125,7 +129,9 @@ def load_checkpoint(path: Path) -> dict:
         raise RordError(f"cannot resume from {path}: {str(e).splitlines()[0]}") from None
 
 
-def validation_mma(net: CompactNet, head: str, images: list[np.ndarray], conf: dict, mode: str) -> float:
+def validation_mma(
+    net: CompactNet, head: str, images: list[np.ndarray], conf: dict, mode: str
+) -> float:
     """MMA@3 of MNN matches on seeded held-out pairs (384 px crops)."""
     from rord.features import DenseExtractor
     from rord.geometry import warp_points
@@ -148,14 +154,21 @@ def validation_mma(net: CompactNet, head: str, images: list[np.ndarray], conf: d
     return correct / max(total, 1)
 
 
-def train(user_conf: dict, progress: bool = True) -> Path:
-    """Run (or resume) a training run; returns the path of the exported model."""
+def train(user_conf: dict, progress: bool = True, stop_at: int | None = None) -> Path | None:
+    """Run (or resume) a training run; returns the path of the exported model.
+
+    ``stop_at`` ends the process early after that step, as a kill would (used by tests).
+    """
     out = Path(user_conf.get("out", TRAIN_CONF["out"]))
     resume = (out / "checkpoint.pt").is_file()
     if resume:
         saved = json.loads((out / "config.json").read_text())
         # a resumed run keeps its recipe; only the length and logging cadence may change
-        overrides = {k: user_conf[k] for k in ("steps", "ckpt_every", "val_every", "threads") if k in user_conf}
+        overrides = {
+            k: user_conf[k]
+            for k in ("steps", "ckpt_every", "val_every", "threads")
+            if k in user_conf
+        }
         conf = merge_conf(TRAIN_CONF, saved | overrides)
     else:
         conf = merge_conf(TRAIN_CONF, user_conf)
@@ -171,6 +184,7 @@ def train(user_conf: dict, progress: bool = True) -> Path:
     val_images = images[::n] if n else []
     train_images = [im for i, im in enumerate(images) if not n or i % n] or images
 
+    torch.manual_seed(conf["seed"])
     net = build_net(conf if not resume else conf | {"init": None, "copy_head_from": None})
     params = trainable_parameters(net, conf)
     opt = torch.optim.Adam(params, lr=conf["lr"])
@@ -200,8 +214,15 @@ def train(user_conf: dict, progress: bool = True) -> Path:
         fa, fb = f.float().chunk(2)
         rng = np.random.default_rng([conf["seed"], step, 1])
         loss, stats = d2_loss(
-            fa, fb, [p.H for p in pairs], net.stride, net.offset, rng,
-            conf["margin"], conf["safe_radius"], conf["max_corr"],
+            fa,
+            fb,
+            [p.H for p in pairs],
+            net.stride,
+            net.offset,
+            rng,
+            conf["margin"],
+            conf["safe_radius"],
+            conf["max_corr"],
         )
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -209,18 +230,30 @@ def train(user_conf: dict, progress: bool = True) -> Path:
         opt.step()
         step += 1
         zero_share = float((f.detach() == 0).float().mean())
-        rec = {"step": step, "loss": float(loss.detach()), "acc": stats["acc"], "zeros": zero_share,
-               "lr": lr_at(step - 1, conf), "time": time.time() - t_start}
+        rec = {
+            "step": step,
+            "loss": float(loss.detach()),
+            "acc": stats["acc"],
+            "zeros": zero_share,
+            "lr": lr_at(step - 1, conf),
+            "time": time.time() - t_start,
+        }
         if conf["val_every"] and step % conf["val_every"] == 0:
             rec["val_mma3"] = validation_mma(net, head, val_images, conf, modes[-1])
         log.write(json.dumps(rec) + "\n")
         log.flush()
         bar.update(1)
-        bar.set_postfix(loss=f"{rec['loss']:.3f}", acc=f"{rec['acc']:.2f}", zeros=f"{zero_share:.2f}")
+        bar.set_postfix(
+            loss=f"{rec['loss']:.3f}", acc=f"{rec['acc']:.2f}", zeros=f"{zero_share:.2f}"
+        )
         if step % conf["ckpt_every"] == 0 or step == conf["steps"]:
             save_checkpoint(out / "checkpoint.pt", net, opt, step, conf)
         if conf["plot_every"] and step % conf["plot_every"] == 0:
             plot_pair(pairs[0], net, out / f"pair_{step:06d}.png")
+        if stop_at is not None and step >= stop_at:
+            bar.close()
+            log.close()
+            return None
     bar.close()
     log.close()
     return export(out)
@@ -238,7 +271,11 @@ def export(run: str | Path, dest: str | Path | None = None) -> Path:
     net = CompactNet(("vanilla", "rord"), tuple(conf["width"]), conf["descriptor_dim"])
     net.load_state_dict(ck["model"])
     dest = Path(dest) if dest else run / "model.safetensors"
-    meta = {"training": conf, "steps": int(ck["step"]), "preprocessing": "gray, per-image normalised"}
+    meta = {
+        "training": conf,
+        "steps": int(ck["step"]),
+        "preprocessing": "gray, per-image normalised",
+    }
     save_model(net, dest, meta)
     return dest
 
