@@ -218,6 +218,7 @@ def cmd_train(args) -> int:
         for k, v in {
             "data": args.data,
             "out": args.out,
+            "arch": args.arch,
             "mode": args.mode,
             "train_head": args.train_head,
             "freeze_backbone": args.freeze_backbone or None,
@@ -322,7 +323,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     t.add_argument("--data", action="append", default=None, help="image folder (repeatable)")
     t.add_argument("--out", required=True, help="run folder (checkpoints, log, model)")
-    t.add_argument("--mode", choices=["standard", "rord", "combined"], default=None)
+    t.add_argument("--mode", choices=["standard", "rord", "rot45", "combined"], default=None)
+    t.add_argument("--arch", choices=["compact", "c4"], default=None)
     t.add_argument("--train-head", choices=["vanilla", "rord"], default=None)
     t.add_argument(
         "--freeze-backbone", action="store_true", help="train the head only (the RoRD recipe)"

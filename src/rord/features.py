@@ -35,6 +35,7 @@ class Features:
     scores: np.ndarray
     descriptors: np.ndarray
     image_size: tuple[int, int] = (0, 0)  # (width, height)
+    group: int = 1  # 4: descriptors are C×4 with a cyclic orientation axis (90°-equivariant nets)
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -55,7 +56,11 @@ class Features:
 
     def subset(self, idx: np.ndarray) -> Features:
         return Features(
-            self.keypoints[idx], self.scores[idx], self.descriptors[idx], self.image_size
+            self.keypoints[idx],
+            self.scores[idx],
+            self.descriptors[idx],
+            self.image_size,
+            self.group,
         )
 
     def top_k(self, k: int | None) -> Features:
@@ -74,6 +79,7 @@ class Features:
             scores=self.scores,
             descriptors=self.descriptors,
             image_size=np.array(self.image_size, np.int32),
+            group=np.array(self.group, np.int32),
         )
         atomic_write_bytes(path, buf.getvalue())
 
@@ -86,7 +92,8 @@ class Features:
                     kp = np.concatenate([kp, np.ones((len(kp), 1), kp.dtype)], 1)
                 scores = z["scores"] if "scores" in z else np.ones(len(kp), np.float32)
                 size = tuple(int(v) for v in z["image_size"]) if "image_size" in z else (0, 0)
-                return cls(kp[:, :3], scores, z["descriptors"], size)
+                group = int(z["group"]) if "group" in z else 1
+                return cls(kp[:, :3], scores, z["descriptors"], size, group)
         except (OSError, KeyError, ValueError) as e:
             raise RordError(f"cannot read features from {path}: {e}") from None
 
@@ -104,7 +111,7 @@ def concat_heads(feats: dict[str, Features]) -> tuple[Features, np.ndarray]:
         desc = np.concatenate([p.descriptors for p in parts]) if parts else np.zeros((0, 0))
     head = np.concatenate([np.full(len(p), i, np.int16) for i, p in enumerate(parts)])
     size = parts[0].image_size if parts else (0, 0)
-    return Features(kp, sc, desc, size), head
+    return Features(kp, sc, desc, size, parts[0].group if parts else 1), head
 
 
 def preprocess(rgb: np.ndarray, mode: str) -> np.ndarray:
@@ -158,6 +165,12 @@ class DenseExtractor:
     def __init__(self, net: torch.nn.Module, conf: dict | None = None) -> None:
         self.conf = merge_conf(self.default_conf, conf)
         self.device = resolve_device(self.conf["device"])
+        self.group = getattr(net, "group", 1)
+        self.pad_to = getattr(net, "pad_to", 0)
+        if hasattr(net, "heads") and self.group > 1:
+            from rord.models.equivariant import to_plain
+
+            net = to_plain(net)  # same function, standard fast kernels
         self.net = net.eval().to(self.device)
         if self.device.type == "cpu":
             self.net = self.net.to(memory_format=torch.channels_last)
@@ -202,7 +215,12 @@ class DenseExtractor:
             hs, ws = img.shape[:2]
             if min(hs, ws) < 2 * self.net.stride + 1:
                 continue
-            dense = self._dense(preprocess(img, mode))
+            x = preprocess(img, mode)
+            if self.pad_to:  # sides 1 mod pad_to: strided sampling commutes with 90° rotations
+                ph = (1 - x.shape[1]) % self.pad_to
+                pw = (1 - x.shape[2]) % self.pad_to
+                x = np.pad(x, ((0, 0), (0, ph), (0, pw)))
+            dense = self._dense(x)
             for name, fmap in dense.items():
                 if name in prev:  # D2-Net accumulates coarser levels into finer ones
                     up = F.interpolate(
@@ -222,11 +240,14 @@ class DenseExtractor:
                 prev[name] = fmap
                 ij = det.nonzero()
                 pos, keep = refine(fmap, ij)
+                px = pos[:, 1] * self.net.stride + self.net.offset
+                py = pos[:, 0] * self.net.stride + self.net.offset
+                keep &= (px <= img.shape[1] - 1) & (py <= img.shape[0] - 1)  # not in the padding
                 pos, ij = pos[keep], ij[keep]
                 desc = sample_descriptors(fmap, pos)
                 score = fmap[ij[:, 0], ij[:, 1]].float().max(dim=1).values / (level + 1)
-                x = (pos[:, 1] * self.net.stride + self.net.offset) * (w0 / ws)
-                y = (pos[:, 0] * self.net.stride + self.net.offset) * (h0 / hs)
+                x = px[keep] * (w0 / img.shape[1])
+                y = py[keep] * (h0 / img.shape[0])
                 kp = torch.stack([x, y, torch.full_like(x, 1.0 / (s * f))], dim=1)
                 per_head[name].append((kp.cpu(), score.cpu(), desc.cpu()))
         out = {}
@@ -238,7 +259,7 @@ class DenseExtractor:
             else:
                 dim = getattr(self.net, "descriptor_dim", 0)
                 kp, sc, de = np.zeros((0, 3)), np.zeros(0), np.zeros((0, dim))
-            feats = Features(kp, sc, de, (w0, h0)).top_k(self.conf["max_keypoints"])
+            feats = Features(kp, sc, de, (w0, h0), self.group).top_k(self.conf["max_keypoints"])
             out[name] = feats
         self.timings["extract"] = time.perf_counter() - t0
         return out

@@ -88,6 +88,30 @@ def mutual_nn(
     return i0.cpu().numpy(), nn01[keep].cpu().numpy(), dist[keep].cpu().numpy().astype(np.float32)
 
 
+def cyclic_shift(d: np.ndarray, k: int, group: int) -> np.ndarray:
+    """Descriptors (N×(C·group)) with their orientation axis shifted by k: the descriptor the same
+    point would have after a k·90° image rotation (for 90°-equivariant networks)."""
+    n = len(d)
+    return np.roll(d.reshape(n, -1, group), k, axis=2).reshape(n, -1)
+
+
+def mutual_nn_oriented(
+    d0: np.ndarray,
+    d1: np.ndarray,
+    group: int,
+    ratio: float | None = None,
+    max_distance: float | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """MNN under the relative orientation (0…group-1 steps of 360°/group) that gives the most
+    mutual matches — a global orientation vote, cheap because only the matcher runs 4 times."""
+    best = None
+    for k in range(group):
+        res = mutual_nn(d0, cyclic_shift(d1, k, group), ratio, max_distance)
+        if best is None or len(res[0]) > len(best[0]):
+            best = (*res, k)
+    return best
+
+
 def match_heads(
     f0: dict[str, Features], f1: dict[str, Features], conf: dict | None = None
 ) -> Matches:
@@ -100,10 +124,19 @@ def match_heads(
     conf = merge_conf(ENSEMBLE_CONF, conf)
     heads = [h for h in f0 if h in f1]
     parts = []
+    orientation: dict[str, int] = {}
     off0 = off1 = 0
     for hi, h in enumerate(heads):
         a, b = f0[h], f1[h]
-        i0, i1, dist = mutual_nn(a.descriptors, b.descriptors, conf["ratio"], conf["max_distance"])
+        if a.group > 1 and a.group == b.group:
+            i0, i1, dist, k = mutual_nn_oriented(
+                a.descriptors, b.descriptors, a.group, conf["ratio"], conf["max_distance"]
+            )
+            orientation[h] = k * 360 // a.group
+        else:
+            i0, i1, dist = mutual_nn(
+                a.descriptors, b.descriptors, conf["ratio"], conf["max_distance"]
+            )
         parts.append(
             Matches(a.xy[i0], b.xy[i1], i0 + off0, i1 + off1, dist, np.full(len(i0), hi, np.int64))
         )
@@ -126,6 +159,8 @@ def match_heads(
         n_keep = int(np.ceil(conf["keep_fraction"] * len(m)))
         m = m.subset(np.arange(n_keep))
     m.info["heads"] = heads
+    if orientation:
+        m.info["orientation_step_deg"] = orientation
     return m
 
 

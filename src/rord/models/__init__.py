@@ -60,6 +60,13 @@ REGISTRY: dict[str, ModelSpec] = {
 }
 
 
+def _peers() -> dict:
+    """Third-party extractors (optional packages), see rord.peers."""
+    from rord.peers import PEERS
+
+    return PEERS
+
+
 def list_models() -> list[dict]:
     rows = []
     for s in REGISTRY.values():
@@ -74,6 +81,8 @@ def list_models() -> list[dict]:
         else:
             where = "built into OpenCV"
         rows.append({"name": s.name, "description": s.description, "weights": where})
+    for name, (description, _) in _peers().items():
+        rows.append({"name": name, "description": f"peer: {description}", "weights": "see description"})
     return rows
 
 
@@ -84,7 +93,11 @@ def load_model(
     from rord.features import DenseExtractor, OpenCVExtractor
 
     if name not in REGISTRY:
-        raise RordError(f"unknown model '{name}' (known: {', '.join(REGISTRY)})")
+        peers = _peers()
+        if name in peers:
+            return peers[name][1](conf, weights)
+        known = ", ".join([*REGISTRY, *peers])
+        raise RordError(f"unknown model '{name}' (known: {known})")
     spec = REGISTRY[name]
     conf = dict(conf or {})
     weights = list(weights or [])

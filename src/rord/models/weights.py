@@ -129,6 +129,10 @@ def build_from_config(cfg: dict) -> DenseNet:
     arch = cfg.get("arch")
     if arch == "compact":
         return CompactNet(tuple(cfg["heads"]), tuple(cfg["width"]), cfg["descriptor_dim"])
+    if arch == "c4":
+        from rord.models.equivariant import EquivariantNet
+
+        return EquivariantNet(tuple(cfg["heads"]), tuple(cfg["width"]), cfg["descriptor_dim"])
     if arch == "d2net-vgg16":
         return D2NetVGG(tuple(cfg["heads"]), cfg.get("layout", "test"))
     raise RordError(f"unknown architecture {arch!r} in model config")

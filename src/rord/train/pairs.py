@@ -25,6 +25,10 @@ MODES = {
     "standard": dict(
         max_angle=20.0, full_rotation=False, scale=(0.7, 1.4), shear=0.05, perspective=6e-4
     ),
+    # for the 90°-equivariant net: robustness within ±45° covers every angle
+    "rot45": dict(
+        max_angle=45.0, full_rotation=False, scale=(0.75, 1.3), shear=0.05, perspective=4e-4
+    ),
     "rord": dict(
         max_angle=0.0, full_rotation=True, scale=(0.85, 1.15), shear=0.01, perspective=1e-4
     ),
@@ -107,13 +111,38 @@ def make_pair(img: np.ndarray, rng: np.random.Generator, crop: int, mode: str) -
     return Pair(photometric(a, rng), photometric(b, rng), H)
 
 
+def rotate_pair90(pair: Pair, k: int) -> Pair:
+    """Rotate both images of a pair by k·90° (their relative motion is unchanged)."""
+    s = pair.a.shape[0]
+    R = np.eye(3)
+    for _ in range(k % 4):  # np.rot90: new (x, y) = (y, s-1-x)
+        R = np.array([[0, 1, 0], [-1, 0, s - 1], [0, 0, 1.0]]) @ R
+    H = R @ pair.H @ np.linalg.inv(R)
+    return Pair(
+        np.ascontiguousarray(np.rot90(pair.a, k)), np.ascontiguousarray(np.rot90(pair.b, k)), H
+    )
+
+
 def batch_pairs(
-    images: list[np.ndarray], seed: int, step: int, batch: int, crop: int, modes: list[str]
+    images: list[np.ndarray],
+    seed: int,
+    step: int,
+    batch: int,
+    crop: int,
+    modes: list[str],
+    joint_rot90: bool = False,
 ) -> list[Pair]:
-    """The pairs of one training step: deterministic in (seed, step)."""
+    """The pairs of one training step: deterministic in (seed, step).
+
+    ``joint_rot90`` turns each pair as a whole by a random multiple of 90°, which makes the data
+    distribution symmetric under the rotations the equivariant network is built for.
+    """
     rng = np.random.default_rng([seed, step])
     out = []
     for k in range(batch):
         img = images[int(rng.integers(len(images)))]
-        out.append(make_pair(img, rng, crop, modes[k % len(modes)]))
+        pair = make_pair(img, rng, crop, modes[k % len(modes)])
+        if joint_rot90:
+            pair = rotate_pair90(pair, int(rng.integers(4)))
+        out.append(pair)
     return out

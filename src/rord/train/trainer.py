@@ -19,6 +19,7 @@ from tqdm import tqdm
 
 from rord.errors import RordError
 from rord.models.compact import CompactNet
+from rord.models.equivariant import EquivariantNet
 from rord.train.loss import d2_loss
 from rord.train.pairs import batch_pairs, list_images, load_gray_images, make_pair
 from rord.utils import atomic_write_bytes, atomic_write_json, merge_conf
@@ -26,10 +27,11 @@ from rord.utils import atomic_write_bytes, atomic_write_json, merge_conf
 TRAIN_CONF = {
     "data": [],
     "out": "runs/default",
+    "arch": "compact",  # 'compact' | 'c4' (exactly 90°-equivariant, rord.models.equivariant)
     "width": [32, 64, 128, 128],
     "descriptor_dim": 128,
     "init": None,  # rord .safetensors model or run folder to start from
-    "mode": "standard",  # 'standard' | 'rord' | 'combined'
+    "mode": "standard",  # 'standard' | 'rord' | 'rot45' | 'combined'
     "train_head": "vanilla",
     "freeze_backbone": False,  # the RoRD recipe: True, train only the head's last layer
     "copy_head_from": None,  # e.g. 'vanilla': the rord head starts as a copy (as RoRD from D2-Net)
@@ -63,8 +65,13 @@ def lr_at(step: int, conf: dict) -> float:
     )
 
 
-def build_net(conf: dict) -> CompactNet:
-    net = CompactNet(("vanilla", "rord"), tuple(conf["width"]), conf["descriptor_dim"])
+def new_net(conf: dict) -> CompactNet | EquivariantNet:
+    cls = EquivariantNet if conf.get("arch", "compact") == "c4" else CompactNet
+    return cls(("vanilla", "rord"), tuple(conf["width"]), conf["descriptor_dim"])
+
+
+def build_net(conf: dict) -> CompactNet | EquivariantNet:
+    net = new_net(conf)
     if conf["init"]:
         from rord.models.weights import load_model_file
 
@@ -203,7 +210,15 @@ def train(user_conf: dict, progress: bool = True, stop_at: int | None = None) ->
     t_start = time.time()
     while step < conf["steps"]:
         set_train_mode(net, conf)
-        pairs = batch_pairs(train_images, conf["seed"], step, conf["batch"], conf["crop"], modes)
+        pairs = batch_pairs(
+            train_images,
+            conf["seed"],
+            step,
+            conf["batch"],
+            conf["crop"],
+            modes,
+            conf["arch"] == "c4",
+        )
         xa = _to_tensor([p.a for p in pairs])
         xb = _to_tensor([p.b for p in pairs])
         for g in opt.param_groups:
@@ -268,7 +283,7 @@ def export(run: str | Path, dest: str | Path | None = None) -> Path:
         raise RordError(f"{run} is not a training run (no checkpoint.pt)")
     ck = load_checkpoint(run / "checkpoint.pt")
     conf = json.loads(ck["config"])
-    net = CompactNet(("vanilla", "rord"), tuple(conf["width"]), conf["descriptor_dim"])
+    net = new_net(conf)
     net.load_state_dict(ck["model"])
     dest = Path(dest) if dest else run / "model.safetensors"
     meta = {

@@ -1,0 +1,206 @@
+"""HPatches-style MMA on real photos that are not in the training pool, upright and rotated.
+
+Pairs are made with seeded homographies from photos in ../shared/data (never train_pool):
+'standard' = mild viewpoint change + photometric change; 'rotated' = the same followed by a uniform
+random in-plane rotation in [0°, 360°) (as the paper's Rotated HPatches). Mutual-NN matching
+(two-head models: the correspondence ensemble's pooled matches, before RANSAC); a match is correct
+when its reprojection error under the true H is within t px. Prints markdown tables.
+
+    python benchmarks/rotation_mma.py --models sift vanilla rord rord-ce --pairs 100
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from rord.geometry import warp_points
+from rord.image_io import read_image
+from rord.matching import match_heads
+from rord.models import load_model
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+SOURCES = [
+    ("phototourism_samples", "*.jpg"),
+    ("freiburg_samples", "*.png"),
+    ("diverseview_demo", "*.jpg"),
+    ("tum_fr2_desk", "*.png"),
+    ("slambook2_rgbd/color", "*.png"),
+    ("kitti_odometry_00", "*.png"),
+    ("hpatches_subset/v_graffiti", "1.ppm"),
+]
+THRESHOLDS = list(range(1, 11))
+BINS = [(0, 45), (45, 90), (90, 135), (135, 180)]
+
+
+def source_images(max_side: int = 640) -> list[np.ndarray]:
+    imgs = []
+    for folder, pattern in SOURCES:
+        paths = sorted((SHARED / folder).glob(pattern))
+        if folder in ("tum_fr2_desk", "kitti_odometry_00"):
+            paths = paths[::5]  # consecutive video frames: keep a few
+        for p in paths:
+            img = read_image(p)
+            s = max_side / max(img.shape[:2])
+            if s < 1:
+                img = cv2.resize(img, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
+            imgs.append(img)
+    if not imgs:
+        sys.exit(f"no images found under {SHARED}")
+    return imgs
+
+
+def photometric(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    x = img.astype(np.float32) / 255
+    x = np.clip(x * rng.uniform(0.75, 1.25) + rng.uniform(-0.1, 0.1), 0, 1) ** rng.uniform(
+        0.8, 1.25
+    )
+    x = x * 255 + rng.normal(0, 2.0, x.shape)
+    return np.clip(x, 0, 255).astype(np.uint8)
+
+
+def make_pair(img: np.ndarray, rng: np.random.Generator, rotate: bool):
+    """Target = image warped by H, on a canvas that holds the whole warped image."""
+    h, w = img.shape[:2]
+    c = np.array([[1, 0, -w / 2], [0, 1, -h / 2], [0, 0, 1.0]])
+    a = np.deg2rad(rng.uniform(-15, 15))
+    s = np.exp(rng.uniform(np.log(0.8), np.log(1.25)))
+    A = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]]) * [
+        [s],
+        [s],
+        [1],
+    ]
+    P = np.array(
+        [
+            [1, rng.uniform(-0.1, 0.1), 0],
+            [rng.uniform(-0.1, 0.1), 1, 0],
+            [rng.uniform(-4e-4, 4e-4), rng.uniform(-4e-4, 4e-4), 1],
+        ]
+    )
+    H = A @ P
+    theta = 0.0
+    if rotate:
+        theta = rng.uniform(0, 360)
+        t = np.deg2rad(theta)
+        H = np.array([[np.cos(t), -np.sin(t), 0], [np.sin(t), np.cos(t), 0], [0, 0, 1]]) @ H
+    H = H @ c
+    corners = warp_points(H, np.array([[0, 0], [w, 0], [w, h], [0, h]], float))
+    lo = corners.min(0)
+    size = np.ceil(corners.max(0) - lo).astype(int)
+    H = np.array([[1, 0, -lo[0]], [0, 1, -lo[1]], [0, 0, 1]]) @ H
+    target = cv2.warpPerspective(img, H, (int(size[0]), int(size[1])), flags=cv2.INTER_LINEAR)
+    angle = theta if theta <= 180 else 360 - theta
+    return photometric(target, rng), H, angle
+
+
+def build_pairs(n: int, seed: int, rotate: bool):
+    imgs = source_images()
+    rng = np.random.default_rng([seed, int(rotate)])
+    pairs = []
+    for k in range(n):
+        img = imgs[k % len(imgs)]
+        target, H, angle = make_pair(img, rng, rotate)
+        pairs.append((photometric(img, rng), target, H, angle))
+    return pairs
+
+
+def evaluate(extractor, pairs) -> dict:
+    prec = np.zeros((len(pairs), len(THRESHOLDS)))
+    n_matches, n_feats, times, angles = [], [], [], []
+    for k, (a, b, H, angle) in enumerate(pairs):
+        t0 = time.perf_counter()
+        fa = extractor.extract(a)
+        t1 = time.perf_counter()
+        fb = extractor.extract(b)
+        times += [t1 - t0, time.perf_counter() - t1]
+        m = match_heads(fa, fb)
+        n_feats.append(sum(len(f) for f in fa.values()))
+        n_matches.append(len(m))
+        angles.append(angle)
+        if len(m):
+            err = np.linalg.norm(warp_points(H, m.pts0) - m.pts1, axis=1)
+            err = np.where(np.isfinite(err), err, np.inf)
+            prec[k] = [(err <= t).mean() for t in THRESHOLDS]
+    angles = np.array(angles)
+    by_bin = {}
+    for lo, hi in BINS:
+        sel = (angles >= lo) & (angles < hi) if hi < 180 else (angles >= lo)
+        by_bin[f"{lo}-{hi}"] = float(prec[sel, 2].mean()) if sel.any() else float("nan")
+    return {
+        "mma": prec.mean(0).tolist(),
+        "matches": float(np.mean(n_matches)),
+        "features": float(np.mean(n_feats)),
+        "ms_per_image": 1000 * float(np.median(times)),
+        "mma3_by_angle": by_bin,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--models", nargs="+", default=["sift", "vanilla", "rord", "rord-ce"])
+    ap.add_argument(
+        "--weights", action="append", default=None, help="for d2net-vgg16 / *-vgg16 models"
+    )
+    ap.add_argument(
+        "--model-weights", default=None, help="bundled-model weights file to use instead"
+    )
+    ap.add_argument("--pairs", type=int, default=100)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    sets = {
+        "standard": build_pairs(args.pairs, args.seed, False),
+        "rotated": build_pairs(args.pairs, args.seed, True),
+    }
+    results: dict = {}
+    for name in args.models:
+        weights = (
+            args.weights
+            if name.endswith("vgg16")
+            else (
+                [args.model_weights]
+                if args.model_weights and name in ("vanilla", "rord", "rord-ce")
+                else None
+            )
+        )
+        ex = load_model(name, weights, {"device": "cpu"})
+        results[name] = {s: evaluate(ex, p) for s, p in sets.items()}
+        print(f"done {name}", file=sys.stderr)
+    print(f"\n{args.pairs} pairs per set, seed {args.seed}; MMA at 1/3/6/10 px\n")
+    print(
+        "| method | standard @1/@3/@6/@10 | rotated @1/@3/@6/@10 | average @6/@8/@10 | matches std/rot | ms/img |"
+    )
+    print("|---|---|---|---|---|---|")
+    for name, r in results.items():
+        s, t = r["standard"]["mma"], r["rotated"]["mma"]
+        av = [(s[i] + t[i]) / 2 for i in (5, 7, 9)]
+        print(
+            f"| {name} | {s[0]:.3f} / {s[2]:.3f} / {s[5]:.3f} / {s[9]:.3f} | "
+            f"{t[0]:.3f} / {t[2]:.3f} / {t[5]:.3f} / {t[9]:.3f} | "
+            f"{av[0]:.3f} / {av[1]:.3f} / {av[2]:.3f} | "
+            f"{r['standard']['matches']:.0f} / {r['rotated']['matches']:.0f} | "
+            f"{r['standard']['ms_per_image']:.0f} |"
+        )
+    print("\nRotated set, MMA@3 by rotation angle\n")
+    print("| method | " + " | ".join(f"{lo}–{hi}°" for lo, hi in BINS) + " |")
+    print("|---|" + "---|" * len(BINS))
+    for name, r in results.items():
+        b = r["rotated"]["mma3_by_angle"]
+        print(f"| {name} | " + " | ".join(f"{b[f'{lo}-{hi}']:.3f}" for lo, hi in BINS) + " |")
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=2))
+
+
+if __name__ == "__main__":
+    main()
