@@ -20,7 +20,8 @@ from rord.image_io import read_image, write_image
 
 torch.set_num_threads(1)
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
-needs_data = pytest.mark.skipif(not DATA.is_dir(), reason="shared/data not available")
+if not DATA.is_dir():
+    pytest.fail(f"test data missing: {DATA} (../shared/data must sit beside the repo)", pytrace=False)
 
 
 def _write_seq(root: Path, name: str, img: np.ndarray, Hs: list[np.ndarray], gains=None) -> None:
@@ -39,8 +40,6 @@ def _write_seq(root: Path, name: str, img: np.ndarray, Hs: list[np.ndarray], gai
 @pytest.fixture(scope="module")
 def fixture_root(tmp_path_factory) -> Path:
     """Two sequences from a real photo: illumination (identity H, gains) and viewpoint."""
-    if not DATA.is_dir():
-        pytest.skip("shared/data not available")
     root = tmp_path_factory.mktemp("hpatches")
     img = read_image(DATA / "freiburg_samples" / "1341847980.722988.png")
     img = cv2.resize(img, (320, 240), interpolation=cv2.INTER_AREA)
@@ -201,7 +200,6 @@ def _ncc(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
     return float((x * y).sum() / np.sqrt((x * x).sum() * (y * y).sum()))
 
 
-@needs_data
 def test_real_v_graffiti_and_rotated_variant(tmp_path: Path):
     """The real sequence with SIFT; the rotated GT must line image 1 up with the rotated target."""
     seqs = hp.load_dataset(DATA / "hpatches_subset")
@@ -228,7 +226,6 @@ def test_real_v_graffiti_and_rotated_variant(tmp_path: Path):
     assert hp.evaluate(rot, again)["mma"] == rr["mma"] and again.num_extracted == 0
 
 
-@needs_data
 def test_oxford_filestorage_homography():
     H = hp.read_homography(DATA / "oxford_graf" / "H1to3p.xml")
     np.testing.assert_allclose(H[0], [0.76285898, -0.29922929, 225.67123])
@@ -286,3 +283,34 @@ def test_cli_errors(tmp_path: Path, capsys):
     )
     assert main(["eval", "rotate-hpatches", str(tmp_path), str(tmp_path / "x")]) == 2
     assert "DST" in capsys.readouterr().err
+
+
+def test_features_cmd_plugin_matches_builtin(fixture_root: Path, tmp_path: Path):
+    """An external tool writing D2-Net .npz gives the same numbers as the built-in method."""
+    import sys
+
+    script = tmp_path / "tool.py"
+    script.write_text(  # a stand-alone tool: OpenCV RootSIFT, written as D2-Net writes .npz
+        "import sys, cv2, numpy as np\n"
+        "g = cv2.cvtColor(cv2.imread(sys.argv[1]), cv2.COLOR_BGR2GRAY)\n"
+        "kps, d = cv2.SIFT_create(nfeatures=500).detectAndCompute(g, None)\n"
+        "d = np.sqrt(d / (np.abs(d).sum(1, keepdims=True) + 1e-8))\n"
+        "d /= np.linalg.norm(d, axis=1, keepdims=True) + 1e-8\n"
+        "kp = np.array([[k.pt[0], k.pt[1], k.size] for k in kps], np.float32)\n"
+        "with open(sys.argv[2], 'wb') as f:\n"
+        "    np.savez(f, keypoints=kp, scores=np.array([k.response for k in kps]), descriptors=d)\n"
+    )
+    seqs = hp.load_dataset(fixture_root, sequences=["v_fixture"])
+    seqs[0].targets = seqs[0].targets[:2]
+    cmd = FeatureSource(features_cmd=f"{sys.executable} {script} {{image}} {{output}}", label="tool")
+    ref = FeatureSource("sift", conf={"max_keypoints": 500})
+    a, b = hp.evaluate(seqs, cmd), hp.evaluate(seqs, ref)
+    assert a["mma"] == b["mma"] and a["num_features"] == b["num_features"] > 100
+    assert cmd.num_extracted == 3
+    top = FeatureSource("sift", conf={"max_keypoints": 500}, top_k=50)
+    assert hp.evaluate(seqs, top)["num_features"] == 50
+    with pytest.raises(RordError, match="placeholders"):
+        FeatureSource(features_cmd="tool {image}")
+    failing = FeatureSource(features_cmd=f"{sys.executable} -c 'raise SystemExit(3)' {{image}} {{output}}")
+    with pytest.raises(RordError, match="exit 3"):
+        hp.evaluate(seqs, failing)

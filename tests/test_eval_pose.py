@@ -22,7 +22,8 @@ from rord.image_io import read_image, write_image
 
 torch.set_num_threads(1)
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
-needs_data = pytest.mark.skipif(not DATA.is_dir(), reason="shared/data not available")
+if not DATA.is_dir():
+    pytest.fail(f"test data missing: {DATA} (../shared/data must sit beside the repo)", pytrace=False)
 reg = pytest.importorskip("rord.register")
 
 W, H = 320, 240
@@ -109,15 +110,11 @@ def write_tum(root: Path, dist=None, with_depth=True) -> Path:
 
 @pytest.fixture(scope="module")
 def tum_rgbd(tmp_path_factory) -> Path:
-    if not DATA.is_dir():
-        pytest.skip("shared/data not available")
     return write_tum(tmp_path_factory.mktemp("pose") / "synthetic_rgbd")
 
 
 @pytest.fixture(scope="module")
 def tum_distorted(tmp_path_factory) -> Path:
-    if not DATA.is_dir():
-        pytest.skip("shared/data not available")
     return write_tum(
         tmp_path_factory.mktemp("pose") / "synthetic_dist", dist=DIST, with_depth=False
     )
@@ -261,7 +258,6 @@ def test_diverseview_csv(tum_rgbd: Path, tmp_path: Path):
     assert res["summary"]["pairs"] == 4 and res["summary"]["rotation_error_mean"] < 0.5
 
 
-@needs_data
 def test_real_readers():
     tum = pose.load_pose_sequence(DATA / "tum_fr2_desk")
     assert tum.fmt == "tum" and len(tum.frames) == 20 and tum.dist is not None and not tum.has_depth
@@ -272,7 +268,6 @@ def test_real_readers():
     assert [f.depth.name for f in sb.frames] == [f"{i}.pgm" for i in range(1, 6)]
 
 
-@needs_data
 def test_real_kitti_pair(tmp_path: Path):
     """KITTI frames 100 → 105 (a 15° turn): the essential matrix from SIFT is within a degree."""
     seq = pose.load_pose_sequence(DATA / "kitti_odometry_00")

@@ -17,6 +17,8 @@ from rord.image_io import read_image, write_image
 
 torch.set_num_threads(1)
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+if not DATA.is_dir():
+    pytest.fail(f"test data missing: {DATA} (../shared/data must sit beside the repo)", pytrace=False)
 PHOTOS = [
     "london_bridge_78916675_4568141288.jpg",
     "piazza_san_marco_06795901_3725050516.jpg",
@@ -51,8 +53,6 @@ def _ins_rows(times: list[int]) -> list[str]:
 @pytest.fixture(scope="module")
 def robotcar(tmp_path_factory) -> Path:
     """6 places; front images are photo crops, rear images the same places turned by 180°."""
-    if not DATA.is_dir():
-        pytest.skip("shared/data not available")
     root = tmp_path_factory.mktemp("robotcar")
     (root / "stereo" / "centre").mkdir(parents=True)
     (root / "mono_rear").mkdir(parents=True)
@@ -119,8 +119,6 @@ def test_recall_and_a_wrong_database_position(robotcar: Path, tmp_path: Path):
 
 
 def test_debayer_and_ipm_view(tmp_path: Path):
-    if not DATA.is_dir():
-        pytest.skip("shared/data not available")
     img = cv2.resize(read_image(DATA / "phototourism_samples" / PHOTOS[0]), (160, 120))
     chan = {"r": 0, "g": 1, "b": 2}
     raw = np.zeros(img.shape[:2], np.uint8)

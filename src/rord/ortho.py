@@ -945,3 +945,115 @@ def load_regions(path: str | Path) -> dict:
         return json.loads(Path(path).read_text())
     except (OSError, ValueError) as e:
         raise RordError(f"cannot read regions file {path}: {e}") from None
+
+
+# -- command line: rord ortho / rord ipm -----------------------------------------------------
+def parse_region(text: str) -> Any:
+    """--region: 'auto', a JSON file ({name: region} or one region), 'x0,y0,x1,y1' or 'x,y x,y …'."""
+    if text == "auto":
+        return "auto"
+    p = Path(text)
+    if p.suffix.lower() == ".json":
+        return load_regions(p)
+    if p.suffix.lower() in (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"):
+        if not p.is_file():
+            raise RordError(f"region mask image not found: {p}")
+        return {"mask": str(p)}
+    try:
+        groups = [[float(x) for x in g.split(",")] for g in text.split()]
+    except ValueError:
+        raise RordError(f"cannot parse region '{text}' (auto, file.json, mask.png, x0,y0,x1,y1 "
+                        "or a polygon 'x,y x,y x,y')") from None
+    if len(groups) == 1 and len(groups[0]) == 4:
+        return {"box": groups[0]}
+    if all(len(g) == 2 for g in groups) and len(groups) >= 3:
+        return {"polygon": groups}
+    raise RordError(f"cannot parse region '{text}': a box needs 4 numbers, a polygon ≥ 3 points")
+
+
+def _pick_region(regions: Any, image: str | Path) -> Any:
+    """A regions JSON may map image names (stem or file name) to regions."""
+    if isinstance(regions, dict) and not ({"polygon", "box", "mask"} & set(regions)):
+        for key in (Path(image).stem, Path(image).name, str(image)):
+            if key in regions:
+                return regions[key]
+        raise RordError(f"the regions file has no entry for {Path(image).stem}")
+    return regions
+
+
+def cmd_ortho(args) -> int:
+    from rord.image_io import read_image
+
+    cam = read_camera(args.camera)
+    rgb = read_image(args.image)
+    depth = read_depth(args.depth)
+    region = _pick_region(parse_region(args.region), args.image)
+    view = rectify_rgbd(rgb, depth, cam, region, size=args.size, max_depth=args.max_depth,
+                        threshold=args.plane_threshold)
+    npy, png = view.save(args.out)
+    i = view.info
+    print(f"plane normal {i['normal']}, {i['distance_m']:.3f} m away, seen at "
+          f"{i['view_angle_deg']:.1f}°, RMSE {i['plane_rmse_m'] * 1000:.1f} mm, "
+          f"{i['inlier_fraction']:.0%} inliers")
+    print(f"wrote {npy} and {png}")
+    return 0
+
+
+def cmd_ipm(args) -> int:
+    from rord.image_io import read_image
+
+    size = (args.width, args.height_px)
+    if args.load:
+        H = load_homography(args.load)
+    elif args.points:
+        pts = np.array([[float(v) for v in p.split(",")] for p in args.points.split()], np.float64)
+        H = ipm_from_points(pts, size)
+    elif args.cam_height is not None and args.pitch is not None and args.camera:
+        cam = read_camera(args.camera)
+        H = ipm_from_camera(cam.K, args.cam_height, args.pitch, size, tuple(args.x_range),
+                            tuple(args.z_range), args.roll)
+    else:
+        raise RordError("give --load H.npy, --points 'x,y x,y x,y x,y', or "
+                        "--camera with --cam-height and --pitch")
+    if args.save:
+        save_homography(args.save, H)
+        print(f"wrote {args.save}")
+    if args.images:
+        if not args.out:
+            raise RordError("--out DIR is needed to write the bird's-eye views")
+        read_image(args.images[0])  # fail early on a bad first frame
+        written = ipm_sequence(args.images, H, size, args.out)
+        print(f"wrote {len(written)} bird's-eye view(s) to {args.out}")
+    return 0
+
+
+def register_cli(subparsers) -> None:
+    """``rord ortho`` (rectify one RGB-D image) and ``rord ipm`` (road bird's-eye views)."""
+    o = subparsers.add_parser("ortho", help="orthographic view of a plane from RGB-D (.npy + .png)")
+    o.add_argument("image")
+    o.add_argument("--depth", required=True, help="16-bit depth registered to the image")
+    o.add_argument("--camera", required=True, help="camera file: fx fy cx cy [depth_scale]")
+    o.add_argument("--region", default="auto",
+                   help="auto | regions.json | mask.png | 'x0,y0,x1,y1' | 'x,y x,y x,y …'")
+    o.add_argument("--size", type=int, default=DEFAULT_SIZE)
+    o.add_argument("--max-depth", type=float, default=DEFAULT_MAX_DEPTH)
+    o.add_argument("--plane-threshold", type=float, default=None, help="RANSAC distance (m)")
+    o.add_argument("--out", required=True, help="output prefix: writes PREFIX.npy and PREFIX.png")
+    o.set_defaults(func=cmd_ortho)
+
+    p = subparsers.add_parser("ipm", help="inverse perspective mapping (bird's-eye view) of a camera")
+    p.add_argument("images", nargs="*", help="frames of one camera to warp")
+    p.add_argument("--points", default=None, help="four road points 'x,y x,y x,y x,y' (near left, "
+                                                  "near right, far right, far left)")
+    p.add_argument("--camera", default=None, help="camera file (with --cam-height, --pitch)")
+    p.add_argument("--cam-height", type=float, default=None, help="camera height above ground (m)")
+    p.add_argument("--pitch", type=float, default=None, help="downward pitch (degrees)")
+    p.add_argument("--roll", type=float, default=0.0)
+    p.add_argument("--x-range", type=float, nargs=2, default=[-10.0, 10.0], metavar=("LEFT", "RIGHT"))
+    p.add_argument("--z-range", type=float, nargs=2, default=[3.0, 40.0], metavar=("NEAR", "FAR"))
+    p.add_argument("--width", type=int, default=DEFAULT_SIZE)
+    p.add_argument("--height-px", type=int, default=DEFAULT_SIZE)
+    p.add_argument("--save", default=None, help="save the homography (.npy) for the sequence")
+    p.add_argument("--load", default=None, help="reuse a saved homography")
+    p.add_argument("--out", default=None, help="folder for the warped frames")
+    p.set_defaults(func=cmd_ipm)

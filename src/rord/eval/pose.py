@@ -482,7 +482,7 @@ def estimate_pair(
     reg = _register()
     fi, fj = seq.frames[i], seq.frames[j]
     feats = [
-        source.features(f.image, _key(seq, f), _shown_image(f), "rot180" if f.rotated else "")
+        source.features(f.image, _key(seq, f), *((_shown_image(f), "rot180") if f.rotated else ()))
         for f in (fi, fj)
     ]
     m = match_heads(feats[0], feats[1], match_conf)

@@ -69,8 +69,8 @@ def hpatches_markdown(results: dict, datasets: list[str]) -> str:
                     continue
                 row = [method, r.get("backend", ""), d, split, r["num_pairs"][split]]
                 row += [_at(r, r["mma"][split], t) for t in DETAIL_THRESHOLDS]
-                row += [round(r["num_features"], 1) if split == "overall" else None,
-                        round(r["num_matches"][split], 1)]  # fmt: skip
+                nf = f"{r['num_features']:.1f}" if split == "overall" else None
+                row += [nf, f"{r['num_matches'][split]:.1f}"]
                 if ransac:
                     ha = r.get("homography_accuracy", {}).get(split)
                     row += [_at(r, ha, t) for t in (1, 3, 5)]
@@ -99,7 +99,9 @@ def plot_mma(results: dict, path: str | Path, title: str = "HPatches") -> None:
             curve = r["mma"].get(split)
             if curve is None:
                 continue
-            ax.plot(r["thresholds"], curve, marker="o", ms=3, lw=2, label=method)
+            b = r.get("backend", method)
+            name_ = f"{method} ({b} fallback)" if b in ("sift", "orb") and b != method else method
+            ax.plot(r["thresholds"], curve, marker="o", ms=3, lw=2, label=name_)
             drawn = True
         n = next((r["num_pairs"][split] for r in results.values()), 0)
         ax.set_title(f"{name} ({n} pairs)" if drawn else f"{name} (no pairs)")
