@@ -21,7 +21,9 @@ from rord.image_io import read_image, write_image
 torch.set_num_threads(1)
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 if not DATA.is_dir():
-    pytest.fail(f"test data missing: {DATA} (../shared/data must sit beside the repo)", pytrace=False)
+    pytest.fail(
+        f"test data missing: {DATA} (../shared/data must sit beside the repo)", pytrace=False
+    )
 
 
 def _write_seq(root: Path, name: str, img: np.ndarray, Hs: list[np.ndarray], gains=None) -> None:
@@ -302,7 +304,9 @@ def test_features_cmd_plugin_matches_builtin(fixture_root: Path, tmp_path: Path)
     )
     seqs = hp.load_dataset(fixture_root, sequences=["v_fixture"])
     seqs[0].targets = seqs[0].targets[:2]
-    cmd = FeatureSource(features_cmd=f"{sys.executable} {script} {{image}} {{output}}", label="tool")
+    cmd = FeatureSource(
+        features_cmd=f"{sys.executable} {script} {{image}} {{output}}", label="tool"
+    )
     ref = FeatureSource("sift", conf={"max_keypoints": 500})
     a, b = hp.evaluate(seqs, cmd), hp.evaluate(seqs, ref)
     assert a["mma"] == b["mma"] and a["num_features"] == b["num_features"] > 100
@@ -311,6 +315,28 @@ def test_features_cmd_plugin_matches_builtin(fixture_root: Path, tmp_path: Path)
     assert hp.evaluate(seqs, top)["num_features"] == 50
     with pytest.raises(RordError, match="placeholders"):
         FeatureSource(features_cmd="tool {image}")
-    failing = FeatureSource(features_cmd=f"{sys.executable} -c 'raise SystemExit(3)' {{image}} {{output}}")
+    failing = FeatureSource(
+        features_cmd=f"{sys.executable} -c 'raise SystemExit(3)' {{image}} {{output}}"
+    )
     with pytest.raises(RordError, match="exit 3"):
         hp.evaluate(seqs, failing)
+
+
+def test_dense_two_head_model_and_its_cache(fixture_root: Path, tmp_path: Path):
+    """A two-head network (random weights) goes through the ensemble; the cache keeps both heads."""
+    from rord.features import DenseExtractor
+    from rord.models.compact import CompactNet
+
+    torch.manual_seed(0)
+    ex = DenseExtractor(CompactNet(), {"device": "cpu", "max_keypoints": 300})
+    seqs = hp.load_dataset(fixture_root, sequences=["i_fixture"])
+    seqs[0].targets = seqs[0].targets[:2]
+    src = FeatureSource(extractor=ex, label="net", cache_dir=tmp_path / "c")
+    res = hp.evaluate(seqs, src)
+    assert res["num_features"] == 600  # 300 per head, both heads counted
+    # identity H and only brightness changes: the ensemble's kept half is mostly right
+    assert 0.5 < res["mma"]["i"][2] <= 1.0
+    again = FeatureSource(extractor=ex, label="net", cache_dir=tmp_path / "c")
+    assert hp.evaluate(seqs, again)["mma"] == res["mma"] and again.num_extracted == 0
+    cached = next((tmp_path / "c").rglob("*.npz"))
+    assert list(load_heads_npz(cached, "x")) == ["vanilla", "rord"]

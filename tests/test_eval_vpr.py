@@ -18,7 +18,9 @@ from rord.image_io import read_image, write_image
 torch.set_num_threads(1)
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 if not DATA.is_dir():
-    pytest.fail(f"test data missing: {DATA} (../shared/data must sit beside the repo)", pytrace=False)
+    pytest.fail(
+        f"test data missing: {DATA} (../shared/data must sit beside the repo)", pytrace=False
+    )
 PHOTOS = [
     "london_bridge_78916675_4568141288.jpg",
     "piazza_san_marco_06795901_3725050516.jpg",

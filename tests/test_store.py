@@ -102,16 +102,21 @@ def test_store_is_read_by_plain_h5py_in_hloc_conventions(images, tmp_path):
     assert names[-1].startswith("sub/")  # nested group
     ex = sift()
     feats_h5, matches_h5 = tmp_path / "features.h5", tmp_path / "matches.h5"
-    extract_to_store(ex, root, names, feats_h5, extractor_meta(ex, "sift", None, False),
-                     show_progress=False)
+    extract_to_store(
+        ex, root, names, feats_h5, extractor_meta(ex, "sift", None, False), show_progress=False
+    )
     pairs = sequential(names, 2)
     res = match_to_store(feats_h5, pairs, matches_h5, {"geometry": "none"}, show_progress=False)
     assert res["new"] == len(pairs) == 5
     assert res["loads"] == len(names)  # each image's features read once
     # a reader that knows nothing of rord
     a, b = names[2], names[3]
-    out = subprocess.run([sys.executable, "-c", HLOC_READER, str(feats_h5), str(matches_h5), a, b],
-                         capture_output=True, text=True, check=True)
+    out = subprocess.run(
+        [sys.executable, "-c", HLOC_READER, str(feats_h5), str(matches_h5), a, b],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     got = json.loads(out.stdout)
     # rord's own answer, computed directly from the images
     fa = ex.extract(read_image(root / a))
@@ -139,8 +144,9 @@ def test_dual_head_store_runs_the_ensemble(images, tmp_path):
     root, names = list_images(images)
     ex = compact()
     out = tmp_path / "f.h5"
-    extract_to_store(ex, root, names[:2], out, extractor_meta(ex, "rord-ce", None, True),
-                     show_progress=False)
+    extract_to_store(
+        ex, root, names[:2], out, extractor_meta(ex, "rord-ce", None, True), show_progress=False
+    )
     with FeatureStore(out) as fs:
         assert fs.head_names == ["vanilla", "rord"]
         f0, f1 = fs.read(names[0]), fs.read(names[1])
@@ -161,15 +167,16 @@ def test_dual_head_store_runs_the_ensemble(images, tmp_path):
 
 
 def test_batched_extraction_equals_extract(images, tmp_path):
-    root, names = list_images(images)
-    small = tmp_path / "small.png"  # another shape: its own batch
     from rord.image_io import write_image
 
-    write_image(small, read_image(root / names[0])[:200, :300])
+    root, names = list_images(images)
+    for n in names:
+        (tmp_path / Path(n).name).write_bytes((root / n).read_bytes())
+    write_image(tmp_path / "small.png", read_image(root / names[0])[:200, :300])  # its own batch
+    root, all_names = list_images(tmp_path)
     ex = compact()
-    all_names = names + ["../" + small.name]
     got = {n: f for n, f, err in iter_extract(ex, root, all_names, batch_size=3, num_workers=1)}
-    assert set(got) == set(all_names)
+    assert set(got) == set(all_names) and len(all_names) == 5
     for n in all_names:
         ref = ex.extract(read_image(root / n))
         for h in ref:
@@ -206,8 +213,9 @@ def test_killed_extraction_resumes_to_an_identical_store(images, tmp_path):
     clean = tmp_path / "clean.h5"
     extract_to_store(ex, root, names, clean, meta, show_progress=False)
     out = tmp_path / "killed.h5"
-    proc = subprocess.Popen([sys.executable, "-c", KILL_SCRIPT, str(images), str(out)],
-                            cwd=REPO, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", KILL_SCRIPT, str(images), str(out)], cwd=REPO, stderr=subprocess.PIPE
+    )
     pd = parts_dir(out)
     t0 = time.monotonic()
     while len(list(pd.glob("*.h5"))) < 2 and time.monotonic() - t0 < 60:
@@ -233,21 +241,20 @@ def test_interrupt_flushes_and_rerun_skips(images, tmp_path):
     extract_to_store(ex, root, names[:2], out, meta, show_progress=False)  # a first, smaller run
     import rord.store as st
 
-    calls = {"n": 0}
-    orig = st.write_features
+    orig = st.iter_extract
 
-    def interrupt_after_one(*a, **k):
-        calls["n"] += 1
-        if calls["n"] == 2:
-            raise KeyboardInterrupt
-        return orig(*a, **k)
+    def ctrl_c_after_one(*a, **k):  # Ctrl-C while the second image is being extracted
+        gen = orig(*a, **k)
+        yield next(gen)
+        raise KeyboardInterrupt
 
-    st.write_features = interrupt_after_one
+    st.iter_extract = ctrl_c_after_one
     try:
         with pytest.raises(KeyboardInterrupt):
-            extract_to_store(ex, root, names, out, meta, part_size=1, show_progress=False)
+            extract_to_store(ex, root, names, out, meta, part_size=10, show_progress=False)
     finally:
-        st.write_features = orig
+        st.iter_extract = orig
+    assert len(list(parts_dir(out).glob("*.h5"))) == 1  # the buffered image was saved
     with FeatureStore(out) as fs:
         assert fs.names() == sorted(names[:2])  # the published store is untouched
     res = extract_to_store(ex, root, names, out, meta, show_progress=False)
@@ -261,11 +268,13 @@ def test_other_options_do_not_mix_into_a_store(images, tmp_path):
     root, names = list_images(images)
     out = tmp_path / "f.h5"
     ex = sift()
-    extract_to_store(ex, root, names[:1], out, extractor_meta(ex, "sift", None, False),
-                     show_progress=False)
+    extract_to_store(
+        ex, root, names[:1], out, extractor_meta(ex, "sift", None, False), show_progress=False
+    )
     with pytest.raises(RordError, match="other options"):
-        extract_to_store(ex, root, names, out, extractor_meta(ex, "sift", None, True),
-                         show_progress=False)
+        extract_to_store(
+            ex, root, names, out, extractor_meta(ex, "sift", None, True), show_progress=False
+        )
 
 
 def test_cli_extract_and_match(images, tmp_path, capsys):
@@ -275,23 +284,56 @@ def test_cli_extract_and_match(images, tmp_path, capsys):
     bad.write_bytes(b"not a png")
     try:
         out = tmp_path / "f.h5"
-        rc = main(["extract", "--images", str(images), "--out", str(out), "--model", "sift",
-                   "--max-keypoints", "256"])
+        rc = main(
+            [
+                "extract",
+                "--images",
+                str(images),
+                "--out",
+                str(out),
+                "--model",
+                "sift",
+                "--max-keypoints",
+                "256",
+            ]
+        )
         assert rc == 2  # the broken image is reported ...
         assert "could not be read" in capsys.readouterr().err
         with FeatureStore(out) as fs:  # ... and the good ones are stored
             assert len(fs) == 4 and "broken.png" not in fs
     finally:
         bad.unlink()
-    rc = main(["extract", "--images", str(images), "--out", str(out), "--model", "sift",
-               "--max-keypoints", "256"])
+    rc = main(
+        [
+            "extract",
+            "--images",
+            str(images),
+            "--out",
+            str(out),
+            "--model",
+            "sift",
+            "--max-keypoints",
+            "256",
+        ]
+    )
     assert rc == 0 and "0 image(s) extracted" in capsys.readouterr().out
     pairs = tmp_path / "pairs.txt"
     with FeatureStore(out) as fs:
         write_pairs(pairs, exhaustive(fs.names()))
     m = tmp_path / "m.h5"
-    rc = main(["match", "--pairs", str(pairs), "--features", str(out), "--out", str(m),
-               "--geometry", "fundamental"])
+    rc = main(
+        [
+            "match",
+            "--pairs",
+            str(pairs),
+            "--features",
+            str(out),
+            "--out",
+            str(m),
+            "--geometry",
+            "fundamental",
+        ]
+    )
     assert rc == 0
     with h5py.File(m, "r") as f:
         g = f[names_to_pair(*read_pairs(pairs)[0])]
@@ -335,17 +377,17 @@ def test_pair_lists(tmp_path):
     assert len(seq) == 9
     with pytest.raises(RordError):
         sequential(names, 0)
-    # KITTI poses of frames 100-119: a 20 m drive; 3 m radius links only near frames
+    # KITTI poses of frames 100-119: 0.37-0.43 m apart; a 1 m radius links frames 1-2 apart
     poses = tmp_path / "poses.txt"
     kitti = (DATA / "kitti_odometry_00" / "poses.txt").read_text().splitlines()
     poses.write_text("".join(f"{100 + i:06d}.png {ln}\n" for i, ln in enumerate(kitti)))
     pos = read_positions(poses)
     kn = sorted(pos)
-    pairs = by_radius(kn, pos, 3.0)
+    pairs = by_radius(kn, pos, 1.0)
     steps = [kn.index(b) - kn.index(a) for a, b in pairs]
-    assert pairs and max(steps) <= 4 and min(steps) >= 1
+    assert len(pairs) == 19 + 18 and set(steps) == {1, 2}
     d = [np.linalg.norm(pos[a] - pos[b]) for a, b in pairs]
-    assert max(d) <= 3.0
+    assert max(d) <= 1.0
     knn = by_radius(kn, pos, 100.0, max_neighbours=2)
     assert len(knn) < len(by_radius(kn, pos, 100.0)) == 190
     gps = tmp_path / "gps.txt"
@@ -365,16 +407,27 @@ def test_pairs_cli_and_match_checks(images, tmp_path):
     from rord.pairs import cmd_pairs
 
     out = tmp_path / "p.txt"
-    ns = Namespace(images=str(images), features=None, out=str(out), mode="sequential",
-                   window=1, positions=None, gps=False, radius=None, max_neighbours=None)
+    ns = Namespace(
+        images=str(images),
+        features=None,
+        out=str(out),
+        mode="sequential",
+        window=1,
+        positions=None,
+        gps=False,
+        radius=None,
+        max_neighbours=None,
+    )
     assert cmd_pairs(ns) == 0 and len(read_pairs(out)) == 3
     ex = sift(128)
     root, names = list_images(images)
     f = tmp_path / "f.h5"
-    extract_to_store(ex, root, names, f, extractor_meta(ex, "sift", None, False),
-                     show_progress=False)
+    extract_to_store(
+        ex, root, names, f, extractor_meta(ex, "sift", None, False), show_progress=False
+    )
     with pytest.raises(RordError, match="not in the feature store"):
         match_to_store(f, [(names[0], "nope.png")], tmp_path / "m.h5", show_progress=False)
-    res = match_to_store(f, [(names[0], names[1]), (names[1], names[0])], tmp_path / "m.h5",
-                         show_progress=False)
+    res = match_to_store(
+        f, [(names[0], names[1]), (names[1], names[0])], tmp_path / "m.h5", show_progress=False
+    )
     assert res["new"] == 1  # the reversed repeat is matched once

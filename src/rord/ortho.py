@@ -371,9 +371,17 @@ def plane_homography(
     return K_out @ (R - np.outer(t, plane.normal) / plane.d) @ np.linalg.inv(K)
 
 
-def fit_similarity(pts: np.ndarray, size: tuple[int, int], margin: float = 0.02) -> np.ndarray:
-    """Scale + shift so that the points' bounding box fills a (w, h) canvas, aspect kept."""
-    lo, hi = np.percentile(pts, 0.5, axis=0), np.percentile(pts, 99.5, axis=0)
+def fit_similarity(
+    pts: np.ndarray, size: tuple[int, int], margin: float = 0.02, robust: bool = False
+) -> np.ndarray:
+    """Scale + shift so that the points' bounding box fills a (w, h) canvas, aspect kept.
+
+    ``robust``: use the 0.5–99.5 percentiles (stray pixels of an automatic region).
+    """
+    if robust:
+        lo, hi = np.percentile(pts, 0.5, axis=0), np.percentile(pts, 99.5, axis=0)
+    else:
+        lo, hi = pts.min(0), pts.max(0)
     ext = hi - lo
     if not np.all(np.isfinite(ext)) or np.any(ext <= 1e-9):
         raise RordError("the rectified region has no extent (degenerate homography)")
@@ -390,9 +398,9 @@ def check_homography(H: Any, name: str = "homography") -> np.ndarray:
         raise RordError(f"{name} must be 3×3, got shape {H.shape}")
     if not np.isfinite(H).all():
         raise RordError(f"{name} contains NaN or infinite values")
-    Hn = H / np.abs(H).max() if np.abs(H).max() > 0 else H
-    sv = np.linalg.svd(Hn, compute_uv=False)
-    if sv[-1] < 1e-10 * sv[0]:
+    big = np.abs(H).max()
+    sv = np.linalg.svd(H / big, compute_uv=False) if big > 0 else np.zeros(3)
+    if big == 0 or sv[-1] < 1e-10 * sv[0]:
         raise RordError(f"{name} is degenerate (not invertible)")
     if abs(H[2, 2]) > 1e-12 * np.abs(H).max():
         H = H / H[2, 2]
@@ -439,6 +447,7 @@ def rectify_plane(
     size: int | tuple[int, int] = DEFAULT_SIZE,
     margin: float = 0.02,
     max_view_angle: float = MAX_VIEW_ANGLE,
+    robust: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Homography to the orthographic view of ``plane``; ``region_px`` (N×2) fills the output.
 
@@ -461,7 +470,7 @@ def rectify_plane(
     ph = np.c_[pts, np.ones(len(pts))] @ Hm.T
     if np.any(ph[:, 2] <= 0):
         raise RordError("part of the region lies behind the virtual camera (degenerate homography)")
-    S = fit_similarity(ph[:, :2] / ph[:, 2:], out, margin)
+    S = fit_similarity(ph[:, :2] / ph[:, 2:], out, margin, robust)
     H = check_homography(S @ Hm, "rectifying homography")
     return H, R
 
@@ -507,7 +516,8 @@ def rectify_rgbd(
         how = "region"
     pts, uv = backproject(z, K, mask)
     on = np.abs(pts @ plane.normal + plane.d) < plane.threshold
-    H, R = rectify_plane(K, plane, uv[on] if on.sum() >= 3 else uv, size, margin)
+    H, R = rectify_plane(K, plane, uv[on] if on.sum() >= 3 else uv, size, margin,
+                         robust=how == "auto")
     out = _size2(size)
     info = {
         "mode": how,
@@ -586,7 +596,8 @@ def ipm_from_points(
         dst = np.array([[0, h - 1], [w - 1, h - 1], [w - 1, 0], [0, 0]], np.float64)
     dst = np.asarray(dst, np.float64).reshape(4, 2)
     for pts, name in ((src, "image"), (dst, "target")):
-        area = 0.5 * abs(np.cross(pts[2] - pts[0], pts[3] - pts[1]))
+        d1, d2 = pts[2] - pts[0], pts[3] - pts[1]
+        area = 0.5 * abs(d1[0] * d2[1] - d1[1] * d2[0])
         if area < 1.0:
             raise RordError(f"the four {name} points are degenerate (collinear or repeated)")
     H = cv2.getPerspectiveTransform(src.astype(np.float32), dst.astype(np.float32))

@@ -123,12 +123,17 @@ def ransac_rigid(
 
 
 # -- ICP -------------------------------------------------------------------------------------
-def depth_normals(points_img: np.ndarray) -> np.ndarray:
-    """Normals of an organised H×W×3 cloud from neighbour differences (NaN where undefined)."""
-    dx = np.zeros_like(points_img)
-    dy = np.zeros_like(points_img)
-    dx[:, 1:-1] = points_img[:, 2:] - points_img[:, :-2]
-    dy[1:-1] = points_img[2:] - points_img[:-2]
+def depth_normals(points_img: np.ndarray, step: int = 2) -> np.ndarray:
+    """Normals of an organised H×W×3 cloud from central differences ``step`` pixels apart.
+
+    A step of a few pixels keeps depth quantisation from dominating the normal (NaN where
+    undefined, e.g. next to holes).
+    """
+    k = max(int(step), 1)
+    dx = np.full_like(points_img, np.nan)
+    dy = np.full_like(points_img, np.nan)
+    dx[:, k:-k] = points_img[:, 2 * k :] - points_img[:, : -2 * k]
+    dy[k:-k] = points_img[2 * k :] - points_img[: -2 * k]
     n = np.cross(dx, dy)
     ln = np.linalg.norm(n, axis=-1, keepdims=True)
     with np.errstate(invalid="ignore", divide="ignore"):

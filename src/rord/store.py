@@ -378,7 +378,7 @@ def merge_parts(out: Path, meta: dict) -> int:
                         if cur is not None:
                             cur.close()
                         cur_path, cur = source[item], h5py.File(source[item], "r")
-                    cur.copy(cur[item], dst, name=item)
+                    _copy_group(cur[item], dst.create_group(item))
                     added += 1
             finally:
                 if cur is not None:
@@ -394,6 +394,20 @@ def merge_parts(out: Path, meta: dict) -> int:
         p.unlink()
     _cleanup_parts(pd)
     return added
+
+
+def _copy_group(src: h5py.Group, dst: h5py.Group) -> None:
+    """Rewrite a group's content (not H5Ocopy, whose result depends on how the source was built),
+    so the merged file depends only on what is stored and in which order."""
+    for k, v in src.attrs.items():
+        dst.attrs[k] = v
+    for k, obj in src.items():
+        if isinstance(obj, h5py.Group):
+            _copy_group(obj, dst.create_group(k))
+        else:
+            d = dst.create_dataset(k, data=obj[()])
+            for a, v in obj.attrs.items():
+                d.attrs[a] = v
 
 
 def _cleanup_parts(pd: Path) -> None:
@@ -496,8 +510,9 @@ def _loader_init(_: int) -> None:
 
 
 def default_loader_workers(n_images: int) -> int:
-    """One decoding process on small machines (decoding is ~5 % of a dense net's cost)."""
-    if n_images < 4:
+    """One decoding process on small machines (decoding is ~5 % of a dense net's cost); none for
+    a few images, where starting it (~1-2 s: it imports torch) costs more than it saves."""
+    if n_images < 16:
         return 0
     ncpu = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     return 1 if (ncpu or 1) <= 4 else min(4, (ncpu or 1) // 4)
@@ -531,6 +546,8 @@ def iter_extract(
         num_workers=num_workers,
         collate_fn=_identity,
         worker_init_fn=_loader_init if num_workers else None,
+        # not fork: a child forked after OpenCV's or OpenMP's thread pools ran can deadlock
+        multiprocessing_context="forkserver" if num_workers else None,
         prefetch_factor=2 * batch_size if num_workers else None,
     )
     buckets: dict[tuple, list[dict]] = {}

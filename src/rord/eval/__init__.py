@@ -150,7 +150,11 @@ class FeatureSource:
 
                 self.extractor = load_model(name, weights, conf)
             self.label = label or name or type(self.extractor).__name__
-            self.info = {"source": "model", "name": name, **_describe(self.extractor, weights)}
+            self.info = {
+                "source": "model",
+                "name": name,
+                **_describe(self.extractor, name, weights),
+            }
             self.info["conf"] = conf or {}
         fp = hashlib.sha256(json.dumps(self.info, sort_keys=True, default=str).encode())
         self.fingerprint = fp.hexdigest()[:10]
@@ -262,7 +266,7 @@ class FeatureSource:
             return load_heads_npz(out, self.label)
 
 
-def _describe(extractor, weights: list[str] | None) -> dict:
+def _describe(extractor, name: str | None, weights: list[str] | None) -> dict:
     """Backend and weights fingerprint: a cache made with SIFT fallback is not reused later."""
     kind = getattr(extractor, "kind", None)
     info: dict = {"backend": kind or type(extractor).__name__}
@@ -271,13 +275,22 @@ def _describe(extractor, weights: list[str] | None) -> dict:
     if isinstance(conf, dict):
         info["extractor_conf"] = {k: conf[k] for k in sorted(conf)}
     files = [Path(w) for w in (weights or [])]
-    if not files and kind is None:
-        from rord.models import BUNDLED_WEIGHTS
+    if not files and kind is None and name is not None:
+        from rord.models import BUNDLED_WEIGHTS, REGISTRY
 
-        files = [BUNDLED_WEIGHTS] if BUNDLED_WEIGHTS.is_file() else []
+        if name in REGISTRY and REGISTRY[name].source == "bundled" and BUNDLED_WEIGHTS.is_file():
+            files = [BUNDLED_WEIGHTS]
     info["weights"] = [
         {"path": str(f), "sha256": file_digest(f)[:16]} for f in files if f.is_file()
     ]
+    nets = [getattr(p, "net", None) for p in getattr(extractor, "parts", [extractor])]
+    if any(n is not None for n in nets):  # the parameters themselves, whatever file they came from
+        h = hashlib.sha256()
+        for n in nets:
+            for k, v in n.state_dict().items():
+                h.update(k.encode())
+                h.update(v.detach().float().cpu().numpy().tobytes())
+        info["parameters_sha256"] = h.hexdigest()[:16]
     return info
 
 

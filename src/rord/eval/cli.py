@@ -201,10 +201,19 @@ def register_cli(subparsers) -> None:
     )
     p.add_argument(
         "--mode",
-        choices=["auto", "rgbd", "essential"],
+        choices=["auto", "rgbd", "pnp", "essential"],
         default="auto",
-        help="rgbd: registration with depth; essential: 5-point (default: rgbd if depth)",
+        help="rgbd: 3D-3D registration with both depth maps; pnp: image 0's depth + PnP; "
+        "essential: 5-point (default: rgbd with depth, else essential)",
     )
+    p.add_argument(
+        "--prefilter",
+        choices=["auto", "none", "fundamental"],
+        default="auto",
+        help="2D RANSAC on the matches before the fit (auto: fundamental for rgbd/pnp, as the "
+        "RoRD flow filters in 2D first; none for essential)",
+    )
+    p.add_argument("--prefilter-threshold", type=float, default=3.0, help="px")
     p.add_argument("--num-ref", type=int, default=10, help="reference images N (paper: 10)")
     p.add_argument(
         "--num-db", type=int, default=100, help="images matched with each reference M (100)"
@@ -219,7 +228,7 @@ def register_cli(subparsers) -> None:
         "--threshold",
         type=float,
         default=None,
-        help="RANSAC threshold (px for essential, m for rgbd; default: the library's)",
+        help="RANSAC threshold (px for essential/pnp, m for rgbd; default: the library's / 3 px)",
     )
     p.add_argument("--out", default="rord_eval_pose")
     _method_args(p)

@@ -475,9 +475,17 @@ def estimate_pair(
     mode: str,
     match_conf: dict | None = None,
     threshold: float | None = None,
+    prefilter: str = "none",
+    prefilter_threshold: float = 3.0,
 ) -> dict:
-    """Match frames i and j, estimate their relative pose, and score it against the truth."""
-    from rord.matching import match_heads
+    """Match frames i and j, estimate their relative pose, and score it against the truth.
+
+    ``mode``: 'rgbd' (3D–3D registration, ``rord.register.rigid_from_matches``), 'pnp' (image 0's
+    depth lifted to 3D, then PnP + RANSAC on image 1's pixels: robust to depth maps that are
+    poorly registered to the colour image) or 'essential'. ``prefilter``: 'fundamental' runs a 2D
+    RANSAC on the matches first (the RoRD flow filters in 2D before the 3D fit).
+    """
+    from rord.matching import match_heads, verify
 
     reg = _register()
     fi, fj = seq.frames[i], seq.frames[j]
@@ -489,31 +497,33 @@ def estimate_pair(
     T_gt = relative_gt(fi, fj)
     rec: dict = {"i": i, "j": j, "rotated_pair": fi.rotated != fj.rotated, "matches": len(m)}
     rec["gt_rotation_deg"] = float(reg.rotation_error_deg(T_gt[:3, :3], np.eye(3)))
-    kw = {} if threshold is None else {"threshold": threshold}
+    if prefilter != "none":
+        v = verify(m, {"geometry": prefilter, "threshold": prefilter_threshold})
+        m = m.subset(v.inliers)
+        rec["prefilter_inliers"] = len(m)
     try:
-        if mode == "rgbd":
+        if mode in ("rgbd", "pnp"):
             # registration runs in each sensor's own (unturned) frame, where the depth map and K
             # belong; the estimate is then expressed in the turned cameras like the truth
             p0 = _unturn(m.pts0.astype(np.float64), _size(seq, i)) if fi.rotated else m.pts0
             p1 = _unturn(m.pts1.astype(np.float64), _size(seq, j)) if fj.rotated else m.pts1
-            out = reg.rigid_from_matches(
-                p0, p1, read_depth(fi.depth), read_depth(fj.depth), seq.K, seq.depth_scale, **kw
-            )
-            T = out["T"] if isinstance(out, dict) else None
-            if T is None:
-                raise RordError("registration found no transform")
-            T = (
-                (FLIP if fj.rotated else np.eye(4))
-                @ np.asarray(T)
-                @ (FLIP if fi.rotated else np.eye(4))
-            )
-            rec["inliers"] = int(np.sum(out.get("inliers", []))) if "inliers" in out else None
+            if mode == "rgbd":
+                kw = {} if threshold is None else {"inlier_threshold": threshold}  # metres
+                d0, d1 = read_depth(fi.depth), read_depth(fj.depth)
+                out = reg.rigid_from_matches(p0, p1, d0, d1, seq.K, seq.depth_scale, **kw)
+                T0, n_inl = out["T"], int(out["num_inliers"])
+            else:
+                T0, n_inl = pnp_from_matches(seq, i, p0, p1, threshold or 3.0)
+            F0, F1 = (FLIP if fi.rotated else np.eye(4)), (FLIP if fj.rotated else np.eye(4))
+            T = F1 @ T0 @ F0
+            rec["inliers"] = n_inl
             rec["rotation_error"] = float(reg.rotation_error_deg(T[:3, :3], T_gt[:3, :3]))
             rec["translation_error"] = float(reg.translation_error(T[:3, 3], T_gt[:3, 3]))
         else:
             K0 = intrinsics(seq.K, fi, _size(seq, i))
             K1 = intrinsics(seq.K, fj, _size(seq, j))
             p0, p1 = ideal_points(seq, i, m.pts0), ideal_points(seq, j, m.pts1)
+            kw = {} if threshold is None else {"threshold": threshold}  # pixels
             R, t, mask = reg.relative_pose_essential(p0, p1, K0, K1, **kw)
             if R is None:
                 raise RordError("essential matrix estimation failed")
@@ -530,6 +540,31 @@ def estimate_pair(
         rec["ok"] = False
         rec["error"] = str(e)
     return rec
+
+
+def pnp_from_matches(
+    seq: PoseSequence, i: int, pts0: np.ndarray, pts1: np.ndarray, threshold: float = 3.0
+) -> tuple[np.ndarray, int]:
+    """T (camera 0 → camera 1) from image 0's depth and image 1's pixels (unturned frames)."""
+    reg = _register()
+    f = seq.frames[i]
+    z = reg.sample_depth(
+        np.where(read_depth(f.depth) > 0, read_depth(f.depth) / seq.depth_scale, np.nan), pts0
+    )
+    ok = np.isfinite(z)
+    if ok.sum() < 6:
+        raise RordError(f"too few matches with valid depth for PnP ({int(ok.sum())} < 6)")
+    X = reg.lift(pts0[ok], z[ok], seq.K)
+    p1 = undistort(np.asarray(pts1, np.float64)[ok], seq.K, seq.dist)
+    good, rvec, tvec, inl = cv2.solvePnPRansac(
+        X, p1, seq.K, None, reprojectionError=threshold, iterationsCount=2000, confidence=0.999
+    )
+    if not good or inl is None or len(inl) < 6:
+        raise RordError("PnP found no consistent pose")
+    T = np.eye(4)
+    T[:3, :3] = cv2.Rodrigues(rvec)[0]
+    T[:3, 3] = tvec.ravel()
+    return T, int(len(inl))
 
 
 def _key(seq: PoseSequence, f: Frame) -> str:
@@ -558,7 +593,7 @@ def summarize(recs: list[dict], mode: str) -> dict:
         }
 
     out = stats(recs)
-    out["translation_unit"] = "m" if mode == "rgbd" else "deg"
+    out["translation_unit"] = "deg" if mode == "essential" else "m"
     hard = [r for r in recs if r["rotated_pair"]]
     if hard:
         out["rotated_pairs"] = stats(hard)
@@ -575,20 +610,36 @@ def evaluate_sequence(
     rotate180: bool = False,
     match_conf: dict | None = None,
     threshold: float | None = None,
+    prefilter: str = "auto",
+    prefilter_threshold: float = 3.0,
 ) -> dict:
-    """The protocol on one sequence for one method: per-pair records and their summary."""
+    """The protocol on one sequence for one method: per-pair records and their summary.
+
+    Pairs: N references × M images spread evenly (``protocol_pairs``), or the sequence's own
+    pair list (DiverseView CSV). Mode 'auto': 'rgbd' with depth, else 'essential'.
+    """
     if mode == "auto":
         mode = "rgbd" if seq.has_depth else "essential"
-    if mode == "rgbd" and not seq.has_depth:
-        raise RordError(f"{seq.name}: --mode rgbd needs depth maps and a depth scale")
+    if mode not in ("rgbd", "pnp", "essential"):
+        raise RordError(f"unknown pose mode '{mode}' (rgbd, pnp or essential)")
+    if mode in ("rgbd", "pnp") and not seq.has_depth:
+        raise RordError(f"{seq.name}: --mode {mode} needs depth maps and a depth scale")
+    if prefilter == "auto":
+        prefilter = "none" if mode == "essential" else "fundamental"
     if rotate180:
         seq = with_rotation(seq)
     pairs = seq.pairs if seq.pairs is not None else protocol_pairs(len(seq.frames), num_ref, num_db)
     t0 = time.perf_counter()
-    recs = [estimate_pair(seq, i, j, source, mode, match_conf, threshold) for i, j in pairs]
+    recs = [
+        estimate_pair(
+            seq, i, j, source, mode, match_conf, threshold, prefilter, prefilter_threshold
+        )
+        for i, j in pairs
+    ]
     return {
         "sequence": seq.name, "format": seq.fmt, "method": source.label, "backend": source.backend,
         "mode": mode, "rotate180": rotate180, "num_ref": num_ref, "num_db": num_db,
+        "prefilter": prefilter,
         "summary": summarize(recs, mode), "seconds": round(time.perf_counter() - t0, 2),
         "pairs": recs,
     }  # fmt: skip
@@ -604,8 +655,9 @@ def run_cli(args, sources: list[FeatureSource], match_conf: dict) -> list[dict]:
         for r in rot:
             for s in sources:
                 res = evaluate_sequence(
-                    seq, s, args.mode, args.num_ref, args.num_db, r, match_conf, args.threshold
-                )
+                    seq, s, args.mode, args.num_ref, args.num_db, r, match_conf, args.threshold,
+                    args.prefilter, args.prefilter_threshold,
+                )  # fmt: skip
                 sm = res["summary"]
                 print(f"{seq.name} {s.label} {res['mode']}{' rot180' if r else ''}: {sm['pairs']} pairs, "
                       f"{sm['failed']} failed, R err {_f(sm['rotation_error_mean'])}°, "

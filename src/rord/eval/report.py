@@ -124,10 +124,13 @@ def _save(fig, plt, path: str | Path) -> None:
 
 
 def pose_markdown(rows: list[dict]) -> str:
-    """One line per (sequence, method, rotated?) run of the pose benchmark."""
+    """One line per (sequence, method, rotated?) run of the pose benchmark.
+
+    Means and medians are over the pairs that produced a pose; 'R ≤ 5°' counts a failure as wrong.
+    """
     head = ["Sequence", "Method", "Backend", "Mode", "180° rot.", "Pairs", "Failed",
             "R err mean [°]", "R err median [°]", "t err mean", "t err median", "t unit",
-            "hard pairs R err mean [°]"]  # fmt: skip
+            "R ≤ 5° (all pairs)", "hard pairs R err mean [°]"]  # fmt: skip
     out = []
     for r in rows:
         s = r["summary"]
@@ -136,7 +139,7 @@ def pose_markdown(rows: list[dict]) -> str:
             "yes" if r["rotate180"] else "no", s["pairs"], s["failed"],
             s["rotation_error_mean"], s["rotation_error_median"],
             s["translation_error_mean"], s["translation_error_median"], s["translation_unit"],
-            s.get("rotated_pairs", {}).get("rotation_error_mean"),
+            s["rotation_within_5deg"], s.get("rotated_pairs", {}).get("rotation_error_mean"),
         ])  # fmt: skip
     return "## Relative pose\n\n" + _table(head, out)
 

@@ -1,0 +1,228 @@
+"""Store pipeline throughput: images/s into features.h5, pairs/s into matches.h5, peak memory.
+
+Each configuration runs in its own process (so its peak RSS is its own): a few real 640×480
+frames (TUM freiburg3) or the same frames upscaled to 1600×1200, read from files, extracted through
+``rord.store.extract_to_store`` (decode + batched net + write), then all pairs among them matched
+through ``rord.store.match_to_store``, in rounds until 24 pairs (MNN, and MNN + fundamental-matrix
+MAGSAC). Network weights
+do not change the cost, so the compact net and D2-Net VGG16 run with random weights (the compact
+net stands in for the default model until its trained weights exist). One warm-up image is not
+timed (oneDNN / cuDNN build their kernels on the first call).
+
+    python benchmarks/throughput.py                       # all configurations, CPU
+    python benchmarks/throughput.py --device cuda --images 8
+    python benchmarks/throughput.py --only compact sift --dask   # + 2-worker Dask vs 1 process
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+SIZES = {"640": (640, 480), "1600": (1600, 1200)}
+CONFIGS = [  # (name, model, multiscale, sizes)
+    ("compact (default-model stand-in), 2 heads", "compact", False, ["640", "1600"]),
+    ("D2-Net VGG16 single-scale", "vgg", False, ["640", "1600"]),
+    ("D2-Net VGG16 multi-scale (0.5, 1, 2)", "vgg", True, ["640", "1600"]),
+    ("OpenCV SIFT", "sift", False, ["640", "1600"]),
+]
+
+
+def make_images(folder: Path, size: str, n: int) -> None:
+    import cv2
+
+    from rord.image_io import read_image, write_image
+
+    frames = sorted((DATA / "freiburg_samples").glob("*.png"))
+    w, h = SIZES[size]
+    for i in range(n):
+        img = read_image(frames[i % len(frames)])
+        if (img.shape[1], img.shape[0]) != (w, h):
+            img = cv2.resize(img, (w, h), interpolation=cv2.INTER_CUBIC)
+        write_image(folder / f"{i:03d}.png", img)
+
+
+def build(model: str, multiscale: bool, device: str, max_kp: int):
+    import torch
+
+    from rord.features import DenseExtractor
+    from rord.models import load_model
+
+    if model == "sift":
+        return load_model("sift", conf={"max_keypoints": max_kp})
+    torch.manual_seed(0)
+    if model == "compact":
+        from rord.models.compact import CompactNet
+
+        net = CompactNet()
+    else:
+        from rord.models.vgg import D2NetVGG
+
+        net = D2NetVGG()
+    return DenseExtractor(net, {"device": device, "multiscale": multiscale,
+                                "max_keypoints": max_kp})
+
+
+def run_one(cfg: dict) -> dict:
+    """One configuration, in this (child) process."""
+    import torch
+
+    from rord.pairs import exhaustive
+    from rord.store import extract_to_store, extractor_meta, list_images, match_to_store
+
+    torch.set_num_threads(cfg["threads"])
+    ex = build(cfg["model"], cfg["multiscale"], cfg["device"], cfg["max_keypoints"])
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        imgs = tmp / "images"
+        imgs.mkdir()
+        make_images(imgs, cfg["size"], cfg["images"] + 1)
+        root, names = list_images(imgs)
+        meta = extractor_meta(ex, cfg["model"], None, False)
+        extract_to_store(ex, root, names[:1], tmp / "warm.h5", meta, show_progress=False)
+        if cfg["device"] == "cuda":
+            torch.cuda.synchronize()
+            torch.cuda.reset_peak_memory_stats()
+        t = time.perf_counter()
+        res = extract_to_store(ex, root, names[1:], tmp / "f.h5", meta, show_progress=False)
+        if cfg["device"] == "cuda":
+            torch.cuda.synchronize()
+        ext_s = time.perf_counter() - t
+        assert res["new"] == cfg["images"], res
+        from rord.store import FeatureStore
+
+        with FeatureStore(tmp / "f.h5") as fs:
+            kps = [sum(len(f) for f in fs.read(n).values()) for n in fs.names()]
+        pairs = exhaustive(names[1:]) or [(names[1], names[1])]
+        rates = {}
+        for geo in ("none", "fundamental"):  # rounds over the few pairs, >= 24 pairs in all
+            done, t, r = 0, time.perf_counter(), 0
+            while done < 24:
+                match_to_store(tmp / "f.h5", pairs, tmp / f"m_{geo}_{r}.h5", {"geometry": geo},
+                               show_progress=False)
+                done, r = done + len(pairs), r + 1
+            rates[geo] = done / (time.perf_counter() - t)
+    peak_gpu = torch.cuda.max_memory_allocated() / 2**20 if cfg["device"] == "cuda" else None
+    return {
+        "img_per_s": cfg["images"] / ext_s,
+        "pairs_per_s_mnn": rates["none"],
+        "pairs_per_s_F": rates["fundamental"],
+        "pairs": len(pairs),  # distinct pairs (matched in rounds)
+        "keypoints": sum(kps) / len(kps),
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "peak_gpu_mb": peak_gpu,
+    }
+
+
+def dask_vs_single(n_images: int, threads: int) -> list[dict]:
+    """Compact-net extraction of the same images: 1 process vs a 2-worker local cluster."""
+    import torch
+
+    from rord.distributed import extract_distributed
+    from rord.store import extract_to_store, extractor_meta, list_images
+
+    torch.set_num_threads(threads)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        (tmp / "images").mkdir()
+        make_images(tmp / "images", "640", n_images)
+        root, names = list_images(tmp / "images")
+        ex = build("compact", False, "cpu", 2048)
+        meta = extractor_meta(ex, "compact", None, False)
+        extract_to_store(ex, root, names[:1], tmp / "warm.h5", meta, show_progress=False)
+        t = time.perf_counter()
+        extract_to_store(ex, root, names, tmp / "single.h5", meta, show_progress=False)
+        wall = time.perf_counter() - t
+        rows.append({"run": f"1 process, {threads} torch threads", "wall_s": wall,
+                     "work_s": wall, "img_per_s": n_images / wall})
+        # The Dask path builds the model from CLI options on each worker; the random compact
+        # net is not a named model, so SIFT-free comparison uses a seeded CompactNet via a spec
+        # that rord.cli.get_extractor understands only with weights: save them first.
+        from rord.models.weights import save_model
+
+        wpath = tmp / "compact.safetensors"
+        save_model(ex.net, wpath)
+        spec = {"model": "rord-ce", "weights": [str(wpath)], "device": "cpu",
+                "max_keypoints": 2048, "multiscale": False, "max_edge": 1600}
+        t = time.perf_counter()
+        res = extract_distributed(root, names, tmp / "dask.h5", spec, workers=2)
+        wall = time.perf_counter() - t
+        rows.append({"run": "Dask LocalCluster, 2 workers × 1 thread", "wall_s": wall,
+                     "work_s": res["seconds"], "img_per_s": n_images / res["seconds"]})
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--images", type=int, default=4, help="timed images per configuration")
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--max-keypoints", type=int, default=2048)
+    ap.add_argument("--only", nargs="*", default=None, help="compact | vgg | sift")
+    ap.add_argument("--sizes", nargs="*", default=None, help="640 | 1600")
+    ap.add_argument("--dask", type=int, nargs="?", const=16, default=0,
+                    help="also time N images on a 2-worker local Dask cluster (default 16)")
+    ap.add_argument("--json", default=None, help="write the rows as JSON")
+    ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.child:
+        print("RESULT " + json.dumps(run_one(json.loads(args.child))), flush=True)
+        return
+    rows = []
+    load = os.getloadavg()[0]
+    for title, model, ms, sizes in CONFIGS:
+        if args.only and model not in args.only:
+            continue
+        for size in sizes:
+            if args.sizes and size not in args.sizes:
+                continue
+            n = args.images if not (model == "vgg" and ms and size == "1600") else 1
+            cfg = {"model": model, "multiscale": ms, "size": size, "images": n,
+                   "device": args.device, "threads": args.threads,
+                   "max_keypoints": args.max_keypoints}
+            out = subprocess.run([sys.executable, __file__, "--child", json.dumps(cfg)],
+                                 capture_output=True, text=True)
+            line = [ln for ln in out.stdout.splitlines() if ln.startswith("RESULT ")]
+            if out.returncode or not line:
+                print(f"{title} @ {size}: failed\n{out.stderr[-2000:]}", file=sys.stderr)
+                continue
+            r = json.loads(line[0][7:]) | {"config": title, "size": "×".join(map(str, SIZES[size])),
+                                           "images": n}
+            rows.append(r)
+            print(f"done: {title} @ {r['size']}: {r['img_per_s']:.2f} img/s", file=sys.stderr)
+    print(f"\n{args.device}, {args.threads} torch threads, top {args.max_keypoints} keypoints, "
+          f"load average {load:.1f} at start (the CPU is shared)\n")
+    print("| extractor | image | timed images | img/s | keypoints | pairs/s MNN | "
+          "pairs/s MNN+F | peak RSS MB |" + (" peak GPU MB |" if args.device == "cuda" else ""))
+    print("|---|---|---|---|---|---|---|---|" + ("---|" if args.device == "cuda" else ""))
+    for r in rows:
+        gpu = f" {r['peak_gpu_mb']:.0f} |" if args.device == "cuda" else ""
+        print(f"| {r['config']} | {r['size']} | {r['images']} | {r['img_per_s']:.2f} | "
+              f"{r['keypoints']:.0f} | {r['pairs_per_s_mnn']:.1f} | {r['pairs_per_s_F']:.1f} | "
+              f"{r['peak_rss_mb']:.0f} |{gpu}")
+    if args.dask:
+        drows = dask_vs_single(args.dask, args.threads)
+        print(f"\nCompact net, {args.dask} images 640×480: single process vs Dask\n")
+        print("| run | wall s (incl. start-up) | extraction s | img/s |")
+        print("|---|---|---|---|")
+        for r in drows:
+            print(f"| {r['run']} | {r['wall_s']:.1f} | {r['work_s']:.1f} | {r['img_per_s']:.2f} |")
+        rows += drows
+    if args.json:
+        from rord.utils import atomic_write_json
+
+        atomic_write_json(args.json, rows)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,66 @@
+"""COLMAP export through pycolmap, and a small incremental reconstruction of real frames."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from rord.errors import RordError
+from rord.models import load_model
+from rord.pairs import sequential
+from rord.store import extract_to_store, extractor_meta, list_images, match_to_store
+
+pycolmap = pytest.importorskip("pycolmap")
+from rord.colmap import export_colmap, parse_camera, reconstruct  # noqa: E402
+
+torch.set_num_threads(1)
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+FREIBURG = DATA / "freiburg_samples"
+
+
+def test_parse_camera(tmp_path):
+    assert parse_camera(str(FREIBURG / "camera.txt")) == ("PINHOLE", [535.4, 539.2, 320.1, 247.6])
+    assert parse_camera("SIMPLE_RADIAL 500 320 240 0.01") == (
+        "SIMPLE_RADIAL",
+        [500.0, 320.0, 240.0, 0.01],
+    )
+    assert parse_camera("500 320 240")[0] == "SIMPLE_PINHOLE"
+    with pytest.raises(RordError):
+        parse_camera("1 2")
+
+
+def test_reconstruction_of_ten_freiburg_frames(tmp_path):
+    """10 TUM fr3 frames (~1 s apart) → SIFT store → sequential pairs → COLMAP mapper."""
+    root, names = list_images(FREIBURG)
+    assert len(names) == 10
+    ex = load_model("sift", conf={"max_keypoints": 2048})
+    feats, matches = tmp_path / "features.h5", tmp_path / "matches.h5"
+    extract_to_store(
+        ex, root, names, feats, extractor_meta(ex, "sift", None, False), show_progress=False
+    )
+    match_to_store(
+        feats, sequential(names, 3), matches, {"geometry": "fundamental"}, show_progress=False
+    )
+    db = tmp_path / "database.db"
+    stats = export_colmap(feats, matches, db, camera=parse_camera(str(FREIBURG / "camera.txt")))
+    assert stats["images"] == 10 and stats["pairs"] == 24
+    assert stats["verified_pairs"] >= 20
+    # keypoints moved to COLMAP's origin (+0.5 px)
+    d = pycolmap.Database.open(str(db))
+    image = d.read_image_with_name(names[0])
+    kp = d.read_keypoints(image.image_id)
+    d.close()
+    from rord.store import FeatureStore
+
+    with FeatureStore(feats) as fs:
+        np.testing.assert_allclose(kp[:, :2], fs.read(names[0])["sift"].xy + 0.5, atol=1e-4)
+    models = reconstruct(db, root, tmp_path / "sparse")
+    assert models, "no model"
+    best = models[0]
+    assert best["registered_images"] >= 9
+    assert best["points3D"] > 300
+    assert best["mean_reprojection_error"] < 1.5
+    assert (tmp_path / "sparse" / "0").is_dir()

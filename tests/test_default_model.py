@@ -1,0 +1,30 @@
+"""The shipped default model (rord-ce) on real photos: large rotations recovered end to end."""
+
+import json
+
+import pytest
+
+from rord.cli import main
+from rord.features import DenseExtractor
+from rord.geometry import corner_error
+from rord.models import BUNDLED_WEIGHTS, load_model
+
+from .test_cli import rotated_pair
+
+
+def test_default_model_is_the_trained_network():
+    assert BUNDLED_WEIGHTS.is_file(), "the package must ship its trained model"
+    ex = load_model("rord-ce", conf={"device": "cpu"})
+    assert isinstance(ex, DenseExtractor) and ex.heads == ["vanilla", "rord"]
+
+
+@pytest.mark.parametrize("angle", [45, 90, 135, 180])
+def test_default_model_recovers_rotations(real_photo, tmp_path, angle):
+    a, b, H = rotated_pair(real_photo, angle, tmp_path)
+    out = tmp_path / "r.json"
+    assert main(["match", str(a), str(b), "--json", str(out)]) == 0  # default model
+    res = json.loads(out.read_text())
+    assert res["model"] == "rord-ce"
+    err = corner_error(__import__("numpy").array(res["homography"]), H, real_photo.shape[1], real_photo.shape[0])
+    assert err < 3.0, f"{angle}°: corner error {err:.2f} px"
+    assert res["num_inliers"] >= 30

@@ -1,0 +1,118 @@
+"""Dask sharding: same stores as the single-process path, also when a worker is killed mid-run."""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+from pathlib import Path
+
+import pytest
+import torch
+
+from rord.errors import RordError
+from rord.models import load_model
+from rord.pairs import exhaustive
+from rord.store import extract_to_store, extractor_meta, list_images, match_to_store, parts_dir
+
+distributed = pytest.importorskip("distributed")
+from rord.distributed import extract_distributed, match_distributed  # noqa: E402
+
+torch.set_num_threads(1)
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+SPEC = {
+    "model": "sift",
+    "weights": None,
+    "device": "cpu",
+    "max_keypoints": 512,
+    "multiscale": False,
+    "max_edge": 1600,
+}
+
+
+@pytest.fixture(scope="module")
+def client():
+    cluster = distributed.LocalCluster(
+        n_workers=2,
+        threads_per_worker=1,
+        processes=True,
+        dashboard_address=None,
+        silence_logs=logging.ERROR,
+    )
+    with distributed.Client(cluster) as c:
+        yield c
+    cluster.close()
+
+
+def single_process(root, names, out):
+    ex = load_model("sift", conf={"device": "cpu", "max_keypoints": 512})
+    extract_to_store(
+        ex, root, names, out, extractor_meta(ex, "sift", None, False), show_progress=False
+    )
+
+
+def test_dask_gives_the_single_process_stores(client, tmp_path):
+    root, names = list_images(DATA / "freiburg_samples")
+    names = names[:6]
+    single_process(root, names, tmp_path / "f1.h5")
+    res = extract_distributed(root, names, tmp_path / "f2.h5", SPEC, client=client, shard=2)
+    assert res["shards"] == 3 and res["new"] == 6 and res["workers"] == 2
+    assert (tmp_path / "f1.h5").read_bytes() == (tmp_path / "f2.h5").read_bytes()
+    pairs = exhaustive(names)
+    match_to_store(
+        tmp_path / "f1.h5",
+        pairs,
+        tmp_path / "m1.h5",
+        {"geometry": "fundamental"},
+        show_progress=False,
+    )
+    res = match_distributed(
+        tmp_path / "f1.h5",
+        pairs,
+        tmp_path / "m2.h5",
+        {"geometry": "fundamental"},
+        client=client,
+        shard=4,
+    )
+    assert res["shards"] == 4 and res["new"] == 15
+    assert res["loads"] <= 4 * 6  # each shard reads each of its images once
+    assert (tmp_path / "m1.h5").read_bytes() == (tmp_path / "m2.h5").read_bytes()
+    # a rerun finds everything done
+    again = extract_distributed(root, names, tmp_path / "f2.h5", SPEC, client=client)
+    assert again["new"] == 0 and again["skipped"] == 6
+
+
+def test_killed_worker_shard_is_redone(client, tmp_path):
+    root, names = list_images(DATA / "kitti_odometry_00" / "image_0")
+    names = names[:12]
+    single_process(root, names, tmp_path / "clean.h5")
+    pids_before = client.run(os.getpid)
+    killed = {}
+
+    def kill_a_busy_worker(result, c):
+        if killed:
+            return
+        busy = [w for w, keys in c.processing().items() if keys]
+        if busy:
+            pid = pids_before[busy[0]]
+            os.kill(pid, signal.SIGKILL)
+            killed["pid"] = pid
+            killed["pending"] = sum(len(k) for k in c.processing().values())
+
+    out = tmp_path / "dask.h5"
+    res = extract_distributed(
+        root, names, out, SPEC, client=client, shard=1, on_done=kill_a_busy_worker
+    )
+    assert killed and killed["pending"] > 0  # the kill landed while shards were running
+    assert res["new"] == 12 and res["shards"] == 12  # no shard lost, none counted twice
+    assert out.read_bytes() == (tmp_path / "clean.h5").read_bytes()
+    assert not parts_dir(out).exists()  # the dead task's temporary file was swept
+    assert killed["pid"] not in client.run(os.getpid).values()  # that process is gone
+
+
+def test_worker_errors_reach_the_caller(client, tmp_path):
+    root, names = list_images(DATA / "freiburg_samples")
+    with pytest.raises(RordError, match="unknown model"):
+        extract_distributed(
+            root, names[:1], tmp_path / "f.h5", SPEC | {"model": "nope"}, client=client
+        )
