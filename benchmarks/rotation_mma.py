@@ -24,7 +24,7 @@ import torch
 from rord.geometry import warp_points
 from rord.image_io import read_image
 from rord.matching import match_heads
-from rord.models import load_model
+from rord.models import REGISTRY, load_model
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 SOURCES = [

@@ -431,3 +431,21 @@ def test_pairs_cli_and_match_checks(images, tmp_path):
         f, [(names[0], names[1]), (names[1], names[0])], tmp_path / "m.h5", show_progress=False
     )
     assert res["new"] == 1  # the reversed repeat is matched once
+
+
+def test_one_writer_per_store(images, tmp_path):
+    from rord.store import store_lock
+
+    root, names = list_images(images)
+    ex = sift(64)
+    out = tmp_path / "f.h5"
+    stale = tmp_path / ".f.h5.1234.abcd.tmp"  # left by a merge that was killed
+    stale.write_bytes(b"half a file")
+    with store_lock(out):
+        with pytest.raises(RordError, match="another rord process"):
+            extract_to_store(ex, root, names[:1], out, extractor_meta(ex, "sift", None, False),
+                             show_progress=False)
+    assert not stale.exists()
+    extract_to_store(ex, root, names[:1], out, extractor_meta(ex, "sift", None, False),
+                     show_progress=False)
+    assert out.is_file()

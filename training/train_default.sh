@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Reproduces the shipped default model (src/rord/weights/rord_compact.safetensors).
+# Reproduces the shipped paper-faithful compact model (src/rord/weights/rord_compact.safetensors,
+# models vanilla-compact / rord-compact / rord-ce-compact).
 # Stage 1: backbone + vanilla head on standard pairs (D2-Net-like).
 # Stage 2: the RoRD recipe: backbone and vanilla head frozen, rord head initialised as a copy of
 #          the vanilla head and fine-tuned on 0–360° rotation pairs.

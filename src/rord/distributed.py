@@ -37,6 +37,7 @@ from rord.store import (
     parts_dir,
     plan_matching,
     scan_done,
+    store_lock,
 )
 
 _EXTRACTORS: dict[str, Any] = {}  # per worker process: models are built once, not per shard
@@ -193,7 +194,7 @@ def extract_distributed(
     client)`` is called as each shard finishes (progress, tests).
     """
     out = Path(out).absolute()
-    with contextlib.ExitStack() as stack:
+    with store_lock(out), contextlib.ExitStack() as stack:
         if client is None:
             client = stack.enter_context(get_client(scheduler, workers))
         meta = client.submit(meta_task, spec, fp16, pure=False).result()
@@ -218,7 +219,8 @@ def extract_distributed(
         t0 = time.perf_counter()
         results = _run(client, extract_task, tasks, "extract", on_done)
         seconds = time.perf_counter() - t0
-    merge_parts(out, meta)
+        stack.close()  # a local cluster's memory back before the merge
+        merge_parts(out, meta)
     errors = [e for r in results for e in r["errors"]]
     return {
         "new": sum(r["n"] for r in results),
@@ -244,8 +246,8 @@ def match_distributed(
     """Matching sharded over Dask workers; each shard reads its images' features once."""
     features, out = Path(features).absolute(), Path(out).absolute()
     conf = match_conf(conf)
-    meta, todo, skipped = plan_matching(features, pairs, out, conf)
-    with contextlib.ExitStack() as stack:
+    with store_lock(out), contextlib.ExitStack() as stack:
+        meta, todo, skipped = plan_matching(features, pairs, out, conf)
         if client is None:
             client = stack.enter_context(get_client(scheduler, workers))
         n_workers = len(client.scheduler_info()["workers"]) or 1
@@ -267,7 +269,8 @@ def match_distributed(
         t0 = time.perf_counter()
         results = _run(client, match_task, tasks, "match", on_done)
         seconds = time.perf_counter() - t0
-    merge_parts(out, meta)
+        stack.close()
+        merge_parts(out, meta)
     return {
         "new": sum(r["n"] for r in results),
         "skipped": skipped,

@@ -305,6 +305,31 @@ def write_part(directory: Path, name: str, meta: dict, fill: Callable[[h5py.File
     return final
 
 
+@contextlib.contextmanager
+def store_lock(out: str | Path) -> Iterator[None]:
+    """One writer per store: an advisory lock (released by the OS even if the process is killed).
+
+    Under it, temporary files of a merge that was killed are swept. The small lock file stays
+    (removing it would let two later runs lock different files).
+    """
+    import fcntl
+
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fh = open(out.with_name(f".{out.name}.lock"), "a")  # held for the whole block
+    try:
+        try:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            raise RordError(f"another rord process is writing {out}") from None
+        for t in out.parent.glob(f".{out.name}.*.tmp"):
+            with contextlib.suppress(OSError):
+                t.unlink()
+        yield
+    finally:
+        fh.close()
+
+
 def scan_done(out: Path, meta: dict) -> set[str]:
     """Items already in ``out`` or in its whole parts; options must match the earlier run's."""
     kind = meta["kind"]
@@ -709,27 +734,28 @@ def extract_to_store(
     from tqdm import tqdm
 
     out = Path(out)
-    done_before = scan_done(out, meta)
-    todo = [n for n in names if n not in done_before]
-    t0 = time.perf_counter()
-    errors: list[str] = []
-    n_new = 0
-    if todo:
-        with tqdm(total=len(todo), desc="extract", disable=not show_progress) as bar:
-            n_new, errors = extract_names(
-                extractor,
-                Path(root),
-                todo,
-                out,
-                meta,
-                0,
-                part_size,
-                batch_size,
-                num_workers,
-                bar.update,
-            )
-    seconds = time.perf_counter() - t0
-    merge_parts(out, meta)
+    with store_lock(out):
+        done_before = scan_done(out, meta)
+        todo = [n for n in names if n not in done_before]
+        t0 = time.perf_counter()
+        errors: list[str] = []
+        n_new = 0
+        if todo:
+            with tqdm(total=len(todo), desc="extract", disable=not show_progress) as bar:
+                n_new, errors = extract_names(
+                    extractor,
+                    Path(root),
+                    todo,
+                    out,
+                    meta,
+                    0,
+                    part_size,
+                    batch_size,
+                    num_workers,
+                    bar.update,
+                )
+        seconds = time.perf_counter() - t0
+        merge_parts(out, meta)
     return {"new": n_new, "skipped": len(names) - len(todo), "errors": errors, "seconds": seconds}
 
 
@@ -917,14 +943,15 @@ def match_to_store(
 
     features, out = Path(features), Path(out)
     conf = match_conf(conf)
-    meta, todo, skipped = plan_matching(features, pairs, out, conf)
-    t0 = time.perf_counter()
-    stats = {"pairs": 0, "loads": 0}
-    if todo:
-        with tqdm(total=len(todo), desc="match", disable=not show_progress) as bar:
-            stats = match_names(features, todo, out, meta, conf, 0, part_size, bar.update)
-    seconds = time.perf_counter() - t0
-    merge_parts(out, meta)
+    with store_lock(out):
+        meta, todo, skipped = plan_matching(features, pairs, out, conf)
+        t0 = time.perf_counter()
+        stats = {"pairs": 0, "loads": 0}
+        if todo:
+            with tqdm(total=len(todo), desc="match", disable=not show_progress) as bar:
+                stats = match_names(features, todo, out, meta, conf, 0, part_size, bar.update)
+        seconds = time.perf_counter() - t0
+        merge_parts(out, meta)
     return {"new": stats["pairs"], "skipped": skipped, "loads": stats["loads"], "seconds": seconds}
 
 

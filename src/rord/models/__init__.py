@@ -12,7 +12,11 @@ from pathlib import Path
 
 from rord.errors import RordError
 
-BUNDLED_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / "rord_compact.safetensors"
+WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
+# the default model (see README: which network it is and how it was trained)
+BUNDLED_WEIGHTS = WEIGHTS_DIR / "rord_default.safetensors"
+# the paper-faithful compact model: plain CNN, vanilla head + RoRD head on a frozen backbone
+COMPACT_WEIGHTS = WEIGHTS_DIR / "rord_compact.safetensors"
 DEFAULT_MODEL = "rord-ce"
 
 
@@ -22,6 +26,7 @@ class ModelSpec:
     description: str
     source: str  # 'bundled' | 'user' | 'opencv'
     heads: tuple[str, ...]
+    file: Path | None = None  # bundled weights
 
     @property
     def n_weights(self) -> int:
@@ -32,14 +37,42 @@ REGISTRY: dict[str, ModelSpec] = {
     s.name: s
     for s in [
         ModelSpec(
-            "vanilla", "rord compact net, vanilla (upright-trained) head", "bundled", ("vanilla",)
+            "vanilla",
+            "default model, vanilla (upright-trained) head",
+            "bundled",
+            ("vanilla",),
+            BUNDLED_WEIGHTS,
         ),
-        ModelSpec("rord", "rord compact net, rotation-robust head", "bundled", ("rord",)),
+        ModelSpec(
+            "rord", "default model, rotation-robust head", "bundled", ("rord",), BUNDLED_WEIGHTS
+        ),
         ModelSpec(
             "rord-ce",
-            "rord compact net, correspondence ensemble of both heads",
+            "default model, correspondence ensemble of both heads",
             "bundled",
             ("vanilla", "rord"),
+            BUNDLED_WEIGHTS,
+        ),
+        ModelSpec(
+            "vanilla-compact",
+            "paper-faithful compact CNN, vanilla head",
+            "bundled",
+            ("vanilla",),
+            COMPACT_WEIGHTS,
+        ),
+        ModelSpec(
+            "rord-compact",
+            "paper-faithful compact CNN, RoRD head",
+            "bundled",
+            ("rord",),
+            COMPACT_WEIGHTS,
+        ),
+        ModelSpec(
+            "rord-ce-compact",
+            "paper-faithful compact CNN, correspondence ensemble",
+            "bundled",
+            ("vanilla", "rord"),
+            COMPACT_WEIGHTS,
         ),
         ModelSpec(
             "d2net-vgg16",
@@ -71,18 +104,16 @@ def list_models() -> list[dict]:
     rows = []
     for s in REGISTRY.values():
         if s.source == "bundled":
-            where = (
-                str(BUNDLED_WEIGHTS)
-                if BUNDLED_WEIGHTS.is_file()
-                else "not trained yet (falls back to sift)"
-            )
+            where = str(s.file) if s.file.is_file() else "not trained yet (falls back to sift)"
         elif s.source == "user":
             where = f"--weights PATH (×{s.n_weights})"
         else:
             where = "built into OpenCV"
         rows.append({"name": s.name, "description": s.description, "weights": where})
     for name, (description, _) in _peers().items():
-        rows.append({"name": name, "description": f"peer: {description}", "weights": "see description"})
+        rows.append(
+            {"name": name, "description": f"peer: {description}", "weights": "see description"}
+        )
     return rows
 
 
@@ -106,7 +137,7 @@ def load_model(
             raise RordError(f"model '{name}' takes no --weights")
         return OpenCVExtractor(name, conf)
     if spec.source == "bundled":
-        path = Path(weights[0]) if weights else BUNDLED_WEIGHTS
+        path = Path(weights[0]) if weights else spec.file
         if len(weights) > 1:
             raise RordError(f"model '{name}' takes at most one --weights file")
         if not path.is_file() and not weights:
