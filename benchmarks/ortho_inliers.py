@@ -29,7 +29,9 @@ DATA = REPO.parent / "shared" / "data" / "diverseview_demo"
 REGIONS = REPO / "tests" / "data" / "diverseview_regions.json"
 
 
-def homographies(kind: str, scene: int, data: Path, size: int) -> tuple[np.ndarray, np.ndarray, str]:
+def homographies(
+    kind: str, scene: int, data: Path, size: int
+) -> tuple[np.ndarray, np.ndarray, str]:
     from rord.image_io import read_image
     from rord.ortho import load_homography, read_camera, read_depth, rectify_rgbd
 
@@ -43,18 +45,31 @@ def homographies(kind: str, scene: int, data: Path, size: int) -> tuple[np.ndarr
     for k in (1, 2):
         name = f"rgb{scene}_{k}"
         region = regions[name] if kind == "ours" else "auto"
-        v = rectify_rgbd(read_image(data / "rgb" / f"{name}.jpg"),
-                         read_depth(data / "depth" / f"depth{scene}_{k}.png"), cam, region, size=size)
+        v = rectify_rgbd(
+            read_image(data / "rgb" / f"{name}.jpg"),
+            read_depth(data / "depth" / f"depth{scene}_{k}.png"),
+            cam,
+            region,
+            size=size,
+        )
         Hs.append(v.H)
     return Hs[0], Hs[1], kind
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--models", nargs="+", default=["sift", "rord-ce"],
-                    help="model names, optionally NAME=WEIGHTS (e.g. rord-ce=run/model.safetensors)")
-    ap.add_argument("--homographies", choices=["authors", "ours", "auto"], default="authors",
-                    help="authors' .npy files, ours from the hand-picked regions, or auto plane")
+    ap.add_argument(
+        "--models",
+        nargs="+",
+        default=["sift", "rord-ce"],
+        help="model names, optionally NAME=WEIGHTS (e.g. rord-ce=run/model.safetensors)",
+    )
+    ap.add_argument(
+        "--homographies",
+        choices=["authors", "ours", "auto"],
+        default="authors",
+        help="authors' .npy files, ours from the hand-picked regions, or auto plane",
+    )
     ap.add_argument("--threshold", type=float, default=3.0, help="homography inlier threshold (px)")
     ap.add_argument("--size", type=int, default=400, help="orthographic view size (px)")
     ap.add_argument("--max-keypoints", type=int, default=None)
@@ -99,23 +114,35 @@ def main(argv: list[str] | None = None) -> int:
             p = match_images(img0, img1, ex, geometry="homography", threshold=args.threshold)
             o = match_ortho(img0, img1, H0, H1, ex, args.size, "homography", args.threshold)
             mp, mo, mb = p["matches"], o["ortho"]["matches"], o["original"]["matches"]
-            rows.append({
-                "pair": scene, "model": label, "homographies": src,
-                "persp_matches": len(mp), "persp_inliers": mp.num_inliers,
-                "ortho_matches": len(mo), "ortho_inliers": mo.num_inliers,
-                "ortho_inliers_in_original": mb.num_inliers,
-            })
+            rows.append(
+                {
+                    "pair": scene,
+                    "model": label,
+                    "homographies": src,
+                    "persp_matches": len(mp),
+                    "persp_inliers": mp.num_inliers,
+                    "ortho_matches": len(mo),
+                    "ortho_inliers": mo.num_inliers,
+                    "ortho_inliers_in_original": mb.num_inliers,
+                }
+            )
     elapsed = time.perf_counter() - t0
 
-    print(f"Homography inliers (MAGSAC++, {args.threshold:g} px), orthographic views "
-          f"{args.size}×{args.size}, homographies: {args.homographies}\n")
-    print("| pair | model | H | perspective matches | perspective inliers | ortho matches "
-          "| ortho inliers (view) | ortho inliers (re-verified in original) |")
+    print(
+        f"Homography inliers (MAGSAC++, {args.threshold:g} px), orthographic views "
+        f"{args.size}×{args.size}, homographies: {args.homographies}\n"
+    )
+    print(
+        "| pair | model | H | perspective matches | perspective inliers | ortho matches "
+        "| ortho inliers (view) | ortho inliers (re-verified in original) |"
+    )
     print("|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['pair']} | {r['model']} | {r['homographies']} | {r['persp_matches']} | "
-              f"{r['persp_inliers']} | {r['ortho_matches']} | {r['ortho_inliers']} | "
-              f"{r['ortho_inliers_in_original']} |")
+        print(
+            f"| {r['pair']} | {r['model']} | {r['homographies']} | {r['persp_matches']} | "
+            f"{r['persp_inliers']} | {r['ortho_matches']} | {r['ortho_inliers']} | "
+            f"{r['ortho_inliers_in_original']} |"
+        )
     print(f"\n({elapsed:.1f} s)")
     if args.json:
         from rord.utils import atomic_write_json

@@ -170,7 +170,7 @@ def main() -> None:
             if name.endswith("vgg16")
             else (
                 [args.model_weights]
-                if args.model_weights and REGISTRY[name].source == "bundled"
+                if args.model_weights and name in REGISTRY and REGISTRY[name].source == "bundled"
                 else None
             )
         )

@@ -67,8 +67,9 @@ def build(model: str, multiscale: bool, device: str, max_kp: int):
         from rord.models.vgg import D2NetVGG
 
         net = D2NetVGG()
-    return DenseExtractor(net, {"device": device, "multiscale": multiscale,
-                                "max_keypoints": max_kp})
+    return DenseExtractor(
+        net, {"device": device, "multiscale": multiscale, "max_keypoints": max_kp}
+    )
 
 
 def run_one(cfg: dict) -> dict:
@@ -106,8 +107,13 @@ def run_one(cfg: dict) -> dict:
         for geo in ("none", "fundamental"):  # rounds over the few pairs, >= 24 pairs in all
             done, t, r = 0, time.perf_counter(), 0
             while done < 24:
-                match_to_store(tmp / "f.h5", pairs, tmp / f"m_{geo}_{r}.h5", {"geometry": geo},
-                               show_progress=False)
+                match_to_store(
+                    tmp / "f.h5",
+                    pairs,
+                    tmp / f"m_{geo}_{r}.h5",
+                    {"geometry": geo},
+                    show_progress=False,
+                )
                 done, r = done + len(pairs), r + 1
             rates[geo] = done / (time.perf_counter() - t)
     peak_gpu = torch.cuda.max_memory_allocated() / 2**20 if cfg["device"] == "cuda" else None
@@ -142,8 +148,14 @@ def dask_vs_single(n_images: int, threads: int) -> list[dict]:
         t = time.perf_counter()
         extract_to_store(ex, root, names, tmp / "single.h5", meta, show_progress=False)
         wall = time.perf_counter() - t
-        rows.append({"run": f"1 process, {threads} torch threads", "wall_s": wall,
-                     "work_s": wall, "img_per_s": n_images / wall})
+        rows.append(
+            {
+                "run": f"1 process, {threads} torch threads",
+                "wall_s": wall,
+                "work_s": wall,
+                "img_per_s": n_images / wall,
+            }
+        )
         # The Dask path builds the model from CLI options on each worker; the random compact
         # net is not a named model, so SIFT-free comparison uses a seeded CompactNet via a spec
         # that rord.cli.get_extractor understands only with weights: save them first.
@@ -151,27 +163,46 @@ def dask_vs_single(n_images: int, threads: int) -> list[dict]:
 
         wpath = tmp / "compact.safetensors"
         save_model(ex.net, wpath)
-        spec = {"model": "rord-ce", "weights": [str(wpath)], "device": "cpu",
-                "max_keypoints": 2048, "multiscale": False, "max_edge": 1600}
+        spec = {
+            "model": "rord-ce",
+            "weights": [str(wpath)],
+            "device": "cpu",
+            "max_keypoints": 2048,
+            "multiscale": False,
+            "max_edge": 1600,
+        }
         t = time.perf_counter()
         res = extract_distributed(root, names, tmp / "dask.h5", spec, workers=2)
         wall = time.perf_counter() - t
-        rows.append({"run": "Dask LocalCluster, 2 workers × 1 thread", "wall_s": wall,
-                     "work_s": res["seconds"], "img_per_s": n_images / res["seconds"]})
+        rows.append(
+            {
+                "run": "Dask LocalCluster, 2 workers × 1 thread",
+                "wall_s": wall,
+                "work_s": res["seconds"],
+                "img_per_s": n_images / res["seconds"],
+            }
+        )
     return rows
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--images", type=int, default=4, help="timed images per configuration")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--max-keypoints", type=int, default=2048)
     ap.add_argument("--only", nargs="*", default=None, help="compact | vgg | sift")
     ap.add_argument("--sizes", nargs="*", default=None, help="640 | 1600")
-    ap.add_argument("--dask", type=int, nargs="?", const=16, default=0,
-                    help="also time N images on a 2-worker local Dask cluster (default 16)")
+    ap.add_argument(
+        "--dask",
+        type=int,
+        nargs="?",
+        const=16,
+        default=0,
+        help="also time N images on a 2-worker local Dask cluster (default 16)",
+    )
     ap.add_argument("--json", default=None, help="write the rows as JSON")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -187,29 +218,47 @@ def main() -> None:
             if args.sizes and size not in args.sizes:
                 continue
             n = args.images if not (model == "vgg" and ms and size == "1600") else 1
-            cfg = {"model": model, "multiscale": ms, "size": size, "images": n,
-                   "device": args.device, "threads": args.threads,
-                   "max_keypoints": args.max_keypoints}
-            out = subprocess.run([sys.executable, __file__, "--child", json.dumps(cfg)],
-                                 capture_output=True, text=True)
+            cfg = {
+                "model": model,
+                "multiscale": ms,
+                "size": size,
+                "images": n,
+                "device": args.device,
+                "threads": args.threads,
+                "max_keypoints": args.max_keypoints,
+            }
+            out = subprocess.run(
+                [sys.executable, __file__, "--child", json.dumps(cfg)],
+                capture_output=True,
+                text=True,
+            )
             line = [ln for ln in out.stdout.splitlines() if ln.startswith("RESULT ")]
             if out.returncode or not line:
                 print(f"{title} @ {size}: failed\n{out.stderr[-2000:]}", file=sys.stderr)
                 continue
-            r = json.loads(line[0][7:]) | {"config": title, "size": "×".join(map(str, SIZES[size])),
-                                           "images": n}
+            r = json.loads(line[0][7:]) | {
+                "config": title,
+                "size": "×".join(map(str, SIZES[size])),
+                "images": n,
+            }
             rows.append(r)
             print(f"done: {title} @ {r['size']}: {r['img_per_s']:.2f} img/s", file=sys.stderr)
-    print(f"\n{args.device}, {args.threads} torch threads, top {args.max_keypoints} keypoints, "
-          f"load average {load:.1f} at start (the CPU is shared)\n")
-    print("| extractor | image | timed images | img/s | keypoints | pairs/s MNN | "
-          "pairs/s MNN+F | peak RSS MB |" + (" peak GPU MB |" if args.device == "cuda" else ""))
+    print(
+        f"\n{args.device}, {args.threads} torch threads, top {args.max_keypoints} keypoints, "
+        f"load average {load:.1f} at start (the CPU is shared)\n"
+    )
+    print(
+        "| extractor | image | timed images | img/s | keypoints | pairs/s MNN | "
+        "pairs/s MNN+F | peak RSS MB |" + (" peak GPU MB |" if args.device == "cuda" else "")
+    )
     print("|---|---|---|---|---|---|---|---|" + ("---|" if args.device == "cuda" else ""))
     for r in rows:
         gpu = f" {r['peak_gpu_mb']:.0f} |" if args.device == "cuda" else ""
-        print(f"| {r['config']} | {r['size']} | {r['images']} | {r['img_per_s']:.2f} | "
-              f"{r['keypoints']:.0f} | {r['pairs_per_s_mnn']:.1f} | {r['pairs_per_s_F']:.1f} | "
-              f"{r['peak_rss_mb']:.0f} |{gpu}")
+        print(
+            f"| {r['config']} | {r['size']} | {r['images']} | {r['img_per_s']:.2f} | "
+            f"{r['keypoints']:.0f} | {r['pairs_per_s_mnn']:.1f} | {r['pairs_per_s_F']:.1f} | "
+            f"{r['peak_rss_mb']:.0f} |{gpu}"
+        )
     if args.dask:
         drows = dask_vs_single(args.dask, args.threads)
         print(f"\nCompact net, {args.dask} images 640×480: single process vs Dask\n")
