@@ -111,7 +111,7 @@ def build_pairs(n: int, seed: int, rotate: bool):
     return pairs
 
 
-def evaluate(extractor, pairs) -> dict:
+def evaluate(extractor, pairs, ensemble: dict | None = None) -> dict:
     prec = np.zeros((len(pairs), len(THRESHOLDS)))
     n_matches, n_feats, times, angles = [], [], [], []
     for k, (a, b, H, angle) in enumerate(pairs):
@@ -120,7 +120,7 @@ def evaluate(extractor, pairs) -> dict:
         t1 = time.perf_counter()
         fb = extractor.extract(b)
         times += [t1 - t0, time.perf_counter() - t1]
-        m = match_heads(fa, fb)
+        m = match_heads(fa, fb, ensemble)
         n_feats.append(sum(len(f) for f in fa.values()))
         n_matches.append(len(m))
         angles.append(angle)
@@ -157,6 +157,9 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", default=None)
+    ap.add_argument(
+        "--keep-fraction", type=float, default=0.5, help="ensemble selection (paper: 0.5)"
+    )
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     sets = {
@@ -175,7 +178,8 @@ def main() -> None:
             )
         )
         ex = load_model(name, weights, {"device": "cpu"})
-        results[name] = {s: evaluate(ex, p) for s, p in sets.items()}
+        ens = {"keep_fraction": args.keep_fraction}
+        results[name] = {s: evaluate(ex, p, ens) for s, p in sets.items()}
         print(f"done {name}", file=sys.stderr)
     print(f"\n{args.pairs} pairs per set, seed {args.seed}; MMA at 1/3/6/10 px\n")
     print(

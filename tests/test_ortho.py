@@ -61,7 +61,11 @@ def similarity_stats(M: np.ndarray, extent: float) -> tuple[float, float, float]
     """(largest perspective term × extent, singular value ratio − 1, det of the linear part)."""
     M = M / M[2, 2]
     sv = np.linalg.svd(M[:2, :2], compute_uv=False)
-    return float(np.abs(M[2, :2]).max() * extent), float(sv[0] / sv[1] - 1), float(np.linalg.det(M[:2, :2]))
+    return (
+        float(np.abs(M[2, :2]).max() * extent),
+        float(sv[0] / sv[1] - 1),
+        float(np.linalg.det(M[:2, :2])),
+    )
 
 
 # -- geometry --------------------------------------------------------------------------------
@@ -105,7 +109,9 @@ def test_synthetic_plane_rectified_view_is_a_similarity_of_the_texture():
     img, dep = render_planes([pl], K, np.eye(4), (640, 480))
     G = K @ pl.texture_to_world()[:3]  # texture pixel → image pixel (exact)
     th, tw = pl.texture.shape[:2]
-    inner = np.array([[0.1 * tw, 0.1 * th], [0.9 * tw, 0.1 * th], [0.9 * tw, 0.9 * th], [0.1 * tw, 0.9 * th]])
+    inner = np.array(
+        [[0.1 * tw, 0.1 * th], [0.9 * tw, 0.1 * th], [0.9 * tw, 0.9 * th], [0.1 * tw, 0.9 * th]]
+    )
     view = rectify_rgbd(img, dep, K, warp_points(G, inner), size=400, depth_scale=1.0)
     M = view.H @ G  # texture → rectified view
     persp, aniso, det = similarity_stats(M, max(tw, th))
@@ -147,8 +153,14 @@ def test_rectification_ignores_invalid_and_noisy_depth():
 
 def test_auto_mode_picks_the_dominant_plane():
     big = tilted_plane(seed=4)
-    small = TexturedPlane(np.array([-0.9, -0.6, 1.6]), np.array([1.0, 0, 0]), np.array([0, 1.0, 0]),
-                          0.25, 0.25, noise_texture((64, 64), 5))
+    small = TexturedPlane(
+        np.array([-0.9, -0.6, 1.6]),
+        np.array([1.0, 0, 0]),
+        np.array([0, 1.0, 0]),
+        0.25,
+        0.25,
+        noise_texture((64, 64), 5),
+    )
     img, dep = render_planes([big, small], K, np.eye(4), (640, 480))
     view = rectify_rgbd(img, (dep * 1000).astype(np.uint16), K, "auto", depth_scale=1000)
     assert view.info["mode"] == "auto"
@@ -247,8 +259,14 @@ def test_ipm_from_camera_rectifies_the_ground():
     np.testing.assert_allclose(H4 / H4[2, 2], H / H[2, 2], rtol=1e-5, atol=1e-7)
     # and a rendered road (camera pitched down over a textured ground) comes out unwarped
     tex = noise_texture((400, 400), 7)
-    ground = TexturedPlane(np.array([xr[0], height, zr[1]]), np.array([1.0, 0, 0]),
-                           np.array([0, 0, -1.0]), 10.0, 10.0, tex)
+    ground = TexturedPlane(
+        np.array([xr[0], height, zr[1]]),
+        np.array([1.0, 0, 0]),
+        np.array([0, 0, -1.0]),
+        10.0,
+        10.0,
+        tex,
+    )
     T = np.eye(4)
     T[:3, :3] = rot("x", pitch)
     img, _ = render_planes([ground], K, T, (640, 480))
@@ -310,8 +328,9 @@ def test_authors_homographies_reproduce_their_views(name):
     img = read_image(jpg)
     assert img.shape == (480, 640, 3)
     # the demo's own recipe: PIL RGB array → cv2.warpPerspective(img, H, dsize=(400, 400))
-    theirs = cv2.warpPerspective(cv2.cvtColor(cv2.imread(str(jpg)), cv2.COLOR_BGR2RGB), np.load(npy),
-                                 dsize=(400, 400))
+    theirs = cv2.warpPerspective(
+        cv2.cvtColor(cv2.imread(str(jpg)), cv2.COLOR_BGR2RGB), np.load(npy), dsize=(400, 400)
+    )
     np.testing.assert_array_equal(warp_to_ortho(img, H, 400), theirs)
     # the files are for the 640×480 images as stored: the view is (almost) all image content
     assert view_coverage(H, (640, 480), 400) > 0.8
@@ -323,7 +342,10 @@ def test_authors_views_through_match_ortho_and_round_trip():
     from rord.models import load_model
 
     a, b = read_image(DATA / "rgb" / "rgb4_1.jpg"), read_image(DATA / "rgb" / "rgb4_2.jpg")
-    Ha, Hb = load_homography(DATA / "rgb" / "rgb4_1.npy"), load_homography(DATA / "rgb" / "rgb4_2.npy")
+    Ha, Hb = (
+        load_homography(DATA / "rgb" / "rgb4_1.npy"),
+        load_homography(DATA / "rgb" / "rgb4_2.npy"),
+    )
     out = match_ortho(a, b, Ha, Hb, load_model("sift", conf={"max_keypoints": 1500}), 400)
     np.testing.assert_array_equal(out["views"][0], warp_to_ortho(a, Ha, 400))
     mo, m = out["ortho"]["matches"], out["original"]["matches"]
@@ -378,9 +400,23 @@ def test_cli_match_with_ortho_homographies(tmp_path, capsys):
     from rord.cli import main
 
     j, v = tmp_path / "m.json", tmp_path / "m.png"
-    rc = main(["match", str(DATA / "rgb" / "rgb1_1.jpg"), str(DATA / "rgb" / "rgb1_2.jpg"),
-               "--model", "sift", "--ortho-a", str(DATA / "rgb" / "rgb1_1.npy"),
-               "--ortho-b", str(DATA / "rgb" / "rgb1_2.npy"), "--json", str(j), "--viz", str(v)])
+    rc = main(
+        [
+            "match",
+            str(DATA / "rgb" / "rgb1_1.jpg"),
+            str(DATA / "rgb" / "rgb1_2.jpg"),
+            "--model",
+            "sift",
+            "--ortho-a",
+            str(DATA / "rgb" / "rgb1_1.npy"),
+            "--ortho-b",
+            str(DATA / "rgb" / "rgb1_2.npy"),
+            "--json",
+            str(j),
+            "--viz",
+            str(v),
+        ]
+    )
     assert rc == 0
     assert "orthographic views:" in capsys.readouterr().out
     data = json.loads(j.read_text())
@@ -397,16 +433,42 @@ def test_cli_match_ortho_auto_and_rord_ortho(tmp_path, capsys):
     from rord.cli import main
 
     rgb, dep = DATA / "rgb", DATA / "depth"
-    rc = main(["match", str(rgb / "rgb2_1.jpg"), str(rgb / "rgb2_2.jpg"), "--model", "sift",
-               "--ortho", "auto", "--depth-a", str(dep / "depth2_1.png"), "--depth-b",
-               str(dep / "depth2_2.png"), "--camera", str(DATA / "camera.txt"),
-               "--json", str(tmp_path / "a.json")])
+    rc = main(
+        [
+            "match",
+            str(rgb / "rgb2_1.jpg"),
+            str(rgb / "rgb2_2.jpg"),
+            "--model",
+            "sift",
+            "--ortho",
+            "auto",
+            "--depth-a",
+            str(dep / "depth2_1.png"),
+            "--depth-b",
+            str(dep / "depth2_2.png"),
+            "--camera",
+            str(DATA / "camera.txt"),
+            "--json",
+            str(tmp_path / "a.json"),
+        ]
+    )
     assert rc == 0
     src = json.loads((tmp_path / "a.json").read_text())["orthographic"]["homography_source"]
     assert src[0]["source"] == "auto" and src[0]["view_angle_deg"] < 75
-    rc = main(["ortho", str(rgb / "rgb2_1.jpg"), "--depth", str(dep / "depth2_1.png"),
-               "--camera", str(DATA / "camera.txt"), "--region", str(REGIONS),
-               "--out", str(tmp_path / "v2_1")])
+    rc = main(
+        [
+            "ortho",
+            str(rgb / "rgb2_1.jpg"),
+            "--depth",
+            str(dep / "depth2_1.png"),
+            "--camera",
+            str(DATA / "camera.txt"),
+            "--region",
+            str(REGIONS),
+            "--out",
+            str(tmp_path / "v2_1"),
+        ]
+    )
     assert rc == 0
     H = load_homography(tmp_path / "v2_1.npy")
     assert cv2.imread(str(tmp_path / "v2_1.png")).shape == (400, 400, 3)
@@ -431,11 +493,37 @@ def test_cli_bad_input(tmp_path, capsys):
     _bad([*base, "--ortho", "auto"], capsys, "--depth-a")
     small = tmp_path / "small.png"
     cv2.imwrite(str(small), np.full((240, 320), 1500, np.uint16))
-    _bad([*base, "--ortho", "auto", "--depth-a", str(small), "--depth-b", str(small),
-          "--camera", str(DATA / "camera.txt")], capsys, "registered")
+    _bad(
+        [
+            *base,
+            "--ortho",
+            "auto",
+            "--depth-a",
+            str(small),
+            "--depth-b",
+            str(small),
+            "--camera",
+            str(DATA / "camera.txt"),
+        ],
+        capsys,
+        "registered",
+    )
     far = np.diag([1e-3, 1e-3, 1.0]) @ np.array([[1, 0, 1e5], [0, 1, 1e5], [0, 0, 1.0]])
     np.save(tmp_path / "far.npy", far)
     _bad([*base, "--ortho-a", str(tmp_path / "far.npy")], capsys, "outside")
-    _bad(["ortho", a, "--depth", str(DATA / "depth" / "depth1_1.png"), "--camera",
-          str(DATA / "camera.txt"), "--region", "1,2,3", "--out", str(tmp_path / "x")],
-         capsys, "cannot parse region")
+    _bad(
+        [
+            "ortho",
+            a,
+            "--depth",
+            str(DATA / "depth" / "depth1_1.png"),
+            "--camera",
+            str(DATA / "camera.txt"),
+            "--region",
+            "1,2,3",
+            "--out",
+            str(tmp_path / "x"),
+        ],
+        capsys,
+        "cannot parse region",
+    )

@@ -13,10 +13,10 @@ import torch
 from rord.errors import RordError
 from rord.ortho import TexturedPlane, noise_texture, render_planes
 from rord.register import (
+    depth_normals,
     icp_point_to_plane,
     kabsch,
     organised_cloud,
-    depth_normals,
     ransac_rigid,
     register_rgbd,
     relative_pose_essential,
@@ -121,8 +121,16 @@ def test_rigid_from_exact_projected_matches(rgbd_pair):
 
 def test_register_synthetic_rgbd_pair_within_1deg_1cm(rgbd_pair, tmp_path):
     rgb0, d0, rgb1, d1, T = rgbd_pair
-    out = register_rgbd(rgb0, d0, rgb1, d1, K, 1000.0, sift(),
-                        {"ply": tmp_path / "reg.ply", "viz": tmp_path / "reg.png"})
+    out = register_rgbd(
+        rgb0,
+        d0,
+        rgb1,
+        d1,
+        K,
+        1000.0,
+        sift(),
+        {"ply": tmp_path / "reg.ply", "viz": tmp_path / "reg.png"},
+    )
     assert rotation_error_deg(out["T"], T) < 1.0
     assert translation_error(out["T"][:3, 3], T[:3, 3]) < 0.01
     assert out["num_inliers"] > 100 and out["residual_rmse"] < 0.01
@@ -175,8 +183,14 @@ def test_register_bad_input(rgbd_pair):
     with pytest.raises(RordError, match="no valid pixels"):
         rigid_from_matches(np.zeros((10, 2)), np.zeros((10, 2)), np.zeros_like(d0), d1, K, 1000.0)
     with pytest.raises(RordError, match="too few matches"):
-        rigid_from_matches(np.array([[100.0, 100], [200, 200]]), np.array([[100.0, 100], [200, 200]]),
-                           d0, d1, K, 1000.0)
+        rigid_from_matches(
+            np.array([[100.0, 100], [200, 200]]),
+            np.array([[100.0, 100], [200, 200]]),
+            d0,
+            d1,
+            K,
+            1000.0,
+        )
     with pytest.raises(RordError, match="differ in length"):
         rigid_from_matches(np.zeros((5, 2)), np.zeros((6, 2)), d0, d1, K, 1000.0)
     with pytest.raises(RordError, match="too few 3D"):
@@ -190,11 +204,29 @@ def test_cli_register_demo_pair_reports_residual(tmp_path, capsys):
 
     rgb, dep = DATA / "rgb", DATA / "depth"
     j = tmp_path / "r.json"
-    rc = main(["register", "--rgb1", str(rgb / "rgb1_1.jpg"), "--depth1", str(dep / "depth1_1.png"),
-               "--rgb2", str(rgb / "rgb1_2.jpg"), "--depth2", str(dep / "depth1_2.png"),
-               "--camera", str(DATA / "camera.txt"), "--model", "sift",
-               "--ortho-a", str(rgb / "rgb1_1.npy"), "--ortho-b", str(rgb / "rgb1_2.npy"),
-               "--json", str(j)])
+    rc = main(
+        [
+            "register",
+            "--rgb1",
+            str(rgb / "rgb1_1.jpg"),
+            "--depth1",
+            str(dep / "depth1_1.png"),
+            "--rgb2",
+            str(rgb / "rgb1_2.jpg"),
+            "--depth2",
+            str(dep / "depth1_2.png"),
+            "--camera",
+            str(DATA / "camera.txt"),
+            "--model",
+            "sift",
+            "--ortho-a",
+            str(rgb / "rgb1_1.npy"),
+            "--ortho-b",
+            str(rgb / "rgb1_2.npy"),
+            "--json",
+            str(j),
+        ]
+    )
     assert rc == 0
     text = capsys.readouterr().out
     assert "3D inlier residual RMSE" in text and "transform" in text
@@ -212,9 +244,19 @@ def test_cli_register_bad_input(tmp_path, capsys):
     rgb, dep = DATA / "rgb", DATA / "depth"
     small = tmp_path / "small.png"
     cv2.imwrite(str(small), np.full((240, 320), 1500, np.uint16))
-    base = ["register", "--rgb1", str(rgb / "rgb1_1.jpg"), "--rgb2", str(rgb / "rgb1_2.jpg"),
-            "--depth2", str(dep / "depth1_2.png"), "--camera", str(DATA / "camera.txt"),
-            "--model", "sift"]
+    base = [
+        "register",
+        "--rgb1",
+        str(rgb / "rgb1_1.jpg"),
+        "--rgb2",
+        str(rgb / "rgb1_2.jpg"),
+        "--depth2",
+        str(dep / "depth1_2.png"),
+        "--camera",
+        str(DATA / "camera.txt"),
+        "--model",
+        "sift",
+    ]
     for depth1, camera, msg in [
         (str(small), None, "registered"),
         (str(tmp_path / "missing.png"), None, "not found"),

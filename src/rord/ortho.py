@@ -516,8 +516,9 @@ def rectify_rgbd(
         how = "region"
     pts, uv = backproject(z, K, mask)
     on = np.abs(pts @ plane.normal + plane.d) < plane.threshold
-    H, R = rectify_plane(K, plane, uv[on] if on.sum() >= 3 else uv, size, margin,
-                         robust=how == "auto")
+    H, R = rectify_plane(
+        K, plane, uv[on] if on.sum() >= 3 else uv, size, margin, robust=how == "auto"
+    )
     out = _size2(size)
     info = {
         "mode": how,
@@ -608,7 +609,8 @@ def ground_to_image(K: Any, height: float, pitch_deg: float, roll_deg: float = 0
     """Homography from ground coordinates (X right, Z forward, metres) to image pixels.
 
     The camera (x right, y down, z forward) is ``height`` metres above a flat ground, pitched down
-    by ``pitch_deg`` and rolled by ``roll_deg`` (positive = clockwise in the image).
+    by ``pitch_deg`` and rolled by ``roll_deg`` about its optical axis (positive turns the
+    ground clockwise in the image).
     """
     K = as_intrinsics(K)
     if not height > 0:
@@ -784,7 +786,7 @@ def _ortho_homographies(args, img0: np.ndarray, img1: np.ndarray):
     """H for each image from --ortho-a/--ortho-b files or from depth (--ortho auto)."""
     Hs: list[np.ndarray | None] = [None, None]
     info: list[dict] = [{"source": "none"}, {"source": "none"}]
-    for i, (hfile, img) in enumerate(((args.ortho_a, img0), (args.ortho_b, img1))):
+    for i, hfile in enumerate((args.ortho_a, args.ortho_b)):
         if hfile:
             Hs[i] = load_homography(hfile)
             info[i] = {"source": str(hfile)}
@@ -973,8 +975,10 @@ def parse_region(text: str) -> Any:
     try:
         groups = [[float(x) for x in g.split(",")] for g in text.split()]
     except ValueError:
-        raise RordError(f"cannot parse region '{text}' (auto, file.json, mask.png, x0,y0,x1,y1 "
-                        "or a polygon 'x,y x,y x,y')") from None
+        raise RordError(
+            f"cannot parse region '{text}' (auto, file.json, mask.png, x0,y0,x1,y1 "
+            "or a polygon 'x,y x,y x,y')"
+        ) from None
     if len(groups) == 1 and len(groups[0]) == 4:
         return {"box": groups[0]}
     if all(len(g) == 2 for g in groups) and len(groups) >= 3:
@@ -999,13 +1003,22 @@ def cmd_ortho(args) -> int:
     rgb = read_image(args.image)
     depth = read_depth(args.depth)
     region = _pick_region(parse_region(args.region), args.image)
-    view = rectify_rgbd(rgb, depth, cam, region, size=args.size, max_depth=args.max_depth,
-                        threshold=args.plane_threshold)
+    view = rectify_rgbd(
+        rgb,
+        depth,
+        cam,
+        region,
+        size=args.size,
+        max_depth=args.max_depth,
+        threshold=args.plane_threshold,
+    )
     npy, png = view.save(args.out)
     i = view.info
-    print(f"plane normal {i['normal']}, {i['distance_m']:.3f} m away, seen at "
-          f"{i['view_angle_deg']:.1f}°, RMSE {i['plane_rmse_m'] * 1000:.1f} mm, "
-          f"{i['inlier_fraction']:.0%} inliers")
+    print(
+        f"plane normal {i['normal']}, {i['distance_m']:.3f} m away, seen at "
+        f"{i['view_angle_deg']:.1f}°, RMSE {i['plane_rmse_m'] * 1000:.1f} mm, "
+        f"{i['inlier_fraction']:.0%} inliers"
+    )
     print(f"wrote {npy} and {png}")
     return 0
 
@@ -1021,11 +1034,20 @@ def cmd_ipm(args) -> int:
         H = ipm_from_points(pts, size)
     elif args.cam_height is not None and args.pitch is not None and args.camera:
         cam = read_camera(args.camera)
-        H = ipm_from_camera(cam.K, args.cam_height, args.pitch, size, tuple(args.x_range),
-                            tuple(args.z_range), args.roll)
+        H = ipm_from_camera(
+            cam.K,
+            args.cam_height,
+            args.pitch,
+            size,
+            tuple(args.x_range),
+            tuple(args.z_range),
+            args.roll,
+        )
     else:
-        raise RordError("give --load H.npy, --points 'x,y x,y x,y x,y', or "
-                        "--camera with --cam-height and --pitch")
+        raise RordError(
+            "give --load H.npy, --points 'x,y x,y x,y x,y', or "
+            "--camera with --cam-height and --pitch"
+        )
     if args.save:
         save_homography(args.save, H)
         print(f"wrote {args.save}")
@@ -1044,23 +1066,33 @@ def register_cli(subparsers) -> None:
     o.add_argument("image")
     o.add_argument("--depth", required=True, help="16-bit depth registered to the image")
     o.add_argument("--camera", required=True, help="camera file: fx fy cx cy [depth_scale]")
-    o.add_argument("--region", default="auto",
-                   help="auto | regions.json | mask.png | 'x0,y0,x1,y1' | 'x,y x,y x,y …'")
+    o.add_argument(
+        "--region",
+        default="auto",
+        help="auto | regions.json | mask.png | 'x0,y0,x1,y1' | 'x,y x,y x,y …'",
+    )
     o.add_argument("--size", type=int, default=DEFAULT_SIZE)
     o.add_argument("--max-depth", type=float, default=DEFAULT_MAX_DEPTH)
     o.add_argument("--plane-threshold", type=float, default=None, help="RANSAC distance (m)")
     o.add_argument("--out", required=True, help="output prefix: writes PREFIX.npy and PREFIX.png")
     o.set_defaults(func=cmd_ortho)
 
-    p = subparsers.add_parser("ipm", help="inverse perspective mapping (bird's-eye view) of a camera")
+    p = subparsers.add_parser(
+        "ipm", help="inverse perspective mapping (bird's-eye view) of a camera"
+    )
     p.add_argument("images", nargs="*", help="frames of one camera to warp")
-    p.add_argument("--points", default=None, help="four road points 'x,y x,y x,y x,y' (near left, "
-                                                  "near right, far right, far left)")
+    p.add_argument(
+        "--points",
+        default=None,
+        help="four road points 'x,y x,y x,y x,y' (near left, near right, far right, far left)",
+    )
     p.add_argument("--camera", default=None, help="camera file (with --cam-height, --pitch)")
     p.add_argument("--cam-height", type=float, default=None, help="camera height above ground (m)")
     p.add_argument("--pitch", type=float, default=None, help="downward pitch (degrees)")
     p.add_argument("--roll", type=float, default=0.0)
-    p.add_argument("--x-range", type=float, nargs=2, default=[-10.0, 10.0], metavar=("LEFT", "RIGHT"))
+    p.add_argument(
+        "--x-range", type=float, nargs=2, default=[-10.0, 10.0], metavar=("LEFT", "RIGHT")
+    )
     p.add_argument("--z-range", type=float, nargs=2, default=[3.0, 40.0], metavar=("NEAR", "FAR"))
     p.add_argument("--width", type=int, default=DEFAULT_SIZE)
     p.add_argument("--height-px", type=int, default=DEFAULT_SIZE)

@@ -61,7 +61,9 @@ def to_matrix(R: np.ndarray, t: np.ndarray) -> np.ndarray:
 
 
 # -- rigid fits ------------------------------------------------------------------------------
-def kabsch(P: np.ndarray, Q: np.ndarray, weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def kabsch(
+    P: np.ndarray, Q: np.ndarray, weights: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Least-squares rotation and translation with R P + t ≈ Q (Kabsch/Umeyama, no scale)."""
     P, Q = np.asarray(P, np.float64), np.asarray(Q, np.float64)
     w = np.ones(len(P)) if weights is None else np.asarray(weights, np.float64)
@@ -145,7 +147,9 @@ def depth_normals(points_img: np.ndarray, step: int = 2) -> np.ndarray:
 def organised_cloud(depth_m: np.ndarray, K: np.ndarray) -> np.ndarray:
     h, w = depth_m.shape
     ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
-    return np.stack([(xs - K[0, 2]) * depth_m / K[0, 0], (ys - K[1, 2]) * depth_m / K[1, 1], depth_m], -1)
+    return np.stack(
+        [(xs - K[0, 2]) * depth_m / K[0, 0], (ys - K[1, 2]) * depth_m / K[1, 1], depth_m], -1
+    )
 
 
 def icp_point_to_plane(
@@ -212,7 +216,9 @@ REGISTER_CONF: dict[str, Any] = {
 }
 
 
-def sample_depth(depth_m: np.ndarray, pts: np.ndarray, edge_threshold: float | None = None) -> np.ndarray:
+def sample_depth(
+    depth_m: np.ndarray, pts: np.ndarray, edge_threshold: float | None = None
+) -> np.ndarray:
     """Depth at the nearest pixel of each point (NaN outside, invalid or on a depth edge)."""
     h, w = depth_m.shape
     pts = np.asarray(pts, np.float64).reshape(-1, 2)
@@ -226,7 +232,9 @@ def sample_depth(depth_m: np.ndarray, pts: np.ndarray, edge_threshold: float | N
     z[ok] = depth_m[v[ok], u[ok]]
     if edge_threshold is not None:
         pad = np.pad(depth_m, 1, constant_values=np.nan)
-        win = np.stack([pad[v[ok] + 1 + dy, u[ok] + 1 + dx] for dy in (-1, 0, 1) for dx in (-1, 0, 1)])
+        win = np.stack(
+            [pad[v[ok] + 1 + dy, u[ok] + 1 + dx] for dy in (-1, 0, 1) for dx in (-1, 0, 1)]
+        )
         spread = np.fmax.reduce(win, 0) - np.fmin.reduce(win, 0)  # fmax/fmin skip NaN
         zz = z[ok]
         zz[~(spread <= edge_threshold)] = np.nan
@@ -239,7 +247,9 @@ def lift(pts: np.ndarray, z: np.ndarray, K: np.ndarray) -> np.ndarray:
     return np.c_[(pts[:, 0] - K[0, 2]) * z / K[0, 0], (pts[:, 1] - K[1, 2]) * z / K[1, 1], z]
 
 
-def _prepare_depth(depth: np.ndarray, depth_scale: float, max_depth: float, name: str) -> np.ndarray:
+def _prepare_depth(
+    depth: np.ndarray, depth_scale: float, max_depth: float, name: str
+) -> np.ndarray:
     d = np.asarray(depth)
     if d.ndim != 2:
         raise RordError(f"{name} must be a single-channel H×W array, got shape {d.shape}")
@@ -283,8 +293,14 @@ def rigid_from_matches(
             f"too few matches with valid depth for a rigid transform ({nv} of {len(pts0)}; "
             f"need {max(3, conf['min_matches'])})"
         )
-    R, t, inl_v = ransac_rigid(X0[valid], X1[valid], conf["inlier_threshold"],
-                               conf["ransac_iterations"], conf["confidence"], conf["seed"])
+    R, t, inl_v = ransac_rigid(
+        X0[valid],
+        X1[valid],
+        conf["inlier_threshold"],
+        conf["ransac_iterations"],
+        conf["confidence"],
+        conf["seed"],
+    )
     inliers = np.zeros(len(pts0), bool)
     inliers[np.flatnonzero(valid)[inl_v]] = True
     res = np.linalg.norm(X0[inliers] @ R.T + t - X1[inliers], axis=1)
@@ -323,9 +339,7 @@ def write_ply(path: str | Path, points: np.ndarray, colors: np.ndarray | None = 
     if colors is not None:
         c = np.asarray(colors, np.uint8).reshape(-1, 3)
         arr["red"], arr["green"], arr["blue"] = c.T
-    props = "".join(
-        f"property {'float' if t == '<f4' else 'uchar'} {n}\n" for n, t in fields
-    )
+    props = "".join(f"property {'float' if t == '<f4' else 'uchar'} {n}\n" for n, t in fields)
     header = f"ply\nformat binary_little_endian 1.0\nelement vertex {len(pts)}\n{props}end_header\n"
     atomic_write_bytes(path, header.encode() + arr.tobytes())
 
@@ -355,15 +369,31 @@ def register_rgbd(
         from rord.ortho import match_ortho
 
         H0, H1 = conf["homographies"]
-        mo = match_ortho(rgb0, rgb1, H0, H1, extractor, conf["ortho_size"], conf["geometry"],
-                         conf["threshold"], conf["keep_fraction"])
+        mo = match_ortho(
+            rgb0,
+            rgb1,
+            H0,
+            H1,
+            extractor,
+            conf["ortho_size"],
+            conf["geometry"],
+            conf["threshold"],
+            conf["keep_fraction"],
+        )
         res = mo["original"]
     else:
-        res = match_images(rgb0, rgb1, extractor, geometry=conf["geometry"],
-                           threshold=conf["threshold"],
-                           ensemble_conf={"keep_fraction": conf["keep_fraction"]})
+        res = match_images(
+            rgb0,
+            rgb1,
+            extractor,
+            geometry=conf["geometry"],
+            threshold=conf["threshold"],
+            ensemble_conf={"keep_fraction": conf["keep_fraction"]},
+        )
     m = res["matches"]
-    keep = m.inliers if conf["geometry"] != "none" and m.inliers is not None else np.ones(len(m), bool)
+    keep = (
+        m.inliers if conf["geometry"] != "none" and m.inliers is not None else np.ones(len(m), bool)
+    )
     if m.geometry != "none" and m.model is None:
         keep = np.ones(len(m), bool)  # the 2D pre-filter failed; let 3D RANSAC decide
     if keep.sum() < 3:
@@ -388,8 +418,9 @@ def register_rgbd(
         dn = np.where((np.einsum("ij,ij->i", dn, dst) > 0)[:, None], -dn, dn)  # face the camera
         if len(src) < 6 or len(dst) < 6:
             raise RordError("too few valid depth pixels for ICP")
-        icp = icp_point_to_plane(src, dst, dn, out["T"], conf["icp_max_distance"],
-                                 conf["icp_iterations"])
+        icp = icp_point_to_plane(
+            src, dst, dn, out["T"], conf["icp_max_distance"], conf["icp_iterations"]
+        )
         out["T_ransac"] = out["T"]
         out["T"], out["R"], out["t"] = icp["T"], icp["T"][:3, :3], icp["T"][:3, 3]
         X0, X1 = out["points0"], out["points1"]
@@ -407,9 +438,15 @@ def register_rgbd(
         from rord.viz import draw_matches
 
         sel = keep
-        pic = draw_matches(rgb0, rgb1, m.pts0[sel], m.pts1[sel], out["inliers"],
-                           title=f"{out['num_inliers']}/{int(sel.sum())} 3D inliers, "
-                                 f"RMSE {out['residual_rmse'] * 100:.1f} cm")
+        pic = draw_matches(
+            rgb0,
+            rgb1,
+            m.pts0[sel],
+            m.pts1[sel],
+            out["inliers"],
+            title=f"{out['num_inliers']}/{int(sel.sum())} 3D inliers, "
+            f"RMSE {out['residual_rmse'] * 100:.1f} cm",
+        )
         write_image(conf["viz"], pic)
         out["viz"] = str(conf["viz"])
     return out
@@ -439,8 +476,9 @@ def relative_pose_essential(
     n0 = cv2.undistortPoints(pts0.reshape(-1, 1, 2), K0, None).reshape(-1, 2)
     n1 = cv2.undistortPoints(pts1.reshape(-1, 1, 2), K1, None).reshape(-1, 2)
     f = np.mean([K0[0, 0], K0[1, 1], K1[0, 0], K1[1, 1]])
-    E, mask = cv2.findEssentialMat(n0, n1, np.eye(3), method=cv2.RANSAC, prob=confidence,
-                                   threshold=threshold / f)
+    E, mask = cv2.findEssentialMat(
+        n0, n1, np.eye(3), method=cv2.RANSAC, prob=confidence, threshold=threshold / f
+    )
     if E is None or mask is None:
         return none
     if E.shape[0] > 3:  # several solutions: keep the one with the most cheirality inliers
@@ -471,8 +509,13 @@ def cmd_register(args) -> int:
     check_depth_shape(d0, rgb0.shape, f"depth {args.depth1}")
     check_depth_shape(d1, rgb1.shape, f"depth {args.depth2}")
     conf = {
-        "icp": args.icp, "ply": args.ply, "viz": args.viz, "inlier_threshold": args.inlier_threshold,
-        "max_depth": args.max_depth, "geometry": args.geometry, "ortho_size": args.ortho_size,
+        "icp": args.icp,
+        "ply": args.ply,
+        "viz": args.viz,
+        "inlier_threshold": args.inlier_threshold,
+        "max_depth": args.max_depth,
+        "geometry": args.geometry,
+        "ortho_size": args.ortho_size,
     }
     if args.ortho_a or args.ortho_b:
         conf["homographies"] = (
@@ -483,11 +526,15 @@ def cmd_register(args) -> int:
     np.set_printoptions(precision=5, suppress=True)
     print("transform (maps camera-1 points into camera 2):")
     print(out["T"])
-    print(f"{len(out['matches'])} matches, {out['num_valid']} with valid depth, "
-          f"{out['num_inliers']} 3D inliers; 3D inlier residual RMSE {out['residual_rmse']:.4f} m")
+    print(
+        f"{len(out['matches'])} matches, {out['num_valid']} with valid depth, "
+        f"{out['num_inliers']} 3D inliers; 3D inlier residual RMSE {out['residual_rmse']:.4f} m"
+    )
     if "icp" in out:
-        print(f"ICP: fitness {out['icp']['fitness']:.3f}, point-to-plane RMSE {out['icp']['rmse']:.4f} m, "
-              f"match residual after ICP {out['residual_rmse_icp']:.4f} m")
+        print(
+            f"ICP: fitness {out['icp']['fitness']:.3f}, point-to-plane RMSE {out['icp']['rmse']:.4f} m, "
+            f"match residual after ICP {out['residual_rmse_icp']:.4f} m"
+        )
     for key in ("ply", "viz"):
         if key in out:
             print(f"wrote {out[key]}")
@@ -505,8 +552,11 @@ def cmd_register(args) -> int:
             "pts1": out["matches"].pts1.round(2).tolist(),
         }
         if "icp" in out:
-            data |= {"transform_ransac": out["T_ransac"].tolist(), "icp": out["icp"],
-                     "residual_rmse_icp_m": out["residual_rmse_icp"]}
+            data |= {
+                "transform_ransac": out["T_ransac"].tolist(),
+                "icp": out["icp"],
+                "residual_rmse_icp_m": out["residual_rmse_icp"],
+            }
         atomic_write_json(args.json, data)
         print(f"wrote {args.json}")
     return 0
@@ -516,7 +566,9 @@ def register_cli(subparsers) -> None:
     """Add ``rord register`` (and ``rord ortho`` unless rord.cli loads rord.ortho itself)."""
     from rord.cli import PLUGIN_MODULES, _model_args
 
-    r = subparsers.add_parser("register", help="register two RGB-D frames (3D transform from matches)")
+    r = subparsers.add_parser(
+        "register", help="register two RGB-D frames (3D transform from matches)"
+    )
     r.add_argument("--rgb1", required=True)
     r.add_argument("--depth1", required=True, help="16-bit depth registered to --rgb1")
     r.add_argument("--rgb2", required=True)
@@ -528,10 +580,18 @@ def register_cli(subparsers) -> None:
     r.add_argument("--viz", default=None, help="write a picture of the matches (PNG)")
     r.add_argument("--json", default=None, help="write the result as JSON")
     r.add_argument("--inlier-threshold", type=float, default=0.05, help="3D RANSAC threshold (m)")
-    r.add_argument("--max-depth", type=float, default=DEFAULT_MAX_DEPTH, help="ignore depth beyond (m)")
-    r.add_argument("--geometry", default="none", choices=["none", "fundamental", "homography"],
-                   help="2D pre-filter of the matches before 3D RANSAC")
-    r.add_argument("--ortho-a", default=None, help="match in orthographic views: homography of rgb1")
+    r.add_argument(
+        "--max-depth", type=float, default=DEFAULT_MAX_DEPTH, help="ignore depth beyond (m)"
+    )
+    r.add_argument(
+        "--geometry",
+        default="none",
+        choices=["none", "fundamental", "homography"],
+        help="2D pre-filter of the matches before 3D RANSAC",
+    )
+    r.add_argument(
+        "--ortho-a", default=None, help="match in orthographic views: homography of rgb1"
+    )
     r.add_argument("--ortho-b", default=None, help="homography of rgb2 (.npy)")
     r.add_argument("--ortho-size", type=int, default=400)
     r.set_defaults(func=cmd_register)
