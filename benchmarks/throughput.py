@@ -3,15 +3,15 @@
 Each configuration runs in its own process (so its peak RSS is its own): a few real 640×480
 frames (TUM freiburg3) or the same frames upscaled to 1600×1200, read from files, extracted through
 ``rord.store.extract_to_store`` (decode + batched net + write), then all pairs among them matched
-through ``rord.store.match_to_store``, in rounds until 24 pairs (MNN, and MNN + fundamental-matrix
-MAGSAC). Network weights
-do not change the cost, so the compact net and D2-Net VGG16 run with random weights (the compact
-net stands in for the default model until its trained weights exist). One warm-up image is not
-timed (oneDNN / cuDNN build their kernels on the first call).
+through ``rord.store.match_to_store`` in rounds until 24 pairs are done (MNN, and MNN +
+fundamental-matrix MAGSAC). Network weights do not change the cost, so the compact net and D2-Net
+VGG16 run with random weights (the compact net stands in for the default model until its trained
+weights exist). One warm-up image is not timed (oneDNN / cuDNN build their kernels on the first
+call), except for VGG16 at 1600 px, whose minutes-long runs hide that.
 
-    python benchmarks/throughput.py                       # all configurations, CPU
+    python benchmarks/throughput.py                       # all configurations, CPU (~13 min)
     python benchmarks/throughput.py --device cuda --images 8
-    python benchmarks/throughput.py --only compact sift --dask   # + 2-worker Dask vs 1 process
+    python benchmarks/throughput.py --only --dask 16      # only 1 process vs 2 Dask workers
 """
 
 from __future__ import annotations
@@ -28,11 +28,11 @@ from pathlib import Path
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 SIZES = {"640": (640, 480), "1600": (1600, 1200)}
-CONFIGS = [  # (name, model, multiscale, sizes)
-    ("compact (default-model stand-in), 2 heads", "compact", False, ["640", "1600"]),
-    ("D2-Net VGG16 single-scale", "vgg", False, ["640", "1600"]),
-    ("D2-Net VGG16 multi-scale (0.5, 1, 2)", "vgg", True, ["640", "1600"]),
-    ("OpenCV SIFT", "sift", False, ["640", "1600"]),
+CONFIGS = [  # (title, model, multiscale)
+    ("compact (default-model stand-in), 2 heads", "compact", False),
+    ("D2-Net VGG16 single-scale", "vgg", False),
+    ("D2-Net VGG16 multi-scale (0.5, 1, 2)", "vgg", True),
+    ("OpenCV SIFT", "sift", False),
 ]
 
 
@@ -67,9 +67,8 @@ def build(model: str, multiscale: bool, device: str, max_kp: int):
         from rord.models.vgg import D2NetVGG
 
         net = D2NetVGG()
-    return DenseExtractor(
-        net, {"device": device, "multiscale": multiscale, "max_keypoints": max_kp}
-    )
+    conf = {"device": device, "multiscale": multiscale, "max_keypoints": max_kp}
+    return DenseExtractor(net, conf)
 
 
 def run_one(cfg: dict) -> dict:
@@ -77,9 +76,16 @@ def run_one(cfg: dict) -> dict:
     import torch
 
     from rord.pairs import exhaustive
-    from rord.store import extract_to_store, extractor_meta, list_images, match_to_store
+    from rord.store import (
+        FeatureStore,
+        extract_to_store,
+        extractor_meta,
+        list_images,
+        match_to_store,
+    )
 
     torch.set_num_threads(cfg["threads"])
+    cuda = cfg["device"] == "cuda"
     ex = build(cfg["model"], cfg["multiscale"], cfg["device"], cfg["max_keypoints"])
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -88,43 +94,36 @@ def run_one(cfg: dict) -> dict:
         make_images(imgs, cfg["size"], cfg["images"] + 1)
         root, names = list_images(imgs)
         meta = extractor_meta(ex, cfg["model"], None, False)
-        extract_to_store(ex, root, names[:1], tmp / "warm.h5", meta, show_progress=False)
-        if cfg["device"] == "cuda":
+        if not cfg["heavy"]:
+            extract_to_store(ex, root, names[:1], tmp / "warm.h5", meta, show_progress=False)
+        if cuda:
             torch.cuda.synchronize()
             torch.cuda.reset_peak_memory_stats()
         t = time.perf_counter()
         res = extract_to_store(ex, root, names[1:], tmp / "f.h5", meta, show_progress=False)
-        if cfg["device"] == "cuda":
+        if cuda:
             torch.cuda.synchronize()
         ext_s = time.perf_counter() - t
         assert res["new"] == cfg["images"], res
-        from rord.store import FeatureStore
-
         with FeatureStore(tmp / "f.h5") as fs:
             kps = [sum(len(f) for f in fs.read(n).values()) for n in fs.names()]
         pairs = exhaustive(names[1:]) or [(names[1], names[1])]
         rates = {}
         for geo in ("none", "fundamental"):  # rounds over the few pairs, >= 24 pairs in all
-            done, t, r = 0, time.perf_counter(), 0
+            done, r = 0, 0
+            t = time.perf_counter()
             while done < 24:
-                match_to_store(
-                    tmp / "f.h5",
-                    pairs,
-                    tmp / f"m_{geo}_{r}.h5",
-                    {"geometry": geo},
-                    show_progress=False,
-                )
+                out = tmp / f"m_{geo}_{r}.h5"
+                match_to_store(tmp / "f.h5", pairs, out, {"geometry": geo}, show_progress=False)
                 done, r = done + len(pairs), r + 1
             rates[geo] = done / (time.perf_counter() - t)
-    peak_gpu = torch.cuda.max_memory_allocated() / 2**20 if cfg["device"] == "cuda" else None
     return {
         "img_per_s": cfg["images"] / ext_s,
         "pairs_per_s_mnn": rates["none"],
         "pairs_per_s_F": rates["fundamental"],
-        "pairs": len(pairs),  # distinct pairs (matched in rounds)
         "keypoints": sum(kps) / len(kps),
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-        "peak_gpu_mb": peak_gpu,
+        "peak_gpu_mb": torch.cuda.max_memory_allocated() / 2**20 if cuda else None,
     }
 
 
@@ -133,9 +132,9 @@ def dask_vs_single(n_images: int, threads: int) -> list[dict]:
     import torch
 
     from rord.distributed import extract_distributed
+    from rord.models.weights import save_model
     from rord.store import extract_to_store, extractor_meta, list_images
 
-    torch.set_num_threads(threads)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -145,22 +144,16 @@ def dask_vs_single(n_images: int, threads: int) -> list[dict]:
         ex = build("compact", False, "cpu", 2048)
         meta = extractor_meta(ex, "compact", None, False)
         extract_to_store(ex, root, names[:1], tmp / "warm.h5", meta, show_progress=False)
-        t = time.perf_counter()
-        extract_to_store(ex, root, names, tmp / "single.h5", meta, show_progress=False)
-        wall = time.perf_counter() - t
-        rows.append(
-            {
-                "run": f"1 process, {threads} torch threads",
-                "wall_s": wall,
-                "work_s": wall,
-                "img_per_s": n_images / wall,
-            }
-        )
-        # The Dask path builds the model from CLI options on each worker; the random compact
-        # net is not a named model, so SIFT-free comparison uses a seeded CompactNet via a spec
-        # that rord.cli.get_extractor understands only with weights: save them first.
-        from rord.models.weights import save_model
-
+        for n_threads in sorted({threads, 1}, reverse=True):
+            torch.set_num_threads(n_threads)
+            out = tmp / f"single{n_threads}.h5"
+            t = time.perf_counter()
+            extract_to_store(ex, root, names, out, meta, show_progress=False)
+            wall = time.perf_counter() - t
+            run = f"1 process, {n_threads} torch thread(s) + 1 loader process"
+            rows.append({"run": run, "wall_s": wall, "work_s": wall, "img_per_s": n_images / wall})
+        # Workers build their extractor from CLI-style options: save the seeded net as a model
+        # file so they load the same (random) compact net.
         wpath = tmp / "compact.safetensors"
         save_model(ex.net, wpath)
         spec = {
@@ -193,7 +186,12 @@ def main() -> None:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--max-keypoints", type=int, default=2048)
-    ap.add_argument("--only", nargs="*", default=None, help="compact | vgg | sift")
+    ap.add_argument(
+        "--only",
+        nargs="*",
+        default=None,
+        help="compact | vgg | sift; none given: no table (with --dask)",
+    )
     ap.add_argument("--sizes", nargs="*", default=None, help="640 | 1600")
     ap.add_argument(
         "--dask",
@@ -201,7 +199,7 @@ def main() -> None:
         nargs="?",
         const=16,
         default=0,
-        help="also time N images on a 2-worker local Dask cluster (default 16)",
+        help="also time N images: 1 process vs a 2-worker local Dask cluster",
     )
     ap.add_argument("--json", default=None, help="write the rows as JSON")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
@@ -211,58 +209,57 @@ def main() -> None:
         return
     rows = []
     load = os.getloadavg()[0]
-    for title, model, ms, sizes in CONFIGS:
-        if args.only and model not in args.only:
+    for title, model, ms in CONFIGS:
+        if args.only is not None and model not in args.only:
             continue
-        for size in sizes:
-            if args.sizes and size not in args.sizes:
-                continue
-            n = args.images if not (model == "vgg" and ms and size == "1600") else 1
+        for size in args.sizes or list(SIZES):
+            heavy = model == "vgg" and size == "1600"
+            n = 1 if heavy and ms else args.images
             cfg = {
                 "model": model,
                 "multiscale": ms,
                 "size": size,
                 "images": n,
+                "heavy": heavy,
                 "device": args.device,
                 "threads": args.threads,
                 "max_keypoints": args.max_keypoints,
             }
-            out = subprocess.run(
-                [sys.executable, __file__, "--child", json.dumps(cfg)],
-                capture_output=True,
-                text=True,
-            )
+            cmd = [sys.executable, __file__, "--child", json.dumps(cfg)]
+            out = subprocess.run(cmd, capture_output=True, text=True)
             line = [ln for ln in out.stdout.splitlines() if ln.startswith("RESULT ")]
             if out.returncode or not line:
                 print(f"{title} @ {size}: failed\n{out.stderr[-2000:]}", file=sys.stderr)
                 continue
-            r = json.loads(line[0][7:]) | {
-                "config": title,
-                "size": "×".join(map(str, SIZES[size])),
-                "images": n,
-            }
+            wh = "×".join(map(str, SIZES[size]))
+            r = json.loads(line[0][7:]) | {"config": title, "size": wh, "images": n}
             rows.append(r)
-            print(f"done: {title} @ {r['size']}: {r['img_per_s']:.2f} img/s", file=sys.stderr)
-    print(
-        f"\n{args.device}, {args.threads} torch threads, top {args.max_keypoints} keypoints, "
-        f"load average {load:.1f} at start (the CPU is shared)\n"
-    )
-    print(
-        "| extractor | image | timed images | img/s | keypoints | pairs/s MNN | "
-        "pairs/s MNN+F | peak RSS MB |" + (" peak GPU MB |" if args.device == "cuda" else "")
-    )
-    print("|---|---|---|---|---|---|---|---|" + ("---|" if args.device == "cuda" else ""))
-    for r in rows:
-        gpu = f" {r['peak_gpu_mb']:.0f} |" if args.device == "cuda" else ""
+            print(f"done: {title} @ {wh}: {r['img_per_s']:.2f} img/s", file=sys.stderr)
+    gpu = args.device == "cuda"
+    if rows:
         print(
-            f"| {r['config']} | {r['size']} | {r['images']} | {r['img_per_s']:.2f} | "
-            f"{r['keypoints']:.0f} | {r['pairs_per_s_mnn']:.1f} | {r['pairs_per_s_F']:.1f} | "
-            f"{r['peak_rss_mb']:.0f} |{gpu}"
+            f"\n{args.device}, {args.threads} torch threads, top {args.max_keypoints} keypoints "
+            f"per head, load average {load:.1f} at start (the CPU is shared)\n"
         )
+        print(
+            "| extractor | image | timed images | img/s | keypoints | pairs/s MNN | "
+            "pairs/s MNN+F | peak RSS MB |" + (" peak GPU MB |" if gpu else "")
+        )
+        print("|---|---|---|---|---|---|---|---|" + ("---|" if gpu else ""))
+        for r in rows:
+            g = f" {r['peak_gpu_mb']:.0f} |" if gpu else ""
+            print(
+                f"| {r['config']} | {r['size']} | {r['images']} | {r['img_per_s']:.2f} | "
+                f"{r['keypoints']:.0f} | {r['pairs_per_s_mnn']:.1f} | "
+                f"{r['pairs_per_s_F']:.1f} | {r['peak_rss_mb']:.0f} |{g}"
+            )
     if args.dask:
         drows = dask_vs_single(args.dask, args.threads)
-        print(f"\nCompact net, {args.dask} images 640×480: single process vs Dask\n")
-        print("| run | wall s (incl. start-up) | extraction s | img/s |")
+        print(
+            f"\nCompact net, {args.dask} images 640×480, load average "
+            f"{os.getloadavg()[0]:.1f}: single process vs Dask\n"
+        )
+        print("| run | wall s (incl. start-up) | extraction s | img/s (extraction) |")
         print("|---|---|---|---|")
         for r in drows:
             print(f"| {r['run']} | {r['wall_s']:.1f} | {r['work_s']:.1f} | {r['img_per_s']:.2f} |")

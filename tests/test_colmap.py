@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from argparse import Namespace
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +15,7 @@ from rord.pairs import sequential
 from rord.store import extract_to_store, extractor_meta, list_images, match_to_store
 
 pycolmap = pytest.importorskip("pycolmap")
-from rord.colmap import export_colmap, parse_camera, reconstruct  # noqa: E402
+from rord.colmap import cmd_colmap, export_colmap, parse_camera, reconstruct  # noqa: E402
 
 torch.set_num_threads(1)
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -32,7 +33,7 @@ def test_parse_camera(tmp_path):
         parse_camera("1 2")
 
 
-def test_reconstruction_of_ten_freiburg_frames(tmp_path):
+def test_reconstruction_of_ten_freiburg_frames(tmp_path, capsys):
     """10 TUM fr3 frames (~1 s apart) → SIFT store → sequential pairs → COLMAP mapper."""
     root, names = list_images(FREIBURG)
     assert len(names) == 10
@@ -63,4 +64,20 @@ def test_reconstruction_of_ten_freiburg_frames(tmp_path):
     assert best["registered_images"] >= 9
     assert best["points3D"] > 300
     assert best["mean_reprojection_error"] < 1.5
-    assert (tmp_path / "sparse" / "0").is_dir()
+    rec = pycolmap.Reconstruction(str(tmp_path / "sparse" / str(best["model"])))
+    assert rec.num_reg_images() == best["registered_images"]
+    # the same through `rord colmap` (one shared camera, COLMAP's default intrinsics prior)
+    args = Namespace(
+        features=str(feats),
+        matches=str(matches),
+        database=str(db),
+        camera=None,
+        single_camera=True,
+        no_verify=False,
+        reconstruct=str(tmp_path / "cli"),
+        images=str(root),
+    )
+    assert cmd_colmap(args) == 0
+    out = capsys.readouterr().out
+    assert "10 images, 24 matched pairs" in out and "model 0:" in out
+    assert (tmp_path / "cli" / "0").is_dir()

@@ -443,9 +443,16 @@ def test_one_writer_per_store(images, tmp_path):
     stale.write_bytes(b"half a file")
     with store_lock(out):
         with pytest.raises(RordError, match="another rord process"):
-            extract_to_store(ex, root, names[:1], out, extractor_meta(ex, "sift", None, False),
-                             show_progress=False)
+            extract_to_store(
+                ex,
+                root,
+                names[:1],
+                out,
+                extractor_meta(ex, "sift", None, False),
+                show_progress=False,
+            )
     assert not stale.exists()
-    extract_to_store(ex, root, names[:1], out, extractor_meta(ex, "sift", None, False),
-                     show_progress=False)
+    extract_to_store(
+        ex, root, names[:1], out, extractor_meta(ex, "sift", None, False), show_progress=False
+    )
     assert out.is_file()

@@ -29,6 +29,7 @@ from rord.errors import RordError
 from rord.store import (
     extract_names,
     extractor_meta,
+    list_items,
     match_conf,
     match_names,
     merge_parts,
@@ -109,14 +110,39 @@ def meta_task(spec: dict, fp16: bool) -> dict:
     return extractor_meta(_extractor(spec), spec["model"], spec["weights"], fp16)
 
 
+def _items_of_part(out: Path, part: str, kind: str) -> set[str] | None:
+    path = parts_dir(out) / part
+    if not path.exists():
+        return None
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        return set(list_items(f, kind))
+
+
+def _check_merged(added: int, results: list[dict], out: Path) -> None:
+    expected = sum(r["n"] for r in results)
+    if added < expected:
+        raise RordError(
+            f"workers reported {expected} new items but only {added} reached {out}: the workers "
+            f"must write to {parts_dir(out)} on a file system the client shares"
+        )
+
+
 def extract_task(task: dict) -> dict:
     """Extract one shard into its own part; a no-op when that part already exists (a rerun)."""
     import torch
 
     out = Path(task["out"])
     t0 = time.perf_counter()
-    if (parts_dir(out) / task["part"]).exists():
-        return {"part": task["part"], "n": len(task["names"]), "errors": [], "seconds": 0.0}
+    done = _items_of_part(out, task["part"], "features")
+    if done is not None:  # an earlier attempt finished; its worker died before it reported
+        missing = [
+            f"{n}: not extracted (an earlier attempt failed on it)"
+            for n in task["names"]
+            if n not in done
+        ]
+        return {"part": task["part"], "n": len(done), "errors": missing, "seconds": 0.0}
     torch.set_num_threads(_worker_threads())
     ex = _extractor(task["spec"])
     meta = extractor_meta(ex, task["spec"]["model"], task["spec"]["weights"], task["meta"]["fp16"])
@@ -133,8 +159,9 @@ def match_task(task: dict) -> dict:
 
     out = Path(task["out"])
     t0 = time.perf_counter()
-    if (parts_dir(out) / task["part"]).exists():
-        return {"part": task["part"], "n": len(task["pairs"]), "loads": 0, "seconds": 0.0}
+    done = _items_of_part(out, task["part"], "matches")
+    if done is not None:
+        return {"part": task["part"], "n": len(done), "loads": 0, "seconds": 0.0}
     torch.set_num_threads(_worker_threads())
     pairs = [tuple(p) for p in task["pairs"]]
     stats = match_names(
@@ -220,7 +247,7 @@ def extract_distributed(
         results = _run(client, extract_task, tasks, "extract", on_done)
         seconds = time.perf_counter() - t0
         stack.close()  # a local cluster's memory back before the merge
-        merge_parts(out, meta)
+        _check_merged(merge_parts(out, meta), results, out)
     errors = [e for r in results for e in r["errors"]]
     return {
         "new": sum(r["n"] for r in results),
@@ -270,7 +297,7 @@ def match_distributed(
         results = _run(client, match_task, tasks, "match", on_done)
         seconds = time.perf_counter() - t0
         stack.close()
-        merge_parts(out, meta)
+        _check_merged(merge_parts(out, meta), results, out)
     return {
         "new": sum(r["n"] for r in results),
         "skipped": skipped,

@@ -965,14 +965,23 @@ def _check_h5(path: str | None, flag: str) -> Path:
 
 
 def set_threads() -> int:
-    """Torch threads = the cores this process may use: the loader mostly waits on the GPU/CPU
-    net (decoding is ~5 % of the work), so taking a core from torch for it would cost more."""
+    """Torch threads = the cores not already busy (OMP_NUM_THREADS, if set, wins).
+
+    OpenMP threads that share a core with other work wait at every barrier: on the 2-core
+    machine with a training run beside it, 2 threads extracted 4.6× slower than 1 (16 images,
+    ``benchmarks/throughput.py --only --dask``). The loader process is not counted: decoding is
+    ~5 % of a dense net's work.
+    """
     import torch
 
+    if os.environ.get("OMP_NUM_THREADS"):
+        return torch.get_num_threads()
     n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     n = max(1, n or 1)
-    torch.set_num_threads(n)
-    return n
+    busy = os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
+    free = max(1, min(n, int(n - busy + 0.5)))
+    torch.set_num_threads(free)
+    return free
 
 
 def model_spec(args: Any) -> dict:
