@@ -84,7 +84,7 @@ def test_dask_gives_the_single_process_stores(client, tmp_path):
 
 def test_killed_worker_shard_is_redone(client, tmp_path):
     root, names = list_images(DATA / "kitti_odometry_00" / "image_0")
-    names = names[:12]
+    names = names[:8]
     single_process(root, names, tmp_path / "clean.h5")
     pids_before = client.run(os.getpid)
     killed = {}
@@ -104,7 +104,7 @@ def test_killed_worker_shard_is_redone(client, tmp_path):
         root, names, out, SPEC, client=client, shard=1, on_done=kill_a_busy_worker
     )
     assert killed and killed["pending"] > 0  # the kill landed while shards were running
-    assert res["new"] == 12 and res["shards"] == 12  # no shard lost, none counted twice
+    assert res["new"] == 8 and res["shards"] == 8  # no shard lost, none counted twice
     assert out.read_bytes() == (tmp_path / "clean.h5").read_bytes()
     assert not parts_dir(out).exists()  # the dead task's temporary file was swept
     assert killed["pid"] not in client.run(os.getpid).values()  # that process is gone

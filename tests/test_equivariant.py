@@ -52,7 +52,9 @@ def test_oriented_matching_recovers_a_quarter_turn():
 
     img = cv2.GaussianBlur((rng.random((161, 201)) * 255).astype(np.uint8), (0, 0), 2.0)
     img = np.repeat(img[:, :, None], 3, 2)
-    ex = DenseExtractor(trained_like_net(), {"device": "cpu", "precision": "fp32", "heads": ["rord"]})
+    ex = DenseExtractor(
+        trained_like_net(), {"device": "cpu", "precision": "fp32", "heads": ["rord"]}
+    )
     f0 = ex.extract(img)["rord"]
     f1 = ex.extract(np.ascontiguousarray(np.rot90(img, 1)))["rord"]
     assert f0.group == 4 and len(f0) > 50
@@ -68,3 +70,32 @@ def test_cyclic_shift_is_a_group_action():
     d = np.arange(24, dtype=np.float32).reshape(2, 12)
     assert np.array_equal(cyclic_shift(cyclic_shift(d, 1, 4), 3, 4), d)
     assert np.array_equal(cyclic_shift(d, 1, 4)[0, :4], [3, 0, 1, 2])
+
+
+def test_rotated_view_is_paired_by_the_matcher():
+    """A 45° view of image 1 lets the matcher absorb a 45° rotation with a net built for ±22.5°."""
+    import cv2
+
+    from rord.features import RotatedViews
+    from rord.geometry import rotation_homography, warp_points
+
+    rng = np.random.default_rng(1)
+    img = cv2.GaussianBlur((rng.random((161, 201)) * 255).astype(np.uint8), (0, 0), 2.0)
+    img = np.repeat(img[:, :, None], 3, 2)
+    H, (w, h) = rotation_homography(45, img.shape[1], img.shape[0])
+    turned = cv2.warpPerspective(img, H, (w, h))
+    base = DenseExtractor(
+        trained_like_net(), {"device": "cpu", "precision": "fp32", "heads": ["rord"]}
+    )
+    ex = RotatedViews(base, [45])
+    f0, f1 = ex.extract(img), ex.extract(turned)
+    assert set(f1) == {"rord", "rord@45"}
+    m = match_heads(f0, f1)
+    # the winning pairing uses a 45° view, and the indices point into the concatenated sets
+    assert m.info["orientation_step_deg"]["rord"] % 360 in (45, 315)
+    from rord.features import concat_heads
+
+    all1, _ = concat_heads(f1)
+    np.testing.assert_allclose(all1.xy[m.idx1], m.pts1)
+    correct = np.linalg.norm(warp_points(H, m.pts0) - m.pts1, axis=1) < 2.0
+    assert correct.mean() > 0.8

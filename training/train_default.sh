@@ -9,9 +9,12 @@ set -euo pipefail
 DATA=${DATA:-../shared/data/train_pool}
 RUNS=${RUNS:-training/runs}
 THREADS=${THREADS:-1}
+# The shipped run used a 1500-step cosine schedule and was stopped after step 1100 for CPU time
+# (then exported with `rord train --out "$RUNS/stage1" --steps 1100`); run it the same way to
+# reproduce it exactly, or let it run to 1500.
 rord train --data "$DATA" --out "$RUNS/stage1" --mode standard --train-head vanilla \
   --steps 1500 --crop 192 --batch 4 --threads "$THREADS"
 rord train --data "$DATA" --out "$RUNS/stage2" --mode rord --train-head rord \
   --freeze-backbone --copy-head-from vanilla --init "$RUNS/stage1/model.safetensors" \
-  --steps 1000 --crop 192 --batch 4 --threads "$THREADS"
+  --steps 600 --crop 192 --batch 4 --threads "$THREADS"
 cp "$RUNS/stage2/model.safetensors" src/rord/weights/rord_compact.safetensors

@@ -13,7 +13,7 @@ from pathlib import Path
 from rord.errors import RordError
 
 # Modules that add their own subcommands: each defines register_cli(subparsers).
-PLUGIN_MODULES = ["rord.register", "rord.eval.cli"]
+PLUGIN_MODULES = ["rord.register", "rord.eval.cli", "rord.pairs", "rord.colmap"]
 
 
 def _model_args(p: argparse.ArgumentParser) -> None:
@@ -88,6 +88,8 @@ def cmd_extract(args) -> int:
 
 # -- match -----------------------------------------------------------------------------------
 def cmd_match(args) -> int:
+    if args.geometry is None:
+        args.geometry = "fundamental" if args.pairs else "homography"
     if args.pairs:
         store = importlib.import_module("rord.store")
         return store.cli_match(args)
@@ -275,7 +277,10 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("image1", nargs="?")
     _model_args(m)
     m.add_argument(
-        "--geometry", default="homography", choices=["homography", "fundamental", "none"]
+        "--geometry",
+        default=None,
+        choices=["homography", "fundamental", "none"],
+        help="verification (default: homography for two images, fundamental with --pairs)",
     )
     m.add_argument("--threshold", type=float, default=3.0, help="RANSAC inlier threshold (px)")
     m.add_argument(

@@ -49,6 +49,17 @@ def default_workers() -> int:
     return max(1, n or 1)
 
 
+def check_scheduler(scheduler: str | None, workers: int | None) -> None:
+    """Fail on bad options before anything is started or written."""
+    if workers is not None and workers < 1:
+        raise RordError(f"--workers must be at least 1 (got {workers})")
+    schemes = ("tcp://", "tls://", "ws://", "wss://", "inproc://")
+    if scheduler not in (None, "local") and not scheduler.startswith(schemes):
+        raise RordError(
+            f"--scheduler must be 'local' or an address like tcp://host:8786: {scheduler}"
+        )
+
+
 @contextlib.contextmanager
 def get_client(scheduler: str | None = None, workers: int | None = None) -> Iterator[Any]:
     """A client for ``scheduler`` ('tcp://host:port'), or a local cluster ('local' / None)."""
@@ -58,8 +69,7 @@ def get_client(scheduler: str | None = None, workers: int | None = None) -> Iter
         raise RordError(
             "--scheduler/--workers need dask: pip install 'distributed>=2024.1'"
         ) from None
-    if workers is not None and workers < 1:
-        raise RordError(f"--workers must be at least 1 (got {workers})")
+    check_scheduler(scheduler, workers)
     if scheduler in (None, "local"):
         cluster = LocalCluster(
             n_workers=workers or default_workers(),
@@ -74,10 +84,6 @@ def get_client(scheduler: str | None = None, workers: int | None = None) -> Iter
         finally:
             cluster.close()
         return
-    if not scheduler.startswith(("tcp://", "tls://", "ws://", "wss://", "inproc://")):
-        raise RordError(
-            f"--scheduler must be 'local' or an address like tcp://host:8786: {scheduler}"
-        )
     try:
         client = Client(scheduler, timeout="20s")
     except (OSError, TimeoutError) as e:
@@ -221,6 +227,8 @@ def extract_distributed(
     client)`` is called as each shard finishes (progress, tests).
     """
     out = Path(out).absolute()
+    if client is None:
+        check_scheduler(scheduler, workers)
     with store_lock(out), contextlib.ExitStack() as stack:
         if client is None:
             client = stack.enter_context(get_client(scheduler, workers))
@@ -273,6 +281,10 @@ def match_distributed(
     """Matching sharded over Dask workers; each shard reads its images' features once."""
     features, out = Path(features).absolute(), Path(out).absolute()
     conf = match_conf(conf)
+    if client is None:
+        check_scheduler(scheduler, workers)
+    if not features.is_file():
+        raise RordError(f"feature store not found: {features}")
     with store_lock(out), contextlib.ExitStack() as stack:
         meta, todo, skipped = plan_matching(features, pairs, out, conf)
         if client is None:

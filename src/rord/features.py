@@ -312,3 +312,47 @@ class OpenCVExtractor:
             feats = Features(kp, sc, d, (w, h))
         self.timings["extract"] = time.perf_counter() - t0
         return {self.kind: feats}
+
+
+class RotatedViews:
+    """Adds features extracted from copies of the image turned by the given angles (e.g. 45°).
+
+    Keypoints are mapped back to the original image; the sets are named ``head@angle`` and the
+    matcher pairs them with the other image's upright sets. With a 90°-equivariant network, one
+    45° view halves the largest rotation a head has to absorb (45° → 22.5°), at twice the cost.
+    """
+
+    def __init__(self, base, angles: list[float], border: float = 8.0) -> None:
+        self.base = base
+        self.angles = [a for a in angles if a % 360]
+        self.border = border
+        self.heads = list(base.heads) + [f"{h}@{int(a)}" for a in self.angles for h in base.heads]
+        self.timings: dict[str, float] = {}
+
+    def extract(self, image: np.ndarray) -> dict[str, Features]:
+        from rord.geometry import rotation_homography, warp_points
+
+        t0 = time.perf_counter()
+        rgb = to_rgb_uint8(image)
+        h, w = rgb.shape[:2]
+        out = dict(self.base.extract(rgb))
+        for a in self.angles:
+            H, (nw, nh) = rotation_homography(a, w, h)
+            turned = cv2.warpPerspective(rgb, H, (nw, nh), flags=cv2.INTER_LINEAR)
+            Hinv = np.linalg.inv(H)
+            for name, f in self.base.extract(turned).items():
+                xy = warp_points(Hinv, f.xy)
+                b = self.border
+                ok = np.all(np.isfinite(xy), 1)
+                ok &= (
+                    (xy[:, 0] >= b)
+                    & (xy[:, 0] <= w - 1 - b)
+                    & (xy[:, 1] >= b)
+                    & (xy[:, 1] <= h - 1 - b)
+                )
+                kp = np.concatenate([xy[ok], f.keypoints[ok, 2:]], 1)
+                out[f"{name}@{int(a)}"] = Features(
+                    kp, f.scores[ok], f.descriptors[ok], (w, h), f.group
+                )
+        self.timings["extract"] = time.perf_counter() - t0
+        return out

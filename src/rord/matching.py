@@ -66,11 +66,13 @@ def mutual_nn(
     Returns (idx0, idx1, distance). Optional Lowe ratio test on distances and a distance cap.
     Works on numpy arrays or CPU/GPU tensors.
     """
-    a = torch.as_tensor(d0, dtype=torch.float32)
-    b = torch.as_tensor(d1, dtype=torch.float32).to(a.device)
-    if a.shape[0] == 0 or b.shape[0] == 0 or a.shape[1] != b.shape[1]:
+    if d0.shape[0] == 0 or d1.shape[0] == 0 or d0.shape[1] != d1.shape[1]:
         z = np.zeros(0, np.int64)
         return z, z.copy(), np.zeros(0, np.float32)
+    if isinstance(d0, np.ndarray) and isinstance(d1, np.ndarray):
+        return _mutual_nn_numpy(d0, d1, ratio, max_distance)
+    a = torch.as_tensor(d0, dtype=torch.float32)
+    b = torch.as_tensor(d1, dtype=torch.float32).to(a.device)
     sim = a @ b.t()
     nn01 = sim.argmax(dim=1)
     nn10 = sim.argmax(dim=0)
@@ -86,6 +88,25 @@ def mutual_nn(
         keep = keep & (dist <= max_distance)
     i0 = ids0[keep]
     return i0.cpu().numpy(), nn01[keep].cpu().numpy(), dist[keep].cpu().numpy().astype(np.float32)
+
+
+def _mutual_nn_numpy(
+    d0: np.ndarray, d1: np.ndarray, ratio: float | None, max_distance: float | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The same on CPU arrays: numpy's argmax is ~10× faster than torch's here."""
+    sim = np.asarray(d0, np.float32) @ np.asarray(d1, np.float32).T
+    nn01 = sim.argmax(axis=1)
+    nn10 = sim.argmax(axis=0)
+    ids0 = np.arange(len(d0))
+    keep = nn10[nn01] == ids0
+    dist = np.sqrt(np.clip(2 - 2 * sim[ids0, nn01], 0, None))
+    if ratio is not None and sim.shape[1] > 1:
+        top2 = -np.partition(-sim, 1, axis=1)[:, :2]
+        d2 = np.sqrt(np.clip(2 - 2 * top2, 0, None))
+        keep &= d2[:, 0] < ratio * d2[:, 1]
+    if max_distance is not None:
+        keep &= dist <= max_distance
+    return ids0[keep], nn01[keep], dist[keep].astype(np.float32)
 
 
 def cyclic_shift(d: np.ndarray, k: int, group: int) -> np.ndarray:
@@ -122,26 +143,41 @@ def match_heads(
     pixel pair found by two heads, within 1 px) are merged first.
     """
     conf = merge_conf(ENSEMBLE_CONF, conf)
-    heads = [h for h in f0 if h in f1]
+    heads = [h for h in f0 if h in f1 and VIEW_SEP not in h]
+    off0, off1 = _offsets(f0), _offsets(f1)
     parts = []
     orientation: dict[str, int] = {}
-    off0 = off1 = 0
     for hi, h in enumerate(heads):
-        a, b = f0[h], f1[h]
-        if a.group > 1 and a.group == b.group:
-            i0, i1, dist, k = mutual_nn_oriented(
-                a.descriptors, b.descriptors, a.group, conf["ratio"], conf["max_distance"]
-            )
-            orientation[h] = k * 360 // a.group
-        else:
-            i0, i1, dist = mutual_nn(
-                a.descriptors, b.descriptors, conf["ratio"], conf["max_distance"]
-            )
+        # a head's features may come with extra views (the image turned by 45°, see
+        # rord.features.RotatedViews); the view pairing with the most matches wins
+        best = None
+        for n0, n1 in _view_pairs(h, f0, f1):
+            a, b = f0[n0], f1[n1]
+            if a.group > 1 and a.group == b.group:
+                i0, i1, dist, k = mutual_nn_oriented(
+                    a.descriptors, b.descriptors, a.group, conf["ratio"], conf["max_distance"]
+                )
+            else:
+                (i0, i1, dist), k = (
+                    mutual_nn(a.descriptors, b.descriptors, conf["ratio"], conf["max_distance"]),
+                    0,
+                )
+            if best is None or len(i0) > len(best[2]):
+                best = (n0, n1, i0, i1, dist, k * 360 // max(a.group, 1))
+        n0, n1, i0, i1, dist, angle = best
+        if f0[h].group > 1 or n0 != h or n1 != h:
+            orientation[h] = angle + _view_angle(n1) - _view_angle(n0)
+        a, b = f0[n0], f1[n1]
         parts.append(
-            Matches(a.xy[i0], b.xy[i1], i0 + off0, i1 + off1, dist, np.full(len(i0), hi, np.int64))
+            Matches(
+                a.xy[i0],
+                b.xy[i1],
+                i0 + off0[n0],
+                i1 + off1[n1],
+                dist,
+                np.full(len(i0), hi, np.int64),
+            )
         )
-        off0 += len(a)
-        off1 += len(b)
     if not parts:
         return Matches.empty()
     m = Matches(
@@ -162,6 +198,33 @@ def match_heads(
     if orientation:
         m.info["orientation_step_deg"] = orientation
     return m
+
+
+VIEW_SEP = "@"
+
+
+def _view_angle(name: str) -> int:
+    return int(name.split(VIEW_SEP)[1]) if VIEW_SEP in name else 0
+
+
+def _view_pairs(h: str, f0: dict, f1: dict) -> list[tuple[str, str]]:
+    pairs = [(h, h)]
+    for n in f1:
+        if n.startswith(h + VIEW_SEP):
+            pairs.append((h, n))
+    for n in f0:
+        if n.startswith(h + VIEW_SEP):
+            pairs.append((n, h))
+    return pairs
+
+
+def _offsets(feats: dict[str, Features]) -> dict[str, int]:
+    """Start of each named set in the concatenation of all sets (rord.features.concat_heads)."""
+    out, total = {}, 0
+    for name, f in feats.items():
+        out[name] = total
+        total += len(f)
+    return out
 
 
 ENSEMBLE_CONF = {"ratio": None, "max_distance": None, "keep_fraction": 0.5, "dedup": True}

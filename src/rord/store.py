@@ -535,9 +535,12 @@ def _loader_init(_: int) -> None:
 
 
 def default_loader_workers(n_images: int) -> int:
-    """One decoding process on small machines (decoding is ~5 % of a dense net's cost); none for
-    a few images, where starting it (~1-2 s: it imports torch) costs more than it saves."""
-    if n_images < 16:
+    """Decoding processes: one on small machines, up to 4 on big ones (a GPU net outruns one).
+
+    None below 100 images: starting one takes 1-5 s (it imports torch; 2 shared cores) and saves
+    one decode per image (~10 ms for a 640×480 PNG, ~50 ms at 1600 px).
+    """
+    if n_images < 100:
         return 0
     ncpu = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     return 1 if (ncpu or 1) <= 4 else min(4, (ncpu or 1) // 4)
@@ -943,6 +946,8 @@ def match_to_store(
 
     features, out = Path(features), Path(out)
     conf = match_conf(conf)
+    if not features.is_file():
+        raise RordError(f"feature store not found: {features}")
     with store_lock(out):
         meta, todo, skipped = plan_matching(features, pairs, out, conf)
         t0 = time.perf_counter()

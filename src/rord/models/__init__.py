@@ -154,7 +154,14 @@ def load_model(
             raise RordError(f"{path} has no head(s) {missing} needed by model '{name}'")
         conf.setdefault("heads", list(spec.heads))
         conf.setdefault("max_keypoints", 2048)
-        return DenseExtractor(net, conf)
+        # 90°-equivariant nets get one extra view turned by 45° unless told otherwise
+        views = conf.pop("views", [45] if getattr(net, "group", 1) == 4 else [])
+        ex = DenseExtractor(net, conf)
+        if views:
+            from rord.features import RotatedViews
+
+            return RotatedViews(ex, views)
+        return ex
     # user-supplied original VGG16 checkpoints
     from rord.models.weights import load_d2net_vgg
 
