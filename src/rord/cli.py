@@ -219,6 +219,7 @@ def cmd_train(args) -> int:
         k: v
         for k, v in {
             "data": args.data,
+            "megadepth": args.megadepth,
             "out": args.out,
             "arch": args.arch,
             "mode": args.mode,
@@ -327,6 +328,11 @@ def build_parser() -> argparse.ArgumentParser:
         "train", help="train or fine-tune the compact model (resumes an existing run)"
     )
     t.add_argument("--data", action="append", default=None, help="image folder (repeatable)")
+    t.add_argument(
+        "--megadepth",
+        default=None,
+        help="D2-Net MegaDepth root (scene_info/*.npz): depth/pose pairs",
+    )
     t.add_argument("--out", required=True, help="run folder (checkpoints, log, model)")
     t.add_argument("--mode", choices=["standard", "rord", "rot45", "combined"], default=None)
     t.add_argument("--arch", choices=["compact", "c4"], default=None)

@@ -14,6 +14,7 @@ import torch
 import torch.nn.functional as F
 
 from rord.geometry import warp_points
+from rord.train.megadepth import correspondences_from_points
 
 
 def soft_detection_scores(fmap: torch.Tensor, window: int = 3) -> torch.Tensor:
@@ -70,7 +71,7 @@ def _hardest_negative(
 def d2_loss(
     fa: torch.Tensor,
     fb: torch.Tensor,
-    Hs: list[np.ndarray],
+    Hs: list[np.ndarray | tuple[np.ndarray, np.ndarray]],
     stride: int,
     offset: float,
     rng: np.random.Generator,
@@ -78,13 +79,19 @@ def d2_loss(
     safe_radius: int = 4,
     max_corr: int = 1024,
 ) -> tuple[torch.Tensor, dict]:
-    """Mean over the batch of D2-Net's score-weighted margin loss. fa, fb: B×C×h×w."""
+    """Mean over the batch of D2-Net's score-weighted margin loss. fa, fb: B×C×h×w.
+
+    Each entry of ``Hs`` is a 3×3 homography a→b or, for depth/pose pairs, (pts_a, pts_b).
+    """
     sa, sb = soft_detection_scores(fa), soft_detection_scores(fb)
     losses, accs = [], []
     for k, H in enumerate(Hs):
         ha, wa = fa.shape[2:]
         hb, wb = fb.shape[2:]
-        src, dst = correspondences(H, (ha, wa), (hb, wb), stride, offset)
+        if isinstance(H, tuple):
+            src, dst = correspondences_from_points(*H, (ha, wa), (hb, wb), stride, offset)
+        else:
+            src, dst = correspondences(H, (ha, wa), (hb, wb), stride, offset)
         if len(src) < 16:
             continue
         if len(src) > max_corr:

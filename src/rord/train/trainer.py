@@ -21,11 +21,15 @@ from rord.errors import RordError
 from rord.models.compact import CompactNet
 from rord.models.equivariant import EquivariantNet
 from rord.train.loss import d2_loss
+from rord.train.megadepth import MegaDepthPairs, pair_target
 from rord.train.pairs import batch_pairs, list_images, load_gray_images, make_pair
 from rord.utils import atomic_write_bytes, atomic_write_json, merge_conf
 
 TRAIN_CONF = {
     "data": [],
+    # scene-info root (D2-Net MegaDepth layout): depth/pose pairs, the whole batch, or half of it
+    # when "data" is given too
+    "megadepth": None,
     "out": "runs/default",
     "arch": "compact",  # 'compact' | 'c4' (exactly 90°-equivariant, rord.models.equivariant)
     "width": [32, 64, 128, 128],
@@ -181,12 +185,12 @@ def train(user_conf: dict, progress: bool = True, stop_at: int | None = None) ->
         conf = merge_conf(TRAIN_CONF, user_conf)
     if conf["threads"]:
         torch.set_num_threads(int(conf["threads"]))
-    if not conf["data"]:
-        raise RordError("no training data given (--data FOLDER)")
+    if not conf["data"] and not conf["megadepth"]:
+        raise RordError("no training data given (--data FOLDER or a megadepth root)")
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / "config.json", conf)
-    paths = list_images(conf["data"])
-    images = load_gray_images(paths, progress=progress)
+    depth = MegaDepthPairs(conf["megadepth"], crop=conf["crop"]) if conf["megadepth"] else None
+    images = load_gray_images(list_images(conf["data"]), progress=progress) if conf["data"] else []
     n = conf["holdout_every"]
     val_images = images[::n] if n else []
     train_images = [im for i, im in enumerate(images) if not n or i % n] or images
@@ -210,15 +214,16 @@ def train(user_conf: dict, progress: bool = True, stop_at: int | None = None) ->
     t_start = time.time()
     while step < conf["steps"]:
         set_train_mode(net, conf)
+        n_depth = 0 if depth is None else conf["batch"] // 2 if images else conf["batch"]
         pairs = batch_pairs(
             train_images,
             conf["seed"],
             step,
-            conf["batch"],
+            conf["batch"] - n_depth,
             conf["crop"],
             modes,
             conf["arch"] == "c4",
-        )
+        ) + (depth.batch(conf["seed"], step, n_depth) if n_depth else [])
         xa = _to_tensor([p.a for p in pairs])
         xb = _to_tensor([p.b for p in pairs])
         for g in opt.param_groups:
@@ -231,7 +236,7 @@ def train(user_conf: dict, progress: bool = True, stop_at: int | None = None) ->
         loss, stats = d2_loss(
             fa,
             fb,
-            [p.H for p in pairs],
+            [pair_target(p) for p in pairs],
             net.stride,
             net.offset,
             rng,
@@ -263,7 +268,7 @@ def train(user_conf: dict, progress: bool = True, stop_at: int | None = None) ->
         )
         if step % conf["ckpt_every"] == 0 or step == conf["steps"]:
             save_checkpoint(out / "checkpoint.pt", net, opt, step, conf)
-        if conf["plot_every"] and step % conf["plot_every"] == 0:
+        if conf["plot_every"] and step % conf["plot_every"] == 0 and hasattr(pairs[0], "H"):
             plot_pair(pairs[0], net, out / f"pair_{step:06d}.png")
         if stop_at is not None and step >= stop_at:
             bar.close()
