@@ -25,6 +25,8 @@ def test_default_model_recovers_rotations(real_photo, tmp_path, angle):
     assert main(["match", str(a), str(b), "--json", str(out)]) == 0  # default model
     res = json.loads(out.read_text())
     assert res["model"] == "rord-ce"
-    err = corner_error(__import__("numpy").array(res["homography"]), H, real_photo.shape[1], real_photo.shape[0])
+    err = corner_error(
+        __import__("numpy").array(res["homography"]), H, real_photo.shape[1], real_photo.shape[0]
+    )
     assert err < 3.0, f"{angle}°: corner error {err:.2f} px"
     assert res["num_inliers"] >= 30
