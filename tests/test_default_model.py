@@ -5,7 +5,7 @@ import json
 import pytest
 
 from rord.cli import main
-from rord.features import DenseExtractor
+from rord.features import DenseExtractor, RotatedViews
 from rord.geometry import corner_error
 from rord.models import BUNDLED_WEIGHTS, load_model
 
@@ -15,7 +15,10 @@ from .test_cli import rotated_pair
 def test_default_model_is_the_trained_network():
     assert BUNDLED_WEIGHTS.is_file(), "the package must ship its trained model"
     ex = load_model("rord-ce", conf={"device": "cpu"})
-    assert isinstance(ex, DenseExtractor) and ex.heads == ["vanilla", "rord"]
+    # the 90°-equivariant net, run on the image and on a 45° view of it
+    assert isinstance(ex, RotatedViews) and isinstance(ex.base, DenseExtractor)
+    assert ex.heads == ["vanilla", "rord", "vanilla@45", "rord@45"]
+    assert ex.base.group == 4
 
 
 @pytest.mark.parametrize("angle", [45, 90, 135, 180])
