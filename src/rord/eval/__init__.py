@@ -276,14 +276,16 @@ def _describe(extractor, name: str | None, weights: list[str] | None) -> dict:
         info["extractor_conf"] = {k: conf[k] for k in sorted(conf)}
     files = [Path(w) for w in (weights or [])]
     if not files and kind is None and name is not None:
-        from rord.models import BUNDLED_WEIGHTS, REGISTRY
+        from rord.models import REGISTRY
 
-        if name in REGISTRY and REGISTRY[name].source == "bundled" and BUNDLED_WEIGHTS.is_file():
-            files = [BUNDLED_WEIGHTS]
+        spec = REGISTRY.get(name)
+        if spec is not None and spec.source == "bundled" and spec.file.is_file():
+            files = [spec.file]
     info["weights"] = [
         {"path": str(f), "sha256": file_digest(f)[:16]} for f in files if f.is_file()
     ]
-    nets = [getattr(p, "net", None) for p in getattr(extractor, "parts", [extractor])]
+    parts = getattr(extractor, "parts", [getattr(extractor, "base", extractor)])
+    nets = [getattr(p, "net", None) for p in parts]
     if any(n is not None for n in nets):  # the parameters themselves, whatever file they came from
         h = hashlib.sha256()
         for n in nets:
@@ -297,6 +299,7 @@ def _describe(extractor, name: str | None, weights: list[str] | None) -> dict:
 def make_sources(args) -> list[FeatureSource]:
     """FeatureSources from the eval CLI's --methods / --weights / --features / --features-cmd."""
     from rord.models import REGISTRY
+    from rord.peers import PEERS
 
     cache = getattr(args, "cache", None)
     top_k = getattr(args, "top_k", None)
@@ -312,12 +315,15 @@ def make_sources(args) -> list[FeatureSource]:
             raise RordError(f"--weights given for '{m}', which is not in --methods")
     sources = []
     for m in methods:
-        if m not in REGISTRY:
-            raise RordError(f"unknown model '{m}' (known: {', '.join(REGISTRY)})")
+        if m not in REGISTRY and m not in PEERS:
+            known = ", ".join([*REGISTRY, *PEERS])
+            raise RordError(f"unknown model '{m}' (known: {known})")
         conf: dict = {"device": args.device}
         if args.max_keypoints is not None:
             conf["max_keypoints"] = args.max_keypoints
-        if REGISTRY[m].source != "opencv":
+        if m in PEERS:
+            conf["max_edge"] = args.max_edge
+        elif REGISTRY[m].source != "opencv":
             conf |= {"multiscale": args.multiscale, "max_edge": args.max_edge}
         sources.append(
             FeatureSource(m, weights=weights.get(m), conf=conf, cache_dir=cache, top_k=top_k)
