@@ -209,7 +209,6 @@ class DenseExtractor:
         per_head: dict[str, list] = {h: [] for h in self.heads}
         prev: dict[str, torch.Tensor] = {}
         banned: dict[str, torch.Tensor] = {}
-        h1, w1 = rgb.shape[:2]
         for level, s in enumerate(scales):
             img = rgb if s == 1.0 else _resize(rgb, s)
             hs, ws = img.shape[:2]

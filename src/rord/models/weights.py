@@ -13,7 +13,7 @@ from pathlib import Path
 
 import torch
 from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file, save
 
 from rord.errors import RordError
 from rord.models.base import DenseNet
@@ -147,12 +147,8 @@ def save_model(net: DenseNet, path: str | Path, meta: dict | None = None) -> Non
         k: (v.half() if v.is_floating_point() else v).contiguous()
         for k, v in net.state_dict().items()
     }
-    tmp = p.with_name(f".{p.name}.tmp")
-    save_file(
-        sd, str(tmp), metadata={"config": json.dumps(net.config()), "meta": json.dumps(meta or {})}
-    )
-    atomic_write_bytes(p, tmp.read_bytes())
-    tmp.unlink()
+    md = {"config": json.dumps(net.config()), "meta": json.dumps(meta or {})}
+    atomic_write_bytes(p, save(sd, metadata=md))
 
 
 def load_model_file(path: str | Path) -> tuple[DenseNet, dict]:
