@@ -160,6 +160,9 @@ class DenseExtractor:
         "device": "auto",
         "precision": "auto",  # 'fp32' | 'bf16' | 'fp16' | 'auto' (bf16 on CPU, fp16 on GPU)
         "preprocessing": None,  # default: the network's own
+        # 'd2': maxima of the feature map (D2-Net); 'dog': OpenCV's DoG detector, every head
+        # describing the same points (sharper localisation, and lets the heads vote on matches)
+        "detector": "d2",
     }
 
     def __init__(self, net: torch.nn.Module, conf: dict | None = None) -> None:
@@ -171,14 +174,20 @@ class DenseExtractor:
             from rord.models.equivariant import to_plain
 
             net = to_plain(net)  # same function, standard fast kernels
-        self.net = net.eval().to(self.device)
-        if self.device.type == "cpu":
-            self.net = self.net.to(memory_format=torch.channels_last)
+        from rord.models.base import fold_batchnorm
+
+        self.net = fold_batchnorm(net).eval().to(self.device)
         self.heads = self.conf["heads"] or list(net.head_names)
         prec = self.conf["precision"]
         if prec == "auto":
             prec = "bf16" if self.device.type == "cpu" else "fp16"
         self.precision = prec
+        # CPU bf16: the whole net in bf16 (no autocast casts between layers), channels-last
+        self.cast = torch.bfloat16 if self.device.type == "cpu" and prec == "bf16" else None
+        if self.device.type == "cpu":
+            self.net = self.net.to(memory_format=torch.channels_last)
+            if self.cast is not None:
+                self.net = self.net.to(self.cast)
         self.timings: dict[str, float] = {}
 
     # -- network -------------------------------------------------------------------------
@@ -188,7 +197,9 @@ class DenseExtractor:
             t = t.contiguous(memory_format=torch.channels_last)
         dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(self.precision)
         with torch.inference_mode():
-            if dtype is not None:
+            if self.cast is not None:
+                out = self.net(t.to(self.cast), self.heads)
+            elif dtype is not None:
                 with torch.autocast(self.device.type, dtype=dtype):
                     out = self.net(t, self.heads)
             else:
@@ -196,16 +207,61 @@ class DenseExtractor:
         # h×w×C views: channels-last memory makes this permute free
         return {k: v[0].permute(1, 2, 0) for k, v in out.items()}
 
-    # -- public --------------------------------------------------------------------------
-    def extract(self, image: np.ndarray) -> dict[str, Features]:
-        t0 = time.perf_counter()
+    def working_image(self, image: np.ndarray) -> tuple[np.ndarray, float]:
+        """uint8 RGB at the resolution the network sees (bounded by max_edge/max_sum_edges)."""
         rgb = to_rgb_uint8(image)
         h0, w0 = rgb.shape[:2]
         f = bounded_size(w0, h0, self.conf["max_edge"], self.conf["max_sum_edges"])
         if f < 1.0:
             rgb = cv2.resize(rgb, (round(w0 * f), round(h0 * f)), interpolation=cv2.INTER_AREA)
+        return rgb, f
+
+    def dense_maps(self, rgb: np.ndarray) -> dict[str, torch.Tensor]:
+        """The heads' h×w×C feature maps of one uint8 RGB image (no resizing)."""
+        x = preprocess(rgb, self.conf["preprocessing"] or self.net.preprocessing)
+        if self.pad_to:  # sides 1 mod pad_to: strided sampling commutes with 90° rotations
+            ph = (1 - x.shape[1]) % self.pad_to
+            pw = (1 - x.shape[2]) % self.pad_to
+            x = np.pad(x, ((0, 0), (0, ph), (0, pw)))
+        return self._dense(x)
+
+    def describe(self, rgb: np.ndarray, xy: np.ndarray) -> dict[str, np.ndarray]:
+        """Descriptors of every head at given pixel positions of ``rgb`` (no resizing)."""
+        maps = self.dense_maps(rgb)
+        cell = (torch.from_numpy(np.asarray(xy, np.float32).reshape(-1, 2)) - self.net.offset) / (
+            self.net.stride
+        )
+        pos = cell.flip(1).to(self.device)  # (i, j)
+        return {k: sample_descriptors(v, pos).cpu().numpy() for k, v in maps.items()}
+
+    # -- public --------------------------------------------------------------------------
+    def extract(self, image: np.ndarray) -> dict[str, Features]:
+        t0 = time.perf_counter()
+        full = to_rgb_uint8(image)
+        h0, w0 = full.shape[:2]
+        rgb, f = self.working_image(full)
+        if self.conf["detector"] == "dog":
+            out = self._extract_dog(rgb, f, (w0, h0))
+        elif self.conf["detector"] == "d2":
+            out = self._extract_d2(rgb, f, (w0, h0))
+        else:
+            raise RordError(f"unknown detector {self.conf['detector']!r} (d2 or dog)")
+        self.timings["extract"] = time.perf_counter() - t0
+        return out
+
+    def _extract_dog(self, rgb: np.ndarray, f: float, size: tuple[int, int]) -> dict:
+        """DoG keypoints (sub-pixel, scale-space) described by every head at the same points."""
+        if self.conf["multiscale"]:
+            raise RordError("multiscale extraction needs detector 'd2' (the DoG is multi-scale)")
+        gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+        xy, kp_size, response = dog_keypoints(gray, self.conf["max_keypoints"])
+        desc = self.describe(rgb, xy)
+        kp = np.concatenate([xy / f, kp_size[:, None] / f], 1)
+        return {name: Features(kp, response, desc[name], size, self.group) for name in self.heads}
+
+    def _extract_d2(self, rgb: np.ndarray, f: float, size: tuple[int, int]) -> dict:
+        w0, h0 = size
         scales = sorted(self.conf["scales"]) if self.conf["multiscale"] else [1.0]
-        mode = self.conf["preprocessing"] or self.net.preprocessing
         per_head: dict[str, list] = {h: [] for h in self.heads}
         prev: dict[str, torch.Tensor] = {}
         banned: dict[str, torch.Tensor] = {}
@@ -214,12 +270,7 @@ class DenseExtractor:
             hs, ws = img.shape[:2]
             if min(hs, ws) < 2 * self.net.stride + 1:
                 continue
-            x = preprocess(img, mode)
-            if self.pad_to:  # sides 1 mod pad_to: strided sampling commutes with 90° rotations
-                ph = (1 - x.shape[1]) % self.pad_to
-                pw = (1 - x.shape[2]) % self.pad_to
-                x = np.pad(x, ((0, 0), (0, ph), (0, pw)))
-            dense = self._dense(x)
+            dense = self.dense_maps(img)
             for name, fmap in dense.items():
                 if name in prev:  # D2-Net accumulates coarser levels into finer ones
                     up = F.interpolate(
@@ -260,8 +311,29 @@ class DenseExtractor:
                 kp, sc, de = np.zeros((0, 3)), np.zeros(0), np.zeros((0, dim))
             feats = Features(kp, sc, de, (w0, h0), self.group).top_k(self.conf["max_keypoints"])
             out[name] = feats
-        self.timings["extract"] = time.perf_counter() - t0
         return out
+
+
+def dog_keypoints(
+    gray: np.ndarray, max_keypoints: int | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Difference-of-Gaussians keypoints (OpenCV's SIFT detector): positions N×2, size N, response N.
+
+    Why: scale-space extrema with sub-pixel refinement localise to ~1 px where maxima of a stride-4
+    feature map localise to ~2–3 px. SIFT reports a point once per dominant orientation; positions
+    are deduplicated, since our descriptors carry orientation themselves.
+    """
+    sift = cv2.SIFT_create(nfeatures=max_keypoints or 0)
+    kps = sift.detect(gray, None)
+    if not kps:
+        z = np.zeros(0, np.float32)
+        return np.zeros((0, 2), np.float32), z, z.copy()
+    xy = np.array([k.pt for k in kps], np.float32)
+    _, first = np.unique(np.round(xy, 2), axis=0, return_index=True)
+    first = np.sort(first)
+    size = np.array([kps[i].size for i in first], np.float32)
+    response = np.array([kps[i].response for i in first], np.float32)
+    return xy[first], size, response
 
 
 def _resize(rgb: np.ndarray, s: float) -> np.ndarray:
@@ -318,25 +390,61 @@ class RotatedViews:
 
     Keypoints are mapped back to the original image; the sets are named ``head@angle`` and the
     matcher pairs them with the other image's upright sets. With a 90°-equivariant network, one
-    45° view halves the largest rotation a head has to absorb (45° → 22.5°), at twice the cost.
+    45° view halves the largest rotation a head has to absorb (45° → 22.5°).
+
+    With the DoG detector the turned copy is only described, at the upright keypoints, and
+    ``crop`` < 1 keeps the central part of the enlarged canvas (0.8: 64 % of its area, which
+    drops only points near the image corners, whose upright descriptors remain).
     """
 
-    def __init__(self, base, angles: list[float], border: float = 8.0) -> None:
+    def __init__(self, base, angles: list[float], border: float = 8.0, crop: float = 1.0) -> None:
+        if not 0 < crop <= 1:
+            raise ValueError("crop must be in (0, 1]")
         self.base = base
         self.angles = [a for a in angles if a % 360]
         self.border = border
+        self.crop = crop
+        self.shared = getattr(base, "conf", {}).get("detector") == "dog"
         self.heads = list(base.heads) + [f"{h}@{int(a)}" for a in self.angles for h in base.heads]
         self.timings: dict[str, float] = {}
 
+    def _view(self, angle: float, w: int, h: int) -> tuple[np.ndarray, tuple[int, int]]:
+        from rord.geometry import rotation_homography
+
+        H, (nw, nh) = rotation_homography(angle, w, h)
+        if self.crop == 1.0:
+            return H, (nw, nh)
+        cw, ch = max(1, round(nw * self.crop)), max(1, round(nh * self.crop))
+        shift = np.array([[1, 0, (cw - nw) / 2], [0, 1, (ch - nh) / 2], [0, 0, 1.0]])
+        return shift @ H, (cw, ch)
+
     def extract(self, image: np.ndarray) -> dict[str, Features]:
-        from rord.geometry import rotation_homography, warp_points
+        from rord.geometry import warp_points
 
         t0 = time.perf_counter()
         rgb = to_rgb_uint8(image)
         h, w = rgb.shape[:2]
         out = dict(self.base.extract(rgb))
+        if self.shared:
+            work, f = self.base.working_image(rgb)
+            wh, ww = work.shape[:2]
+            up = out[self.base.heads[0]]
+            for a in self.angles:
+                H, (nw, nh) = self._view(a, ww, wh)
+                turned = cv2.warpPerspective(work, H, (nw, nh), flags=cv2.INTER_LINEAR)
+                xy = warp_points(H, up.xy * f)
+                b = self.border
+                ok = (xy[:, 0] >= b) & (xy[:, 0] <= nw - 1 - b)
+                ok &= (xy[:, 1] >= b) & (xy[:, 1] <= nh - 1 - b)
+                desc = self.base.describe(turned, xy[ok])
+                for name in self.base.heads:
+                    out[f"{name}@{int(a)}"] = Features(
+                        up.keypoints[ok], up.scores[ok], desc[name], (w, h), up.group
+                    )
+            self.timings["extract"] = time.perf_counter() - t0
+            return out
         for a in self.angles:
-            H, (nw, nh) = rotation_homography(a, w, h)
+            H, (nw, nh) = self._view(a, w, h)
             turned = cv2.warpPerspective(rgb, H, (nw, nh), flags=cv2.INTER_LINEAR)
             Hinv = np.linalg.inv(H)
             for name, f in self.base.extract(turned).items():

@@ -141,9 +141,24 @@ def match_heads(
     Ensemble rule 'distance' (the paper's): pool every head's MNN matches and keep the
     ``keep_fraction`` with the lowest descriptor distance. Duplicate correspondences (the same
     pixel pair found by two heads, within 1 px) are merged first.
+    Rule 'consensus' (heads that describe the same keypoints): each head's MNN matches pass a
+    ratio test (``consensus_ratio``) and a match is kept when at least two heads found it.
+    'auto' picks consensus when the heads share keypoints, else the paper's rule.
     """
     conf = merge_conf(ENSEMBLE_CONF, conf)
     heads = [h for h in f0 if h in f1 and VIEW_SEP not in h]
+    rule = conf["rule"]
+    if rule == "auto":
+        rule = (
+            "consensus"
+            if len(heads) > 1 and _shared(f0, heads) and _shared(f1, heads)
+            else "distance"
+        )
+    if rule not in ("distance", "consensus"):
+        from rord.errors import RordError
+
+        raise RordError(f"unknown ensemble rule '{rule}' (auto, distance or consensus)")
+    ratio = conf["consensus_ratio"] if rule == "consensus" and len(heads) > 1 else conf["ratio"]
     off0, off1 = _offsets(f0), _offsets(f1)
     parts = []
     orientation: dict[str, int] = {}
@@ -155,11 +170,11 @@ def match_heads(
             a, b = f0[n0], f1[n1]
             if a.group > 1 and a.group == b.group:
                 i0, i1, dist, k = mutual_nn_oriented(
-                    a.descriptors, b.descriptors, a.group, conf["ratio"], conf["max_distance"]
+                    a.descriptors, b.descriptors, a.group, ratio, conf["max_distance"]
                 )
             else:
                 (i0, i1, dist), k = (
-                    mutual_nn(a.descriptors, b.descriptors, conf["ratio"], conf["max_distance"]),
+                    mutual_nn(a.descriptors, b.descriptors, ratio, conf["max_distance"]),
                     0,
                 )
             if best is None or len(i0) > len(best[2]):
@@ -186,7 +201,14 @@ def match_heads(
             for k in ("pts0", "pts1", "idx0", "idx1", "distance", "head")
         ]
     )
-    if len(heads) > 1 and len(m) > 0:
+    if rule == "consensus" and len(m) > 0:
+        m = m.subset(np.argsort(m.distance, kind="stable"))
+        key = np.ascontiguousarray(np.concatenate([m.pts0, m.pts1], 1).astype(np.float32))
+        _, first, votes = np.unique(
+            key.view(np.dtype((np.void, 16))).ravel(), return_index=True, return_counts=True
+        )
+        m = m.subset(np.sort(first[votes >= 2]))  # the lowest-distance record of each
+    elif len(heads) > 1 and len(m) > 0:
         m = m.subset(np.argsort(m.distance, kind="stable"))
         if conf["dedup"]:
             key = np.round(np.concatenate([m.pts0, m.pts1], 1)).astype(np.int64)
@@ -195,6 +217,7 @@ def match_heads(
         n_keep = int(np.ceil(conf["keep_fraction"] * len(m)))
         m = m.subset(np.arange(n_keep))
     m.info["heads"] = heads
+    m.info["ensemble_rule"] = rule if len(heads) > 1 else "none"
     if orientation:
         m.info["orientation_step_deg"] = orientation
     return m
@@ -218,6 +241,12 @@ def _view_pairs(h: str, f0: dict, f1: dict) -> list[tuple[str, str]]:
     return pairs
 
 
+def _shared(feats: dict[str, Features], heads: list[str]) -> bool:
+    """Whether all heads describe the same keypoints (a shared detector)."""
+    ref = feats[heads[0]].keypoints
+    return all(np.array_equal(feats[h].keypoints, ref) for h in heads[1:])
+
+
 def _offsets(feats: dict[str, Features]) -> dict[str, int]:
     """Start of each named set in the concatenation of all sets (rord.features.concat_heads)."""
     out, total = {}, 0
@@ -227,7 +256,14 @@ def _offsets(feats: dict[str, Features]) -> dict[str, int]:
     return out
 
 
-ENSEMBLE_CONF = {"ratio": None, "max_distance": None, "keep_fraction": 0.5, "dedup": True}
+ENSEMBLE_CONF = {
+    "rule": "auto",  # 'distance' (the paper's), 'consensus', 'auto' (see match_heads)
+    "ratio": None,
+    "max_distance": None,
+    "keep_fraction": 0.5,  # rule 'distance'
+    "dedup": True,  # rule 'distance'
+    "consensus_ratio": 0.95,  # rule 'consensus': each head's ratio test
+}
 
 VERIFY_CONF = {"geometry": "homography", "threshold": 3.0, "confidence": 0.999, "max_iters": 10000}
 MIN_MATCHES = {"homography": 4, "fundamental": 8, "none": 0}

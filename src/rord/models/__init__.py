@@ -27,11 +27,17 @@ class ModelSpec:
     source: str  # 'bundled' | 'user' | 'opencv'
     heads: tuple[str, ...]
     file: Path | None = None  # bundled weights
+    extraction: tuple = ()  # extractor defaults, (key, value) pairs (user options override)
 
     @property
     def n_weights(self) -> int:
         return len(self.heads) if self.source == "user" else 0
 
+
+# the default model's extraction: DoG keypoints described by both heads, upright and turned by 45°
+DOG = (("detector", "dog"), ("views", (45,)), ("view_crop", 0.8))
+# how the default model extracted before the DoG detector (D2 maxima, full 45° canvas)
+D2_VIEWS = (("detector", "d2"), ("views", (45,)), ("view_crop", 1.0))
 
 REGISTRY: dict[str, ModelSpec] = {
     s.name: s
@@ -42,16 +48,31 @@ REGISTRY: dict[str, ModelSpec] = {
             "bundled",
             ("vanilla",),
             BUNDLED_WEIGHTS,
+            DOG,
         ),
         ModelSpec(
-            "rord", "default model, rotation-robust head", "bundled", ("rord",), BUNDLED_WEIGHTS
+            "rord",
+            "default model, rotation-robust head",
+            "bundled",
+            ("rord",),
+            BUNDLED_WEIGHTS,
+            DOG,
         ),
         ModelSpec(
             "rord-ce",
-            "default model, correspondence ensemble of both heads",
+            "default model, correspondence ensemble of both heads (consensus rule)",
             "bundled",
             ("vanilla", "rord"),
             BUNDLED_WEIGHTS,
+            DOG,
+        ),
+        ModelSpec(
+            "rord-ce-d2",
+            "default network with D2 detection (the previous default: feature-map maxima)",
+            "bundled",
+            ("vanilla", "rord"),
+            BUNDLED_WEIGHTS,
+            D2_VIEWS,
         ),
         ModelSpec(
             "vanilla-compact",
@@ -152,15 +173,17 @@ def load_model(
         missing = [h for h in spec.heads if h not in net.heads]
         if missing:
             raise RordError(f"{path} has no head(s) {missing} needed by model '{name}'")
+        conf = dict(spec.extraction) | conf
         conf.setdefault("heads", list(spec.heads))
         conf.setdefault("max_keypoints", 2048)
         # 90°-equivariant nets get one extra view turned by 45° unless told otherwise
-        views = conf.pop("views", [45] if getattr(net, "group", 1) == 4 else [])
+        views = list(conf.pop("views", [45] if getattr(net, "group", 1) == 4 else []))
+        crop = conf.pop("view_crop", 1.0)
         ex = DenseExtractor(net, conf)
         if views:
             from rord.features import RotatedViews
 
-            return RotatedViews(ex, views)
+            return RotatedViews(ex, views, crop=crop)
         return ex
     # user-supplied original VGG16 checkpoints
     from rord.models.weights import load_d2net_vgg

@@ -34,3 +34,41 @@ class DenseNet(nn.Module):
     def config(self) -> dict:
         """What is needed to rebuild this network (saved next to exported weights)."""
         raise NotImplementedError
+
+
+def fold_batchnorm(net: nn.Module) -> nn.Module:
+    """A copy with every Conv2d → BatchNorm2d pair of a Sequential merged into one biased conv.
+
+    Inference only (uses the running statistics). Saves the normalisation pass, and under bf16 the
+    casts to fp32 and back that batch norm costs on CPU.
+    """
+    import copy
+
+    if not any(isinstance(m, nn.BatchNorm2d) for m in net.modules()):
+        return net
+    net = copy.deepcopy(net).eval()
+    for module in net.modules():
+        if not isinstance(module, nn.Sequential):
+            continue
+        names = list(module._modules)
+        for a, b in zip(names, names[1:]):
+            conv, bn = module._modules[a], module._modules[b]
+            if not (isinstance(conv, nn.Conv2d) and isinstance(bn, nn.BatchNorm2d)):
+                continue
+            scale = bn.weight.detach() / torch.sqrt(bn.running_var + bn.eps)
+            fused = nn.Conv2d(
+                conv.in_channels,
+                conv.out_channels,
+                conv.kernel_size,
+                conv.stride,
+                conv.padding,
+                conv.dilation,
+                conv.groups,
+                bias=True,
+            )
+            fused.weight.data.copy_(conv.weight.detach() * scale[:, None, None, None])
+            bias = conv.bias.detach() if conv.bias is not None else torch.zeros_like(scale)
+            fused.bias.data.copy_((bias - bn.running_mean) * scale + bn.bias.detach())
+            module._modules[a] = fused
+            module._modules[b] = nn.Identity()
+    return net
