@@ -109,7 +109,7 @@ def cmd_match(args) -> int:
         ex,
         geometry=args.geometry,
         threshold=args.threshold,
-        ensemble_conf={"keep_fraction": args.keep_fraction},
+        ensemble_conf={"keep_fraction": args.keep_fraction, "rule": args.ensemble_rule},
     )
     report(res, args, img0, img1)
     return 0
@@ -199,7 +199,7 @@ def cmd_demo(args) -> int:
         ex,
         geometry="homography",
         threshold=args.threshold,
-        ensemble_conf={"keep_fraction": args.keep_fraction},
+        ensemble_conf={"keep_fraction": args.keep_fraction, "rule": args.ensemble_rule},
     )
     err = corner_error(res["matches"].model, H, img0.shape[1], img0.shape[0])
     args.json = str(out / "demo_matches.json")
@@ -288,7 +288,15 @@ def build_parser() -> argparse.ArgumentParser:
         "--keep-fraction",
         type=float,
         default=0.5,
-        help="correspondence ensemble: fraction of pooled matches kept (paper: 0.5)",
+        help="ensemble rule 'distance': fraction of pooled matches kept (paper: 0.5)",
+    )
+    m.add_argument(
+        "--ensemble-rule",
+        default="auto",
+        choices=["auto", "distance", "consensus"],
+        help="how two heads' matches combine: the paper's 'distance' (pooled, best "
+        "--keep-fraction), 'consensus' (found by both heads; needs shared keypoints); "
+        "auto: consensus when the heads share keypoints",
     )
     m.add_argument("--viz", default=None, help="write a picture of the matches (PNG)")
     m.add_argument("--json", default=None, help="write the result as JSON")
@@ -321,6 +329,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--angle", type=float, default=135.0)
     d.add_argument("--threshold", type=float, default=3.0)
     d.add_argument("--keep-fraction", type=float, default=0.5)
+    d.add_argument("--ensemble-rule", default="auto", choices=["auto", "distance", "consensus"])
     d.add_argument("--out", default="rord_demo")
     d.set_defaults(func=cmd_demo)
 

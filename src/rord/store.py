@@ -471,12 +471,13 @@ def extractor_meta(extractor: Any, model: str, weights: Sequence[str] | None, fp
 
 
 def _batchable(extractor: Any) -> bool:
-    """Single-scale plain dense nets; padded / equivariant ones go through ``extract``."""
+    """Single-scale plain dense nets with D2 detection; the rest goes through ``extract``."""
     from rord.features import DenseExtractor
 
     return (
         isinstance(extractor, DenseExtractor)
         and not extractor.conf["multiscale"]
+        and extractor.conf["detector"] == "d2"
         and not getattr(extractor, "pad_to", 0)
         and getattr(extractor, "group", 1) == 1
     )
@@ -763,7 +764,7 @@ def extract_to_store(
 
 
 # -- matching ------------------------------------------------------------------------------
-MATCH_DEFAULTS = {"geometry": "none", "threshold": 3.0, "keep_fraction": 0.5}
+MATCH_DEFAULTS = {"geometry": "none", "threshold": 3.0, "keep_fraction": 0.5, "rule": "auto"}
 
 
 class FeatureCache:
@@ -813,7 +814,7 @@ def match_pair(f0: dict, f1: dict, conf: dict) -> dict[str, Any]:
     """One pair: MNN / correspondence ensemble, optional verification → hloc arrays."""
     from rord.matching import match_heads, verify
 
-    m = match_heads(f0, f1, {"keep_fraction": conf["keep_fraction"]})
+    m = match_heads(f0, f1, {"keep_fraction": conf["keep_fraction"], "rule": conf["rule"]})
     n0 = sum(len(f) for f in f0.values())
     raw = len(m)
     model = None
@@ -1040,6 +1041,7 @@ def cli_match(args: Any) -> int:
             "geometry": args.geometry,
             "threshold": args.threshold,
             "keep_fraction": args.keep_fraction,
+            "rule": args.ensemble_rule,
         }
     )
     t0 = time.perf_counter()

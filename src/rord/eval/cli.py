@@ -53,7 +53,13 @@ def _method_args(p: argparse.ArgumentParser) -> None:
         "--keep-fraction",
         type=float,
         default=0.5,
-        help="correspondence ensemble: fraction of pooled matches kept (paper: 0.5)",
+        help="ensemble rule 'distance': fraction of pooled matches kept (paper: 0.5)",
+    )
+    g.add_argument(
+        "--ensemble-rule",
+        default="auto",
+        choices=["auto", "distance", "consensus"],
+        help="two heads' matches: paper's 'distance' rule, 'consensus', or auto",
     )
     g.add_argument("--threads", type=int, default=None, help="torch CPU threads")
 
@@ -77,7 +83,7 @@ def _sources(args) -> list:
 def _match_conf(args) -> dict:
     if not 0 < args.keep_fraction <= 1:
         raise RordError("--keep-fraction must be in (0, 1]")
-    return {"keep_fraction": args.keep_fraction}
+    return {"keep_fraction": args.keep_fraction, "rule": args.ensemble_rule}
 
 
 # -- hpatches ----------------------------------------------------------------------------------

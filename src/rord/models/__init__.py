@@ -34,10 +34,11 @@ class ModelSpec:
         return len(self.heads) if self.source == "user" else 0
 
 
-# the default model's extraction: DoG keypoints described by both heads, upright and turned by 45°
-DOG = (("detector", "dog"), ("views", (45,)), ("view_crop", 0.8))
+# the default model's extraction: DoG keypoints described by both heads (upright and, for the
+# 90°-equivariant net, turned by 45° on a canvas cropped to 80 %)
+DOG = (("detector", "dog"), ("view_crop", 0.8))
 # how the default model extracted before the DoG detector (D2 maxima, full 45° canvas)
-D2_VIEWS = (("detector", "d2"), ("views", (45,)), ("view_crop", 1.0))
+D2_VIEWS = (("detector", "d2"), ("view_crop", 1.0))
 
 REGISTRY: dict[str, ModelSpec] = {
     s.name: s
