@@ -49,7 +49,7 @@ def main() -> None:
     assert img.shape[:2] == (480, 640)
     rows = [("OpenCV SIFT", load_model("sift"))]
     if BUNDLED_WEIGHTS.is_file():
-        for name in ("vanilla", "rord", "rord-ce"):
+        for name in ("vanilla", "rord", "rord-ce", "rord-ce-d2"):
             rows.append((f"{name} (bundled, bf16)", load_model(name, conf={"device": "cpu"})))
     cpu = {"device": "cpu", "max_keypoints": 2048}
     rows += [

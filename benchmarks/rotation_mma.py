@@ -3,10 +3,12 @@
 Pairs are made with seeded homographies from photos in ../shared/data (never train_pool):
 'standard' = mild viewpoint change + photometric change; 'rotated' = the same followed by a uniform
 random in-plane rotation in [0°, 360°) (as the paper's Rotated HPatches). Mutual-NN matching
-(two-head models: the correspondence ensemble's pooled matches, before RANSAC); a match is correct
-when its reprojection error under the true H is within t px. Prints markdown tables.
+(two-head models: the correspondence ensemble's matches, before RANSAC; 'NAME:RULE' picks the
+ensemble rule, e.g. rord-ce:distance for the paper's); a match is correct when its reprojection
+error under the true H is within t px. Also times each model on one 640×480 photo. Prints markdown
+tables.
 
-    python benchmarks/rotation_mma.py --models sift vanilla rord rord-ce --pairs 100
+    python benchmarks/rotation_mma.py --models sift rord-ce rord-ce:distance rord-ce-d2 --pairs 100
 """
 
 from __future__ import annotations
@@ -142,6 +144,20 @@ def evaluate(extractor, pairs, ensemble: dict | None = None) -> dict:
     }
 
 
+def time_640x480(extractor, runs: int = 10) -> float:
+    """Median extraction time (ms) on one 640×480 photo (warm: oneDNN builds kernels first)."""
+    img = read_image(sorted((SHARED / "freiburg_samples").glob("*.png"))[0])
+    assert img.shape[:2] == (480, 640)
+    extractor.extract(img)
+    extractor.extract(img)
+    ts = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        extractor.extract(img)
+        ts.append(time.perf_counter() - t0)
+    return 1000 * float(np.median(ts))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -167,7 +183,8 @@ def main() -> None:
         "rotated": build_pairs(args.pairs, args.seed, True),
     }
     results: dict = {}
-    for name in args.models:
+    for label in args.models:
+        name, _, rule = label.partition(":")
         weights = (
             args.weights
             if name.endswith("vgg16")
@@ -178,14 +195,16 @@ def main() -> None:
             )
         )
         ex = load_model(name, weights, {"device": "cpu"})
-        ens = {"keep_fraction": args.keep_fraction}
-        results[name] = {s: evaluate(ex, p, ens) for s, p in sets.items()}
-        print(f"done {name}", file=sys.stderr)
+        ens = {"keep_fraction": args.keep_fraction, "rule": rule or "auto"}
+        results[label] = {s: evaluate(ex, p, ens) for s, p in sets.items()}
+        results[label]["ms_640x480"] = time_640x480(ex)
+        print(f"done {label}", file=sys.stderr)
     print(f"\n{args.pairs} pairs per set, seed {args.seed}; MMA at 1/3/6/10 px\n")
     print(
-        "| method | standard @1/@3/@6/@10 | rotated @1/@3/@6/@10 | average @6/@8/@10 | matches std/rot | ms/img |"
+        "| method | standard @1/@3/@6/@10 | rotated @1/@3/@6/@10 | average @6/@8/@10 "
+        "| matches std/rot | ms/img | ms at 640×480 |"
     )
-    print("|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|")
     for name, r in results.items():
         s, t = r["standard"]["mma"], r["rotated"]["mma"]
         av = [(s[i] + t[i]) / 2 for i in (5, 7, 9)]
@@ -194,14 +213,25 @@ def main() -> None:
             f"{t[0]:.3f} / {t[2]:.3f} / {t[5]:.3f} / {t[9]:.3f} | "
             f"{av[0]:.3f} / {av[1]:.3f} / {av[2]:.3f} | "
             f"{r['standard']['matches']:.0f} / {r['rotated']['matches']:.0f} | "
-            f"{r['standard']['ms_per_image']:.0f} |"
+            f"{r['standard']['ms_per_image']:.0f} | {r['ms_640x480']:.0f} |"
         )
     print("\nRotated set, MMA@3 by rotation angle\n")
-    print("| method | " + " | ".join(f"{lo}–{hi}°" for lo, hi in BINS) + " |")
-    print("|---|" + "---|" * len(BINS))
+    print(
+        "| method | "
+        + " | ".join(f"{lo}–{hi}°" for lo, hi in BINS)
+        + " | standard MMA@3 | ms at 640×480 (× SIFT) |"
+    )
+    print("|---|" + "---|" * (len(BINS) + 2))
+    ref = results.get("sift", {}).get("ms_640x480")
     for name, r in results.items():
         b = r["rotated"]["mma3_by_angle"]
-        print(f"| {name} | " + " | ".join(f"{b[f'{lo}-{hi}']:.3f}" for lo, hi in BINS) + " |")
+        t = r["ms_640x480"]
+        ratio = f" ({t / ref:.2f}×)" if ref else ""
+        print(
+            f"| {name} | "
+            + " | ".join(f"{b[f'{lo}-{hi}']:.3f}" for lo, hi in BINS)
+            + f" | {r['standard']['mma'][2]:.3f} | {t:.0f}{ratio} |"
+        )
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2))
 

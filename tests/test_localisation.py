@@ -120,3 +120,21 @@ def test_consensus_ratio_test_drops_ambiguous_matches():
     assert len(match_heads(f0, f1, {"consensus_ratio": None})) == 3
     m = match_heads(f0, f1, {"consensus_ratio": 0.95})
     assert sorted(map(tuple, m.pts0.astype(int))) == [(10, 10), (50, 20)]
+
+
+def test_heads_evaluated_at_points_equal_dense_sampling(real_photo):
+    """describe() runs the heads only at the cells bilinear sampling reads: same descriptors."""
+    from rord.detection import sample_descriptors
+    from rord.features import DenseExtractor
+
+    ex = DenseExtractor(_with_statistics(CompactNet()), {"device": "cpu", "precision": "fp32"})
+    assert ex.point_heads is not None
+    rng = np.random.default_rng(0)
+    xy = rng.uniform([0, 0], [639, 479], (500, 2)).astype(np.float32)
+    xy[:4] = [[0, 0], [639, 479], [0, 479], [3.5, 2.25]]  # borders and a shared cell
+    got = ex.describe(real_photo, xy)
+    maps = ex.dense_maps(real_photo)
+    pos = torch.from_numpy((xy - ex.net.offset) / ex.net.stride).flip(1)
+    for name, d in got.items():
+        want = sample_descriptors(maps[name], pos).numpy()
+        assert np.abs(d - want).max() < 1e-5, name

@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
+from torch import nn
 
 from rord.detection import hard_detection, refine, sample_descriptors
 from rord.errors import RordError
@@ -188,22 +189,26 @@ class DenseExtractor:
             self.net = self.net.to(memory_format=torch.channels_last)
             if self.cast is not None:
                 self.net = self.net.to(self.cast)
+        self.point_heads = _point_heads(self.net, self.heads)
         self.timings: dict[str, float] = {}
 
     # -- network -------------------------------------------------------------------------
-    def _dense(self, x: np.ndarray) -> dict[str, torch.Tensor]:
+    def _run(self, fn, x: np.ndarray):
+        """``fn(input tensor)`` under this extractor's device, precision and memory format."""
         t = torch.from_numpy(x)[None].to(self.device)
         if self.device.type == "cpu":
             t = t.contiguous(memory_format=torch.channels_last)
         dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(self.precision)
         with torch.inference_mode():
             if self.cast is not None:
-                out = self.net(t.to(self.cast), self.heads)
-            elif dtype is not None:
+                return fn(t.to(self.cast))
+            if dtype is not None:
                 with torch.autocast(self.device.type, dtype=dtype):
-                    out = self.net(t, self.heads)
-            else:
-                out = self.net(t, self.heads)
+                    return fn(t)
+            return fn(t)
+
+    def _dense(self, x: np.ndarray) -> dict[str, torch.Tensor]:
+        out = self._run(lambda t: self.net(t, self.heads), x)
         # h×w×C views: channels-last memory makes this permute free
         return {k: v[0].permute(1, 2, 0) for k, v in out.items()}
 
@@ -216,23 +221,39 @@ class DenseExtractor:
             rgb = cv2.resize(rgb, (round(w0 * f), round(h0 * f)), interpolation=cv2.INTER_AREA)
         return rgb, f
 
-    def dense_maps(self, rgb: np.ndarray) -> dict[str, torch.Tensor]:
-        """The heads' h×w×C feature maps of one uint8 RGB image (no resizing)."""
+    def _input(self, rgb: np.ndarray) -> np.ndarray:
         x = preprocess(rgb, self.conf["preprocessing"] or self.net.preprocessing)
         if self.pad_to:  # sides 1 mod pad_to: strided sampling commutes with 90° rotations
             ph = (1 - x.shape[1]) % self.pad_to
             pw = (1 - x.shape[2]) % self.pad_to
             x = np.pad(x, ((0, 0), (0, ph), (0, pw)))
-        return self._dense(x)
+        return x
+
+    def dense_maps(self, rgb: np.ndarray) -> dict[str, torch.Tensor]:
+        """The heads' h×w×C feature maps of one uint8 RGB image (no resizing)."""
+        return self._dense(self._input(rgb))
 
     def describe(self, rgb: np.ndarray, xy: np.ndarray) -> dict[str, np.ndarray]:
-        """Descriptors of every head at given pixel positions of ``rgb`` (no resizing)."""
-        maps = self.dense_maps(rgb)
+        """Descriptors of every head at given pixel positions of ``rgb`` (no resizing).
+
+        When every head is one 3×3 conv + ReLU (all of rord's nets), only the backbone runs densely
+        and the heads are evaluated at the feature cells the bilinear sampling reads — for ~2k
+        points that is a third of the cells, and the heads are over half of the network's cost.
+        """
         cell = (torch.from_numpy(np.asarray(xy, np.float32).reshape(-1, 2)) - self.net.offset) / (
             self.net.stride
         )
         pos = cell.flip(1).to(self.device)  # (i, j)
-        return {k: sample_descriptors(v, pos).cpu().numpy() for k, v in maps.items()}
+        if self.point_heads is None:
+            maps = self.dense_maps(rgb)
+            return {k: sample_descriptors(v, pos).cpu().numpy() for k, v in maps.items()}
+        shared = self._run(self.net.backbone, self._input(rgb))[0].permute(1, 2, 0)
+        weight, bias, dilation, sizes = self.point_heads
+        desc = sample_point_head(shared, pos, weight, bias, dilation)
+        return {
+            name: F.normalize(part, dim=1).cpu().numpy()
+            for name, part in zip(self.heads, desc.split(sizes, dim=1))
+        }
 
     # -- public --------------------------------------------------------------------------
     def extract(self, image: np.ndarray) -> dict[str, Features]:
@@ -312,6 +333,68 @@ class DenseExtractor:
             feats = Features(kp, sc, de, (w0, h0), self.group).top_k(self.conf["max_keypoints"])
             out[name] = feats
         return out
+
+
+def _point_heads(net: torch.nn.Module, heads: list[str]):
+    """(weight (ΣC_out × 9·C_in), bias, dilation, per-head C_out) when every head is a 3×3 conv
+    (stride 1, 'same' padding) followed by ReLU; else None (then heads run densely)."""
+    weights, biases, sizes, dil = [], [], [], set()
+    for name in heads:
+        head = net.heads[name]
+        layers = [
+            m for m in getattr(head, "children", lambda: [])() if not isinstance(m, nn.Identity)
+        ]
+        if len(layers) != 2 or not isinstance(layers[1], nn.ReLU):
+            return None
+        conv = layers[0]
+        if not (
+            isinstance(conv, nn.Conv2d)
+            and conv.kernel_size == (3, 3)
+            and conv.stride == (1, 1)
+            and conv.groups == 1
+            and conv.padding == conv.dilation
+            and conv.dilation[0] == conv.dilation[1]
+        ):
+            return None
+        w = conv.weight.detach()
+        weights.append(w.permute(0, 2, 3, 1).reshape(w.shape[0], -1))  # (di, dj, c) order
+        b = conv.bias.detach() if conv.bias is not None else torch.zeros_like(w[:, 0, 0, 0])
+        biases.append(b)
+        sizes.append(w.shape[0])
+        dil.add(conv.dilation[0])
+    if len(dil) != 1:
+        return None
+    return torch.cat(weights).t().contiguous(), torch.cat(biases), dil.pop(), sizes
+
+
+def sample_point_head(
+    shared: torch.Tensor, pos: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, d: int
+) -> torch.Tensor:
+    """Bilinear samples (N×C_out, fp32, not normalised) of relu(conv3×3(shared)) at float cells
+    ``pos`` (i, j), computing the conv only at the (deduplicated) cells the samples read."""
+    h, w, c = shared.shape
+    if pos.shape[0] == 0:
+        return torch.zeros((0, weight.shape[1]), dtype=torch.float32, device=shared.device)
+    pi = pos[:, 0].clamp(0, h - 1)
+    pj = pos[:, 1].clamp(0, w - 1)
+    i0 = pi.floor().long().clamp(max=h - 2) if h > 1 else pi.long()
+    j0 = pj.floor().long().clamp(max=w - 2) if w > 1 else pj.long()
+    i1 = (i0 + 1).clamp(max=h - 1)
+    j1 = (j0 + 1).clamp(max=w - 1)
+    corners = torch.stack([i0 * w + j0, i0 * w + j1, i1 * w + j0, i1 * w + j1])  # 4×N
+    cells, inverse = torch.unique(corners, return_inverse=True)
+    # each cell's 3×3 (dilated) neighbourhood as rows of the zero-padded map, in one gather
+    wp = w + 2 * d
+    centre = (cells // w + d) * wp + cells % w + d
+    taps = torch.tensor(
+        [di * d * wp + dj * d for di in (-1, 0, 1) for dj in (-1, 0, 1)], device=cells.device
+    )
+    padded = F.pad(shared, (0, 0, d, d, d, d)).reshape(-1, c)
+    patches = padded[centre[:, None] + taps].reshape(len(cells), 9 * c)
+    out = torch.relu(patches @ weight.to(patches.dtype) + bias.to(patches.dtype)).float()
+    ai, aj = pi - i0.float(), pj - j0.float()
+    wts = torch.stack([(1 - ai) * (1 - aj), (1 - ai) * aj, ai * (1 - aj), ai * aj])  # 4×N
+    return (out[inverse] * wts[:, :, None]).sum(0)
 
 
 def dog_keypoints(
