@@ -144,18 +144,19 @@ def evaluate(extractor, pairs, ensemble: dict | None = None) -> dict:
     }
 
 
-def time_640x480(extractor, runs: int = 10) -> float:
-    """Median extraction time (ms) on one 640×480 photo (warm: oneDNN builds kernels first)."""
+def time_640x480(extractors: dict, rounds: int = 15) -> dict[str, float]:
+    """Median extraction time (ms) of each model on one 640×480 photo, measured round-robin
+    (one image per model per round) so that load from other processes hits every model alike."""
     img = read_image(sorted((SHARED / "freiburg_samples").glob("*.png"))[0])
     assert img.shape[:2] == (480, 640)
-    extractor.extract(img)
-    extractor.extract(img)
-    ts = []
-    for _ in range(runs):
-        t0 = time.perf_counter()
-        extractor.extract(img)
-        ts.append(time.perf_counter() - t0)
-    return 1000 * float(np.median(ts))
+    times: dict[str, list[float]] = {k: [] for k in extractors}
+    for r in range(rounds + 2):  # two warm-up rounds: oneDNN builds its kernels first
+        for name, ex in extractors.items():
+            t0 = time.perf_counter()
+            ex.extract(img)
+            if r >= 2:
+                times[name].append(time.perf_counter() - t0)
+    return {k: 1000 * float(np.median(v)) for k, v in times.items()}
 
 
 def main() -> None:
@@ -183,6 +184,7 @@ def main() -> None:
         "rotated": build_pairs(args.pairs, args.seed, True),
     }
     results: dict = {}
+    extractors: dict = {}
     for label in args.models:
         name, _, rule = label.partition(":")
         weights = (
@@ -197,8 +199,11 @@ def main() -> None:
         ex = load_model(name, weights, {"device": "cpu"})
         ens = {"keep_fraction": args.keep_fraction, "rule": rule or "auto"}
         results[label] = {s: evaluate(ex, p, ens) for s, p in sets.items()}
-        results[label]["ms_640x480"] = time_640x480(ex)
+        extractors[label] = ex
         print(f"done {label}", file=sys.stderr)
+    print("timing at 640×480", file=sys.stderr)
+    for label, ms in time_640x480(extractors).items():
+        results[label]["ms_640x480"] = ms
     print(f"\n{args.pairs} pairs per set, seed {args.seed}; MMA at 1/3/6/10 px\n")
     print(
         "| method | standard @1/@3/@6/@10 | rotated @1/@3/@6/@10 | average @6/@8/@10 "

@@ -406,7 +406,9 @@ def dog_keypoints(
     feature map localise to ~2–3 px. SIFT reports a point once per dominant orientation; positions
     are deduplicated, since our descriptors carry orientation themselves.
     """
-    sift = cv2.SIFT_create(nfeatures=max_keypoints or 0)
+    # precise upscale: OpenCV's default 2× upsampling of the first octave shifts every keypoint by a
+    # fraction of a pixel (measured here: 0.69 → 0.20 px corner error on the 135° demo)
+    sift = cv2.SIFT_create(nfeatures=max_keypoints or 0, enable_precise_upscale=True)
     kps = sift.detect(gray, None)
     if not kps:
         z = np.zeros(0, np.float32)
