@@ -85,23 +85,27 @@ def refine(fmap: torch.Tensor, ij: torch.Tensor) -> tuple[torch.Tensor, torch.Te
     return pos, keep
 
 
-def sample_descriptors(fmap: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
-    """Bilinearly interpolated, L2-normalised descriptors (N×C, fp32) at float cells (i, j)."""
-    h, w, c = fmap.shape
-    if pos.shape[0] == 0:
-        return torch.zeros((0, c), dtype=torch.float32, device=fmap.device)
+def bilinear_corners(pos: torch.Tensor, h: int, w: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """For float cells ``pos`` (i, j) on an h×w grid: the 4 corner cells' flat indices (4×N, order
+    (i0,j0), (i0,j1), (i1,j0), (i1,j1)) and their bilinear weights (4×N). Positions are clamped in."""
     pi = pos[:, 0].clamp(0, h - 1)
     pj = pos[:, 1].clamp(0, w - 1)
     i0 = pi.floor().long().clamp(max=h - 2) if h > 1 else pi.long()
     j0 = pj.floor().long().clamp(max=w - 2) if w > 1 else pj.long()
     i1 = (i0 + 1).clamp(max=h - 1)
     j1 = (j0 + 1).clamp(max=w - 1)
-    ai = (pi - i0.float())[:, None]
-    aj = (pj - j0.float())[:, None]
-    d = (
-        fmap[i0, j0].float() * (1 - ai) * (1 - aj)
-        + fmap[i0, j1].float() * (1 - ai) * aj
-        + fmap[i1, j0].float() * ai * (1 - aj)
-        + fmap[i1, j1].float() * ai * aj
-    )
+    ai, aj = pi - i0.float(), pj - j0.float()
+    cells = torch.stack([i0 * w + j0, i0 * w + j1, i1 * w + j0, i1 * w + j1])
+    weights = torch.stack([(1 - ai) * (1 - aj), (1 - ai) * aj, ai * (1 - aj), ai * aj])
+    return cells, weights
+
+
+def sample_descriptors(fmap: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
+    """Bilinearly interpolated, L2-normalised descriptors (N×C, fp32) at float cells (i, j)."""
+    h, w, c = fmap.shape
+    if pos.shape[0] == 0:
+        return torch.zeros((0, c), dtype=torch.float32, device=fmap.device)
+    cells, weights = bilinear_corners(pos, h, w)
+    flat = fmap.reshape(h * w, c)
+    d = sum(flat[cells[k]].float() * weights[k][:, None] for k in range(4))
     return F.normalize(d, dim=1)

@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from rord.detection import hard_detection, refine, sample_descriptors
+from rord.detection import bilinear_corners, hard_detection, refine, sample_descriptors
 from rord.errors import RordError
 from rord.image_io import to_rgb_uint8
 from rord.utils import atomic_write_bytes, merge_conf
@@ -375,13 +375,7 @@ def sample_point_head(
     h, w, c = shared.shape
     if pos.shape[0] == 0:
         return torch.zeros((0, weight.shape[1]), dtype=torch.float32, device=shared.device)
-    pi = pos[:, 0].clamp(0, h - 1)
-    pj = pos[:, 1].clamp(0, w - 1)
-    i0 = pi.floor().long().clamp(max=h - 2) if h > 1 else pi.long()
-    j0 = pj.floor().long().clamp(max=w - 2) if w > 1 else pj.long()
-    i1 = (i0 + 1).clamp(max=h - 1)
-    j1 = (j0 + 1).clamp(max=w - 1)
-    corners = torch.stack([i0 * w + j0, i0 * w + j1, i1 * w + j0, i1 * w + j1])  # 4×N
+    corners, wts = bilinear_corners(pos, h, w)  # 4×N each
     cells, inverse = torch.unique(corners, return_inverse=True)
     # each cell's 3×3 (dilated) neighbourhood as rows of the zero-padded map, in one gather
     wp = w + 2 * d
@@ -392,8 +386,6 @@ def sample_point_head(
     padded = F.pad(shared, (0, 0, d, d, d, d)).reshape(-1, c)
     patches = padded[centre[:, None] + taps].reshape(len(cells), 9 * c)
     out = torch.relu(patches @ weight.to(patches.dtype) + bias.to(patches.dtype)).float()
-    ai, aj = pi - i0.float(), pj - j0.float()
-    wts = torch.stack([(1 - ai) * (1 - aj), (1 - ai) * aj, ai * (1 - aj), ai * aj])  # 4×N
     return (out[inverse] * wts[:, :, None]).sum(0)
 
 
