@@ -198,6 +198,19 @@ def test_register_bad_input(rgbd_pair):
 
 
 # -- the demo pairs and the command line -----------------------------------------------------
+def _register_args() -> list[str]:
+    """`rord register` on the RoRD demo pair with SIFT, without depth1 (each test adds its own)."""
+    rgb, dep = DATA / "rgb", DATA / "depth"
+    return ["register", "--rgb1", str(rgb / "rgb1_1.jpg"), "--rgb2", str(rgb / "rgb1_2.jpg")] + [
+        "--depth2",
+        str(dep / "depth1_2.png"),
+        "--camera",
+        str(DATA / "camera.txt"),
+        "--model",
+        "sift",
+    ]
+
+
 @needs_data
 def test_cli_register_demo_pair_reports_residual(tmp_path, capsys):
     from rord.cli import main
@@ -205,27 +218,10 @@ def test_cli_register_demo_pair_reports_residual(tmp_path, capsys):
     rgb, dep = DATA / "rgb", DATA / "depth"
     j = tmp_path / "r.json"
     rc = main(
-        [
-            "register",
-            "--rgb1",
-            str(rgb / "rgb1_1.jpg"),
-            "--depth1",
-            str(dep / "depth1_1.png"),
-            "--rgb2",
-            str(rgb / "rgb1_2.jpg"),
-            "--depth2",
-            str(dep / "depth1_2.png"),
-            "--camera",
-            str(DATA / "camera.txt"),
-            "--model",
-            "sift",
-            "--ortho-a",
-            str(rgb / "rgb1_1.npy"),
-            "--ortho-b",
-            str(rgb / "rgb1_2.npy"),
-            "--json",
-            str(j),
-        ]
+        _register_args()
+        + ["--depth1", str(dep / "depth1_1.png")]
+        + ["--ortho-a", str(rgb / "rgb1_1.npy"), "--ortho-b", str(rgb / "rgb1_2.npy")]
+        + ["--json", str(j)]
     )
     assert rc == 0
     text = capsys.readouterr().out
@@ -241,22 +237,10 @@ def test_cli_register_demo_pair_reports_residual(tmp_path, capsys):
 def test_cli_register_bad_input(tmp_path, capsys):
     from rord.cli import main
 
-    rgb, dep = DATA / "rgb", DATA / "depth"
+    dep = DATA / "depth"
     small = tmp_path / "small.png"
     cv2.imwrite(str(small), np.full((240, 320), 1500, np.uint16))
-    base = [
-        "register",
-        "--rgb1",
-        str(rgb / "rgb1_1.jpg"),
-        "--rgb2",
-        str(rgb / "rgb1_2.jpg"),
-        "--depth2",
-        str(dep / "depth1_2.png"),
-        "--camera",
-        str(DATA / "camera.txt"),
-        "--model",
-        "sift",
-    ]
+    base = _register_args()
     for depth1, camera, msg in [
         (str(small), None, "registered"),
         (str(tmp_path / "missing.png"), None, "not found"),

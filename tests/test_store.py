@@ -282,40 +282,18 @@ def test_cli_extract_and_match(images, tmp_path, capsys):
 
     bad = images / "broken.png"
     bad.write_bytes(b"not a png")
+    out = tmp_path / "f.h5"
+    extract = ["extract", "--images", str(images), "--out", str(out)]
+    extract += ["--model", "sift", "--max-keypoints", "256"]
     try:
-        out = tmp_path / "f.h5"
-        rc = main(
-            [
-                "extract",
-                "--images",
-                str(images),
-                "--out",
-                str(out),
-                "--model",
-                "sift",
-                "--max-keypoints",
-                "256",
-            ]
-        )
+        rc = main(extract)
         assert rc == 2  # the broken image is reported ...
         assert "could not be read" in capsys.readouterr().err
         with FeatureStore(out) as fs:  # ... and the good ones are stored
             assert len(fs) == 4 and "broken.png" not in fs
     finally:
         bad.unlink()
-    rc = main(
-        [
-            "extract",
-            "--images",
-            str(images),
-            "--out",
-            str(out),
-            "--model",
-            "sift",
-            "--max-keypoints",
-            "256",
-        ]
-    )
+    rc = main(extract)  # resumes: nothing left to do
     assert rc == 0 and "0 image(s) extracted" in capsys.readouterr().out
     pairs = tmp_path / "pairs.txt"
     with FeatureStore(out) as fs:

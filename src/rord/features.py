@@ -341,9 +341,7 @@ def _point_heads(net: torch.nn.Module, heads: list[str]):
     weights, biases, sizes, dil = [], [], [], set()
     for name in heads:
         head = net.heads[name]
-        layers = [
-            m for m in getattr(head, "children", lambda: [])() if not isinstance(m, nn.Identity)
-        ]
+        layers = [m for m in head.children() if not isinstance(m, nn.Identity)]
         if len(layers) != 2 or not isinstance(layers[1], nn.ReLU):
             return None
         conv = layers[0]
