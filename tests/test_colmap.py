@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from argparse import Namespace
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,9 +16,9 @@ from rord.store import extract_to_store, extractor_meta, list_images, match_to_s
 pycolmap = pytest.importorskip("pycolmap")
 from rord.colmap import cmd_colmap, export_colmap, parse_camera, reconstruct  # noqa: E402
 
+from .conftest import FREIBURG, SHARED  # noqa: E402
+
 torch.set_num_threads(1)
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
-FREIBURG = DATA / "freiburg_samples"
 
 
 def test_parse_camera(tmp_path):
@@ -33,9 +32,10 @@ def test_parse_camera(tmp_path):
         parse_camera("1 2")
 
 
+@pytest.mark.shared_data("freiburg_samples")
 def test_reconstruction_of_ten_freiburg_frames(tmp_path, capsys):
     """10 TUM fr3 frames (~1 s apart) → SIFT store → sequential pairs → COLMAP mapper."""
-    root, names = list_images(FREIBURG)
+    root, names = list_images(SHARED / "freiburg_samples")
     assert len(names) == 10
     ex = load_model("sift", conf={"max_keypoints": 2048})
     feats, matches = tmp_path / "features.h5", tmp_path / "matches.h5"
@@ -46,7 +46,7 @@ def test_reconstruction_of_ten_freiburg_frames(tmp_path, capsys):
         feats, sequential(names, 3), matches, {"geometry": "fundamental"}, show_progress=False
     )
     db = tmp_path / "database.db"
-    stats = export_colmap(feats, matches, db, camera=parse_camera(str(FREIBURG / "camera.txt")))
+    stats = export_colmap(feats, matches, db, camera=parse_camera(str(root / "camera.txt")))
     assert stats["images"] == 10 and stats["pairs"] == 24
     assert stats["verified_pairs"] >= 20
     # keypoints moved to COLMAP's origin (+0.5 px)

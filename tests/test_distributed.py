@@ -5,7 +5,6 @@ from __future__ import annotations
 import logging
 import os
 import signal
-from pathlib import Path
 
 import pytest
 import torch
@@ -18,8 +17,9 @@ from rord.store import extract_to_store, extractor_meta, list_images, match_to_s
 distributed = pytest.importorskip("distributed")
 from rord.distributed import extract_distributed, match_distributed  # noqa: E402
 
+from .conftest import image_folder  # noqa: E402
+
 torch.set_num_threads(1)
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 SPEC = {
     "model": "sift",
     "weights": None,
@@ -52,7 +52,7 @@ def single_process(root, names, out):
 
 
 def test_dask_gives_the_single_process_stores(client, tmp_path):
-    root, names = list_images(DATA / "freiburg_samples")
+    root, names = list_images(image_folder(tmp_path / "images", 6))
     names = names[:6]
     single_process(root, names, tmp_path / "f1.h5")
     res = extract_distributed(root, names, tmp_path / "f2.h5", SPEC, client=client, shard=2)
@@ -83,7 +83,7 @@ def test_dask_gives_the_single_process_stores(client, tmp_path):
 
 
 def test_killed_worker_shard_is_redone(client, tmp_path):
-    root, names = list_images(DATA / "kitti_odometry_00" / "image_0")
+    root, names = list_images(image_folder(tmp_path / "images", 8))
     names = names[:8]
     single_process(root, names, tmp_path / "clean.h5")
     pids_before = client.run(os.getpid)
@@ -111,7 +111,7 @@ def test_killed_worker_shard_is_redone(client, tmp_path):
 
 
 def test_worker_errors_reach_the_caller(client, tmp_path):
-    root, names = list_images(DATA / "freiburg_samples")
+    root, names = list_images(image_folder(tmp_path / "images", 1))
     with pytest.raises(RordError, match="unknown model"):
         extract_distributed(
             root, names[:1], tmp_path / "f.h5", SPEC | {"model": "nope"}, client=client

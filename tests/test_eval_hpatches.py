@@ -18,12 +18,9 @@ from rord.features import Features
 from rord.geometry import random_homography, rotation_homography, warp_points
 from rord.image_io import read_image, write_image
 
+from .conftest import FREIBURG, HPATCHES, SHARED
+
 torch.set_num_threads(1)
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
-if not DATA.is_dir():
-    pytest.fail(
-        f"test data missing: {DATA} (../shared/data must sit beside the repo)", pytrace=False
-    )
 
 
 def _write_seq(root: Path, name: str, img: np.ndarray, Hs: list[np.ndarray], gains=None) -> None:
@@ -43,7 +40,7 @@ def _write_seq(root: Path, name: str, img: np.ndarray, Hs: list[np.ndarray], gai
 def fixture_root(tmp_path_factory) -> Path:
     """Two sequences from a real photo: illumination (identity H, gains) and viewpoint."""
     root = tmp_path_factory.mktemp("hpatches")
-    img = read_image(DATA / "freiburg_samples" / "1341847980.722988.png")
+    img = read_image(FREIBURG / "1341847980.722988.png")
     img = cv2.resize(img, (320, 240), interpolation=cv2.INTER_AREA)
     rng = np.random.default_rng(3)
     Hv = [random_homography(rng, 320, 240, max_angle=15, scale=(0.85, 1.15), perspective=3e-4)
@@ -204,7 +201,7 @@ def _ncc(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
 
 def test_real_v_graffiti_and_rotated_variant(tmp_path: Path):
     """The real sequence with SIFT; the rotated GT must line image 1 up with the rotated target."""
-    seqs = hp.load_dataset(DATA / "hpatches_subset")
+    seqs = hp.load_dataset(HPATCHES)
     assert [s.name for s in seqs] == ["v_graffiti"] and len(seqs[0].targets) == 5
     seqs[0].targets = seqs[0].targets[:2]  # images 2 and 3 keep the test short
     rot = hp.rotate_dataset(seqs, tmp_path / "rot", seed=0)
@@ -228,10 +225,11 @@ def test_real_v_graffiti_and_rotated_variant(tmp_path: Path):
     assert hp.evaluate(rot, again)["mma"] == rr["mma"] and again.num_extracted == 0
 
 
+@pytest.mark.shared_data("oxford_graf")
 def test_oxford_filestorage_homography():
-    H = hp.read_homography(DATA / "oxford_graf" / "H1to3p.xml")
+    H = hp.read_homography(SHARED / "oxford_graf" / "H1to3p.xml")
     np.testing.assert_allclose(H[0], [0.76285898, -0.29922929, 225.67123])
-    seq = hp.load_dataset(DATA / "oxford_graf", kind="v")[0]
+    seq = hp.load_dataset(SHARED / "oxford_graf", kind="v")[0]
     assert seq.ref.name == "graf1.png" and seq.targets[0][1].name == "graf3.png"
     assert seq.kind == "v" and seq.targets[0][0] == 3
 

@@ -21,12 +21,9 @@ from rord.errors import RordError
 from rord.eval import FeatureSource, pose
 from rord.image_io import read_image, write_image
 
+from .conftest import FREIBURG, SHARED
+
 torch.set_num_threads(1)
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
-if not DATA.is_dir():
-    pytest.fail(
-        f"test data missing: {DATA} (../shared/data must sit beside the repo)", pytrace=False
-    )
 
 W, H = 320, 240
 K = np.array([[260.0, 0, 150.3], [0, 262.0, 112.7], [0, 0, 1]])  # principal point off-centre
@@ -42,7 +39,7 @@ def cam_pose(i: int) -> np.ndarray:
 
 
 def _texture(name: str) -> np.ndarray:
-    return read_image(DATA / "freiburg_samples" / name)
+    return read_image(FREIBURG / name)
 
 
 def render(T_wc: np.ndarray, tex_bg: np.ndarray, tex_fg: np.ndarray, dist=None):
@@ -81,7 +78,7 @@ def write_tum(root: Path, dist=None, with_depth=True) -> Path:
     root.mkdir(parents=True)
     (root / "rgb").mkdir()
     bg = _texture("1341847980.722988.png")
-    fg = _texture("1341847989.802890.png")
+    fg = _texture("1341847985.746954.png")
     t0 = 1311868169.0
     gt = ["# ground truth trajectory", "# timestamp tx ty tz qx qy qz qw"]
     depth_lines = []
@@ -266,19 +263,21 @@ def test_diverseview_csv(tum_rgbd: Path, tmp_path: Path):
     assert res["summary"]["pairs"] == 4 and res["summary"]["rotation_error_mean"] < 0.5
 
 
+@pytest.mark.shared_data("tum_fr2_desk", "kitti_odometry_00", "slambook2_rgbd")
 def test_real_readers():
-    tum = pose.load_pose_sequence(DATA / "tum_fr2_desk")
+    tum = pose.load_pose_sequence(SHARED / "tum_fr2_desk")
     assert tum.fmt == "tum" and len(tum.frames) == 20 and tum.dist is not None and not tum.has_depth
-    kit = pose.load_pose_sequence(DATA / "kitti_odometry_00")
+    kit = pose.load_pose_sequence(SHARED / "kitti_odometry_00")
     assert kit.fmt == "kitti" and len(kit.frames) == 20 and kit.K[0, 0] == pytest.approx(718.856)
-    sb = pose.load_pose_sequence(DATA / "slambook2_rgbd")
+    sb = pose.load_pose_sequence(SHARED / "slambook2_rgbd")
     assert sb.fmt == "slambook" and sb.has_depth and sb.depth_scale == 1000.0
     assert [f.depth.name for f in sb.frames] == [f"{i}.pgm" for i in range(1, 6)]
 
 
+@pytest.mark.shared_data("kitti_odometry_00")
 def test_real_kitti_pair(tmp_path: Path):
     """KITTI frames 100 → 105 (a 15° turn): the essential matrix from SIFT is within a degree."""
-    seq = pose.load_pose_sequence(DATA / "kitti_odometry_00")
+    seq = pose.load_pose_sequence(SHARED / "kitti_odometry_00")
     rec = pose.estimate_pair(seq, 0, 5, _sift(tmp_path), "essential")
     assert rec["ok"] and rec["gt_rotation_deg"] > 10
     assert rec["rotation_error"] < 1.0 and rec["translation_error"] < 5.0

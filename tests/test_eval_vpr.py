@@ -13,22 +13,21 @@ import torch
 from rord.cli import main
 from rord.errors import RordError
 from rord.eval import FeatureSource, vpr
-from rord.image_io import read_image, write_image
+from rord.image_io import write_image
 
 torch.set_num_threads(1)
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
-if not DATA.is_dir():
-    pytest.fail(
-        f"test data missing: {DATA} (../shared/data must sit beside the repo)", pytrace=False
-    )
-PHOTOS = [
-    "london_bridge_78916675_4568141288.jpg",
-    "piazza_san_marco_06795901_3725050516.jpg",
-    "st_pauls_cathedral_30776973_2635313996.jpg",
-    "united_states_capitol_26757027_6717084061.jpg",
-    "piazza_san_marco_18627786_5929294590.jpg",
-    "london_bridge_94185272_3874562886.jpg",
-]
+# six colour photos that ship inside scikit-image (a dependency): one per place
+PHOTOS = ["astronaut", "coffee", "chelsea", "rocket", "motorcycle", "immunohistochemistry"]
+
+
+def photo(name: str) -> np.ndarray:
+    import skimage.data
+
+    if name == "motorcycle":
+        return np.ascontiguousarray(skimage.data.stereo_motorcycle()[0])
+    return np.ascontiguousarray(getattr(skimage.data, name)()[:, :, :3])
+
+
 T0 = 1_400_000_000_000_000  # µs
 SPEED = 10.0  # m/s along northing
 W, H = 320, 240
@@ -61,7 +60,7 @@ def robotcar(tmp_path_factory) -> Path:
     (root / "gps").mkdir()
     rng = np.random.default_rng(0)
     for k, name in enumerate(PHOTOS):
-        img = read_image(DATA / "phototourism_samples" / name)
+        img = photo(name)
         img = cv2.resize(img, (400, 300), interpolation=cv2.INTER_AREA)
         front = img[30:270, 40:360]
         write_image(root / "stereo" / "centre" / f"{front_time(k)}.png", front)
@@ -121,7 +120,7 @@ def test_recall_and_a_wrong_database_position(robotcar: Path, tmp_path: Path):
 
 
 def test_debayer_and_ipm_view(tmp_path: Path):
-    img = cv2.resize(read_image(DATA / "phototourism_samples" / PHOTOS[0]), (160, 120))
+    img = cv2.resize(photo(PHOTOS[0]), (160, 120))
     chan = {"r": 0, "g": 1, "b": 2}
     raw = np.zeros(img.shape[:2], np.uint8)
     for (dy, dx), c in zip([(0, 0), (0, 1), (1, 0), (1, 1)], "gbrg"):  # RobotCar stereo pattern

@@ -38,9 +38,11 @@ from rord.ortho import (
     warp_to_ortho,
 )
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "diverseview_demo"
+from .conftest import SHARED
+
+DATA = SHARED / "diverseview_demo"
 REGIONS = Path(__file__).resolve().parent / "data" / "diverseview_regions.json"
-needs_data = pytest.mark.skipif(not DATA.is_dir(), reason="shared/data/diverseview_demo missing")
+needs_data = pytest.mark.shared_data("diverseview_demo")
 K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
 
 
@@ -483,9 +485,28 @@ def _bad(argv, capsys, match):
     assert err.startswith("rord: error:") and "\n" not in err and match in err
 
 
-@needs_data
+def rgbd_files(tmp_path: Path) -> dict[str, str]:
+    """Two rendered 640×480 views of a textured plane, 16-bit depth (mm) and a camera file."""
+    pl = tilted_plane(seed=5)
+    out = {}
+    for name, tx in (("a", 0.0), ("b", 0.08)):
+        T = np.eye(4)
+        T[:3, 3] = [tx, 0.0, 0.0]
+        img, dep = render_planes([pl], K, T, (640, 480))
+        cv2.imwrite(str(tmp_path / f"{name}.png"), img[:, :, ::-1])
+        cv2.imwrite(str(tmp_path / f"{name}_depth.png"), np.round(dep * 1000).astype(np.uint16))
+        out[name], out[f"depth_{name}"] = (
+            str(tmp_path / f"{name}.png"),
+            str(tmp_path / f"{name}_depth.png"),
+        )
+    (tmp_path / "camera.txt").write_text("500 500 320 240 1000\n")
+    out["camera"] = str(tmp_path / "camera.txt")
+    return out
+
+
 def test_cli_bad_input(tmp_path, capsys):
-    a, b = str(DATA / "rgb" / "rgb1_1.jpg"), str(DATA / "rgb" / "rgb1_2.jpg")
+    files = rgbd_files(tmp_path)
+    a, b = files["a"], files["b"]
     base = ["match", a, b, "--model", "sift"]
     _bad([*base, "--ortho-a", str(tmp_path / "none.npy")], capsys, "not found")
     np.save(tmp_path / "sing.npy", np.ones((3, 3)))
@@ -503,7 +524,7 @@ def test_cli_bad_input(tmp_path, capsys):
             "--depth-b",
             str(small),
             "--camera",
-            str(DATA / "camera.txt"),
+            files["camera"],
         ],
         capsys,
         "registered",
@@ -516,9 +537,9 @@ def test_cli_bad_input(tmp_path, capsys):
             "ortho",
             a,
             "--depth",
-            str(DATA / "depth" / "depth1_1.png"),
+            files["depth_a"],
             "--camera",
-            str(DATA / "camera.txt"),
+            files["camera"],
             "--region",
             "1,2,3",
             "--out",

@@ -27,9 +27,11 @@ from rord.register import (
     translation_error,
 )
 
+from .conftest import SHARED
+
 torch.set_num_threads(1)
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "diverseview_demo"
-needs_data = pytest.mark.skipif(not DATA.is_dir(), reason="shared/data/diverseview_demo missing")
+DATA = SHARED / "diverseview_demo"
+needs_data = pytest.mark.shared_data("diverseview_demo")
 K = np.array([[520.0, 0, 319.5], [0, 520.0, 239.5], [0, 0, 1]])
 SIZE = (640, 480)
 
@@ -233,18 +235,28 @@ def test_cli_register_demo_pair_reports_residual(tmp_path, capsys):
     assert data["residual_rmse_m"] < 0.03  # inliers agree to a few cm (sensor noise at 1-3 m)
 
 
-@needs_data
-def test_cli_register_bad_input(tmp_path, capsys):
+def _rendered_register_args(rgbd_pair, tmp_path: Path) -> tuple[list[str], str]:
+    """`rord register` on the rendered room pair (files in tmp_path), without depth1."""
+    rgb0, d0, rgb1, d1, _ = rgbd_pair
+    for name, arr in (("rgb0.png", rgb0[:, :, ::-1]), ("d0.png", d0), ("rgb1.png", rgb1[:, :, ::-1]),
+                      ("d1.png", d1)):  # fmt: skip
+        cv2.imwrite(str(tmp_path / name), arr)
+    (tmp_path / "camera.txt").write_text(f"{K[0, 0]} {K[1, 1]} {K[0, 2]} {K[1, 2]} 1000\n")
+    args = ["register", "--rgb1", str(tmp_path / "rgb0.png"), "--rgb2", str(tmp_path / "rgb1.png")]
+    args += ["--depth2", str(tmp_path / "d1.png"), "--camera", str(tmp_path / "camera.txt")]
+    return [*args, "--model", "sift"], str(tmp_path / "d0.png")
+
+
+def test_cli_register_bad_input(tmp_path, capsys, rgbd_pair):
     from rord.cli import main
 
-    dep = DATA / "depth"
     small = tmp_path / "small.png"
     cv2.imwrite(str(small), np.full((240, 320), 1500, np.uint16))
-    base = _register_args()
+    base, good_depth1 = _rendered_register_args(rgbd_pair, tmp_path)
     for depth1, camera, msg in [
         (str(small), None, "registered"),
         (str(tmp_path / "missing.png"), None, "not found"),
-        (str(dep / "depth1_1.png"), str(tmp_path / "nocam.txt"), "camera file not found"),
+        (good_depth1, str(tmp_path / "nocam.txt"), "camera file not found"),
     ]:
         argv = [*base, "--depth1", depth1]
         if camera:

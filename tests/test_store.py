@@ -35,9 +35,9 @@ from rord.store import (
     read_matches,
 )
 
+from .conftest import FREIBURG, SHARED
+
 torch.set_num_threads(1)
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
-FREIBURG = DATA / "freiburg_samples"
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -355,9 +355,24 @@ def test_pair_lists(tmp_path):
     assert len(seq) == 9
     with pytest.raises(RordError):
         sequential(names, 0)
+    gps = tmp_path / "gps.txt"
+    gps.write_text("a.jpg 48.0 11.0\nb.jpg 48.0001 11.0\nc.jpg 48.01 11.0\n")
+    gpos = read_positions(gps, gps=True)
+    assert abs(np.linalg.norm(gpos["a.jpg"] - gpos["b.jpg"]) - 11.1) < 0.2  # 1e-4° lat ≈ 11 m
+    assert by_radius(["a.jpg", "b.jpg", "c.jpg"], gpos, 50.0) == [("a.jpg", "b.jpg")]
+    out = tmp_path / "pairs.txt"
+    write_pairs(out, seq)
+    assert read_pairs(out) == seq
+    out.write_text("a.jpg\n")
+    with pytest.raises(RordError, match="expected"):
+        read_pairs(out)
+
+
+@pytest.mark.shared_data("kitti_odometry_00")
+def test_pair_lists_by_radius_on_kitti_poses(tmp_path):
     # KITTI poses of frames 100-119: 0.37-0.43 m apart; a 1 m radius links frames 1-2 apart
     poses = tmp_path / "poses.txt"
-    kitti = (DATA / "kitti_odometry_00" / "poses.txt").read_text().splitlines()
+    kitti = (SHARED / "kitti_odometry_00" / "poses.txt").read_text().splitlines()
     poses.write_text("".join(f"{100 + i:06d}.png {ln}\n" for i, ln in enumerate(kitti)))
     pos = read_positions(poses)
     kn = sorted(pos)
@@ -368,17 +383,9 @@ def test_pair_lists(tmp_path):
     assert max(d) <= 1.0
     knn = by_radius(kn, pos, 100.0, max_neighbours=2)
     assert len(knn) < len(by_radius(kn, pos, 100.0)) == 190
-    gps = tmp_path / "gps.txt"
-    gps.write_text("a.jpg 48.0 11.0\nb.jpg 48.0001 11.0\nc.jpg 48.01 11.0\n")
-    gpos = read_positions(gps, gps=True)
-    assert abs(np.linalg.norm(gpos["a.jpg"] - gpos["b.jpg"]) - 11.1) < 0.2  # 1e-4° lat ≈ 11 m
-    assert by_radius(["a.jpg", "b.jpg", "c.jpg"], gpos, 50.0) == [("a.jpg", "b.jpg")]
     out = tmp_path / "pairs.txt"
     write_pairs(out, pairs)
     assert read_pairs(out) == pairs
-    out.write_text("a.jpg\n")
-    with pytest.raises(RordError, match="expected"):
-        read_pairs(out)
 
 
 def test_pairs_cli_and_match_checks(images, tmp_path):
