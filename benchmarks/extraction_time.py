@@ -15,12 +15,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from rord.features import DenseExtractor
-from rord.image_io import read_image
-from rord.models import BUNDLED_WEIGHTS, load_model
-from rord.models.compact import CompactNet
-from rord.models.equivariant import EquivariantNet
-from rord.models.vgg import D2NetVGG
+from rord.extractors.dense import DenseExtractor
+from rord.extractors.registry import BUNDLED_WEIGHTS, load_model
+from rord.io.images import read_image
+from rord.nets.compact import CompactNet
+from rord.nets.equivariant import EquivariantNet
+from rord.nets.vgg import D2NetVGG
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 

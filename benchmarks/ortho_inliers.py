@@ -32,8 +32,10 @@ REGIONS = REPO / "tests" / "data" / "diverseview_regions.json"
 def homographies(
     kind: str, scene: int, data: Path, size: int
 ) -> tuple[np.ndarray, np.ndarray, str]:
-    from rord.image_io import read_image
-    from rord.ortho import load_homography, read_camera, read_depth, rectify_rgbd
+    from rord.io.camera import read_camera, read_depth
+    from rord.io.homography import load_homography
+    from rord.io.images import read_image
+    from rord.ortho.rectify import rectify_rgbd
 
     authors = [load_homography(data / "rgb" / f"rgb{scene}_{k}.npy") for k in (1, 2)]
     has_depth = all((data / "depth" / f"depth{scene}_{k}.png").is_file() for k in (1, 2))
@@ -81,11 +83,10 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(1)
-    from rord.features import OpenCVExtractor
-    from rord.image_io import read_image
-    from rord.models import REGISTRY, load_model
-    from rord.ortho import match_ortho
-    from rord.pipeline import match_images
+    from rord.extractors.opencv import OpenCVExtractor
+    from rord.extractors.registry import REGISTRY, load_model
+    from rord.io.images import read_image
+    from rord.pipelines.pair import match_images, match_ortho
 
     if not args.data.is_dir():
         print(f"data folder not found: {args.data}", file=sys.stderr)
@@ -145,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
         )
     print(f"\n({elapsed:.1f} s)")
     if args.json:
-        from rord.utils import atomic_write_json
+        from rord.conf import atomic_write_json
 
         atomic_write_json(args.json, {"threshold": args.threshold, "size": args.size, "rows": rows})
     return 0

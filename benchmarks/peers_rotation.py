@@ -22,10 +22,10 @@ import cv2
 import numpy as np
 import torch
 
-from rord.geometry import random_homography, warp_points
-from rord.image_io import read_image
+from rord.conf import atomic_write_json
+from rord.geometry.homography import random_homography, warp_points
+from rord.io.images import read_image
 from rord.matching import match_heads
-from rord.utils import atomic_write_json
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 BINS = [(0, 45), (45, 90), (90, 135), (135, 180)]
@@ -68,7 +68,7 @@ def make_pair(img: np.ndarray, angle: float, rng: np.random.Generator):
 
 
 def build(name: str, max_kp: int):
-    from rord.peers import PEERS, load_peer, missing_requirement
+    from rord.extractors.registry import PEERS, load_peer, missing_requirement
 
     if name in PEERS:
         why = missing_requirement(name)
@@ -76,7 +76,7 @@ def build(name: str, max_kp: int):
             print(f"skip {name}: {why}", file=sys.stderr)
             return None
         return load_peer(name, {"max_keypoints": max_kp})
-    from rord.models import load_model
+    from rord.extractors.registry import load_model
 
     return load_model(name, conf={"max_keypoints": max_kp})
 

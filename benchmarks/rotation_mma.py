@@ -23,10 +23,10 @@ import cv2
 import numpy as np
 import torch
 
-from rord.geometry import warp_points
-from rord.image_io import read_image
+from rord.extractors.registry import REGISTRY, load_model
+from rord.geometry.homography import warp_points
+from rord.io.images import read_image
 from rord.matching import match_heads
-from rord.models import REGISTRY, load_model
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 SOURCES = [

@@ -2,8 +2,8 @@
 
 Each configuration runs in its own process (so its peak RSS is its own): a few real 640×480
 frames (TUM freiburg3) or the same frames upscaled to 1600×1200, read from files, extracted through
-``rord.store.extract_to_store`` (decode + batched net + write), then all pairs among them matched
-through ``rord.store.match_to_store`` in rounds until 24 pairs are done (MNN, and MNN +
+``rord.pipelines.store.extract_to_store`` (decode + batched net + write), then all pairs among them matched
+through ``rord.pipelines.store.match_to_store`` in rounds until 24 pairs are done (MNN, and MNN +
 fundamental-matrix MAGSAC). Network weights do not change the cost, so the compact net and D2-Net
 VGG16 run with random weights (the compact net stands in for the default model until its trained
 weights exist). One warm-up image is not timed (oneDNN / cuDNN build their kernels on the first
@@ -39,7 +39,7 @@ CONFIGS = [  # (title, model, multiscale)
 def make_images(folder: Path, size: str, n: int) -> None:
     import cv2
 
-    from rord.image_io import read_image, write_image
+    from rord.io.images import read_image, write_image
 
     frames = sorted((DATA / "freiburg_samples").glob("*.png"))
     w, h = SIZES[size]
@@ -53,18 +53,18 @@ def make_images(folder: Path, size: str, n: int) -> None:
 def build(model: str, multiscale: bool, device: str, max_kp: int):
     import torch
 
-    from rord.features import DenseExtractor
-    from rord.models import load_model
+    from rord.extractors.dense import DenseExtractor
+    from rord.extractors.registry import load_model
 
     if model == "sift":
         return load_model("sift", conf={"max_keypoints": max_kp})
     torch.manual_seed(0)
     if model == "compact":
-        from rord.models.compact import CompactNet
+        from rord.nets.compact import CompactNet
 
         net = CompactNet()
     else:
-        from rord.models.vgg import D2NetVGG
+        from rord.nets.vgg import D2NetVGG
 
         net = D2NetVGG()
     conf = {"device": device, "multiscale": multiscale, "max_keypoints": max_kp}
@@ -75,14 +75,10 @@ def run_one(cfg: dict) -> dict:
     """One configuration, in this (child) process."""
     import torch
 
-    from rord.pairs import exhaustive
-    from rord.store import (
-        FeatureStore,
-        extract_to_store,
-        extractor_meta,
-        list_images,
-        match_to_store,
-    )
+    from rord.io.h5store import FeatureStore
+    from rord.io.images import list_images
+    from rord.pipelines.pairs import exhaustive
+    from rord.pipelines.store import extract_to_store, extractor_meta, match_to_store
 
     torch.set_num_threads(cfg["threads"])
     cuda = cfg["device"] == "cuda"
@@ -131,9 +127,10 @@ def dask_vs_single(n_images: int, threads: int) -> list[dict]:
     """Compact-net extraction of the same images: 1 process vs a 2-worker local cluster."""
     import torch
 
-    from rord.distributed import extract_distributed
-    from rord.models.weights import save_model
-    from rord.store import extract_to_store, extractor_meta, list_images
+    from rord.io.images import list_images
+    from rord.nets.weights import save_model
+    from rord.pipelines.distributed import extract_distributed
+    from rord.pipelines.store import extract_to_store, extractor_meta
 
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -265,7 +262,7 @@ def main() -> None:
             print(f"| {r['run']} | {r['wall_s']:.1f} | {r['work_s']:.1f} | {r['img_per_s']:.2f} |")
         rows += drows
     if args.json:
-        from rord.utils import atomic_write_json
+        from rord.conf import atomic_write_json
 
         atomic_write_json(args.json, rows)
 

@@ -52,6 +52,6 @@ def image_folder(dst: Path, n: int) -> Path:
 @pytest.fixture(scope="session")
 def real_photo() -> np.ndarray:
     """A real 640×480 photo that is not in the training pool (TUM freiburg3 frame)."""
-    from rord.image_io import read_image
+    from rord.io.images import read_image
 
     return read_image(sorted(FREIBURG.glob("*.png"))[0])

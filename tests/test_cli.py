@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from rord.cli import main
-from rord.geometry import corner_error, rotation_homography
-from rord.image_io import read_image
+from rord.geometry.homography import corner_error, rotation_homography
+from rord.io.images import read_image
 
 
 def rotated_pair(img, angle, tmp_path, perspective=True):

@@ -9,12 +9,14 @@ import pytest
 import torch
 
 from rord.errors import RordError
-from rord.models import load_model
-from rord.pairs import sequential
-from rord.store import extract_to_store, extractor_meta, list_images, match_to_store
+from rord.extractors import load_model
+from rord.io.images import list_images
+from rord.pipelines.pairs import sequential
+from rord.pipelines.store import extract_to_store, extractor_meta, match_to_store
 
 pycolmap = pytest.importorskip("pycolmap")
-from rord.colmap import cmd_colmap, export_colmap, parse_camera, reconstruct  # noqa: E402
+from rord.cli.colmap import cmd_colmap  # noqa: E402
+from rord.pipelines.colmap import export_colmap, parse_camera, reconstruct  # noqa: E402
 
 from .conftest import FREIBURG, SHARED  # noqa: E402
 
@@ -54,7 +56,7 @@ def test_reconstruction_of_ten_freiburg_frames(tmp_path, capsys):
     image = d.read_image_with_name(names[0])
     kp = d.read_keypoints(image.image_id)
     d.close()
-    from rord.store import FeatureStore
+    from rord.io.h5store import FeatureStore
 
     with FeatureStore(feats) as fs:
         np.testing.assert_allclose(kp[:, :2], fs.read(names[0])["sift"].xy + 0.5, atol=1e-4)

@@ -5,9 +5,10 @@ import json
 import pytest
 
 from rord.cli import main
-from rord.features import DenseExtractor, RotatedViews
-from rord.geometry import corner_error
-from rord.models import BUNDLED_WEIGHTS, load_model
+from rord.extractors.dense import DenseExtractor
+from rord.extractors.registry import BUNDLED_WEIGHTS, load_model
+from rord.extractors.views import RotatedViews
+from rord.geometry.homography import corner_error
 
 from .test_cli import rotated_pair
 

@@ -2,9 +2,9 @@ import numpy as np
 import pytest
 import torch
 
-from rord.detection import hard_detection, refine, sample_descriptors
-from rord.features import DenseExtractor
-from rord.models.compact import CompactNet
+from rord.extractors.dense import DenseExtractor
+from rord.extractors.detection import hard_detection, refine, sample_descriptors
+from rord.nets.compact import CompactNet
 
 
 def gaussian_map(h, w, ci, cj, sigma=1.2, channels=8, channel=3):

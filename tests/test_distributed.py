@@ -10,12 +10,14 @@ import pytest
 import torch
 
 from rord.errors import RordError
-from rord.models import load_model
-from rord.pairs import exhaustive
-from rord.store import extract_to_store, extractor_meta, list_images, match_to_store, parts_dir
+from rord.extractors import load_model
+from rord.io.h5store import parts_dir
+from rord.io.images import list_images
+from rord.pipelines.pairs import exhaustive
+from rord.pipelines.store import extract_to_store, extractor_meta, match_to_store
 
 distributed = pytest.importorskip("distributed")
-from rord.distributed import extract_distributed, match_distributed  # noqa: E402
+from rord.pipelines.distributed import extract_distributed, match_distributed  # noqa: E402
 
 from .conftest import image_folder  # noqa: E402
 

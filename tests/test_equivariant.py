@@ -1,10 +1,10 @@
 import numpy as np
 import torch
 
-from rord.features import DenseExtractor
+from rord.extractors.dense import DenseExtractor
 from rord.matching import cyclic_shift, match_heads
-from rord.models.equivariant import EquivariantNet, rotate_features, to_plain
-from rord.models.weights import build_from_config
+from rord.nets.equivariant import EquivariantNet, rotate_features, to_plain
+from rord.nets.weights import build_from_config
 
 
 def trained_like_net() -> EquivariantNet:
@@ -76,8 +76,8 @@ def test_rotated_view_is_paired_by_the_matcher():
     """A 45° view of image 1 lets the matcher absorb a 45° rotation with a net built for ±22.5°."""
     import cv2
 
-    from rord.features import RotatedViews
-    from rord.geometry import rotation_homography, warp_points
+    from rord.extractors.views import RotatedViews
+    from rord.geometry.homography import rotation_homography, warp_points
 
     rng = np.random.default_rng(1)
     img = cv2.GaussianBlur((rng.random((161, 201)) * 255).astype(np.uint8), (0, 0), 2.0)
@@ -93,7 +93,7 @@ def test_rotated_view_is_paired_by_the_matcher():
     m = match_heads(f0, f1)
     # the winning pairing uses a 45° view, and the indices point into the concatenated sets
     assert m.info["orientation_step_deg"]["rord"] % 360 in (45, 315)
-    from rord.features import concat_heads
+    from rord.types import concat_heads
 
     all1, _ = concat_heads(f1)
     np.testing.assert_allclose(all1.xy[m.idx1], m.pts1)

@@ -12,11 +12,13 @@ import torch
 
 from rord.cli import main
 from rord.errors import RordError
-from rord.eval import FeatureSource, load_heads_npz, save_heads_npz
 from rord.eval import hpatches as hp
-from rord.features import Features
-from rord.geometry import random_homography, rotation_homography, warp_points
-from rord.image_io import read_image, write_image
+from rord.eval.sources import FeatureSource
+from rord.geometry.homography import random_homography, rotation_homography, warp_points
+from rord.io.features import load_heads, save_npz
+from rord.io.homography import read_homography
+from rord.io.images import read_image, write_image
+from rord.types import Features
 
 from .conftest import FREIBURG, HPATCHES, SHARED
 
@@ -61,11 +63,11 @@ def _perfect_features(root: Path, out: Path, shuffle: bool = False, n: int = 300
         d = out / seq.name
         d.mkdir(parents=True, exist_ok=True)
         kp = np.concatenate([xy, np.ones((n, 1))], 1)
-        Features(kp, np.ones(n), desc, (w, h)).save_npz(d / "1.ppm.npz")
+        save_npz(d / "1.ppm.npz", Features(kp, np.ones(n), desc, (w, h)))
         for k, _path, H in seq.targets:
             kp1 = np.concatenate([warp_points(H, xy), np.ones((n, 1))], 1)
             dk = desc[rng.permutation(n)] if shuffle else desc
-            Features(kp1, np.ones(n), dk, (w, h)).save_npz(d / f"{k}.ppm.npz")
+            save_npz(d / f"{k}.ppm.npz", Features(kp1, np.ones(n), dk, (w, h)))
 
 
 def test_load_dataset_layout_and_exclusions(fixture_root: Path, tmp_path: Path):
@@ -106,8 +108,8 @@ def test_perfect_matcher_gives_one_and_shuffled_gives_zero(fixture_root: Path, t
 def _pair_features(d: Path, pts0, pts1, name0="1.ppm", name1="2.ppm"):
     n = len(pts0)
     desc = np.eye(n, 8, dtype=np.float32)  # match i ↔ i, nothing else
-    Features(np.c_[pts0, np.ones(n)], np.ones(n), desc, (100, 100)).save_npz(d / f"{name0}.npz")
-    Features(np.c_[pts1, np.ones(n)], np.ones(n), desc, (100, 100)).save_npz(d / f"{name1}.npz")
+    save_npz(d / f"{name0}.npz", Features(np.c_[pts0, np.ones(n)], np.ones(n), desc, (100, 100)))
+    save_npz(d / f"{name1}.npz", Features(np.c_[pts1, np.ones(n)], np.ones(n), desc, (100, 100)))
 
 
 def test_mma_hand_computed(tmp_path: Path):
@@ -157,15 +159,15 @@ def test_two_head_features_are_scored_on_the_ensemble(tmp_path: Path):
     # head a: exact descriptors, correct positions; head b: noisy descriptors, wrong positions
     noisy = d + 0.3 * np.roll(np.eye(n, 8, dtype=np.float32), 1, axis=1)
     noisy /= np.linalg.norm(noisy, axis=1, keepdims=True)
-    save_heads_npz(
+    save_npz(
         feats / "1.ppm.npz", {"a": Features(kp, np.ones(n), d), "b": Features(kp, np.ones(n), d)}
     )
     kp_b = np.c_[p + [0, 20.0], np.ones(n)]
-    save_heads_npz(
+    save_npz(
         feats / "2.ppm.npz",
         {"a": Features(kp, np.ones(n), d), "b": Features(kp_b, np.ones(n), noisy)},
     )
-    loaded = load_heads_npz(feats / "2.ppm.npz", "x")
+    loaded = load_heads(feats / "2.ppm.npz", "x")
     assert list(loaded) == ["a", "b"] and len(loaded["b"]) == n
     res = hp.evaluate(hp.load_dataset(root), FeatureSource(features_dir=tmp_path / "feats"))
     # 8 pooled matches, the 4 closest (head a, distance 0) kept: all correct
@@ -227,7 +229,7 @@ def test_real_v_graffiti_and_rotated_variant(tmp_path: Path):
 
 @pytest.mark.shared_data("oxford_graf")
 def test_oxford_filestorage_homography():
-    H = hp.read_homography(SHARED / "oxford_graf" / "H1to3p.xml")
+    H = read_homography(SHARED / "oxford_graf" / "H1to3p.xml")
     np.testing.assert_allclose(H[0], [0.76285898, -0.29922929, 225.67123])
     seq = hp.load_dataset(SHARED / "oxford_graf", kind="v")[0]
     assert seq.ref.name == "graf1.png" and seq.targets[0][1].name == "graf3.png"
@@ -238,12 +240,12 @@ def test_bad_homography_files(tmp_path: Path):
     p = tmp_path / "H_1_2"
     p.write_text("1 0 0\n0 1 0\n")
     with pytest.raises(RordError, match="3×3"):
-        hp.read_homography(p)
+        read_homography(p)
     p.write_text("a b c\n")
     with pytest.raises(RordError):
-        hp.read_homography(p)
+        read_homography(p)
     with pytest.raises(RordError, match="not found"):
-        hp.read_homography(tmp_path / "none")
+        read_homography(tmp_path / "none")
 
 
 def test_cli_hpatches_outputs(fixture_root: Path, tmp_path: Path, capsys):
@@ -322,8 +324,8 @@ def test_features_cmd_plugin_matches_builtin(fixture_root: Path, tmp_path: Path)
 
 def test_dense_two_head_model_and_its_cache(fixture_root: Path, tmp_path: Path):
     """A two-head network (random weights) goes through the ensemble; the cache keeps both heads."""
-    from rord.features import DenseExtractor
-    from rord.models.compact import CompactNet
+    from rord.extractors.dense import DenseExtractor
+    from rord.nets.compact import CompactNet
 
     torch.manual_seed(0)
     ex = DenseExtractor(CompactNet(), {"device": "cpu", "max_keypoints": 300})
@@ -337,4 +339,4 @@ def test_dense_two_head_model_and_its_cache(fixture_root: Path, tmp_path: Path):
     again = FeatureSource(extractor=ex, label="net", cache_dir=tmp_path / "c")
     assert hp.evaluate(seqs, again)["mma"] == res["mma"] and again.num_extracted == 0
     cached = next((tmp_path / "c").rglob("*.npz"))
-    assert list(load_heads_npz(cached, "x")) == ["vanilla", "rord"]
+    assert list(load_heads(cached, "x")) == ["vanilla", "rord"]

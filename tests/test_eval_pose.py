@@ -15,11 +15,13 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-import rord.register as reg
 from rord.cli import main
 from rord.errors import RordError
-from rord.eval import FeatureSource, pose
-from rord.image_io import read_image, write_image
+from rord.eval import pose, sequences
+from rord.eval.sources import FeatureSource
+from rord.geometry.pose import rotation_error_deg
+from rord.io import poses as poses_io
+from rord.io.images import read_image, write_image
 
 from .conftest import FREIBURG, SHARED
 
@@ -120,7 +122,7 @@ def tum_distorted(tmp_path_factory) -> Path:
 
 
 def test_tum_reader_and_ground_truth(tum_rgbd: Path):
-    seq = pose.load_pose_sequence(tum_rgbd)
+    seq = sequences.load_pose_sequence(tum_rgbd)
     assert seq.fmt == "tum" and len(seq.frames) == 6 and seq.has_depth and seq.depth_scale == 5000.0
     for i, f in enumerate(seq.frames):  # nearest timestamp, not the distractor
         np.testing.assert_allclose(f.T_world_cam, cam_pose(i), atol=1e-8)
@@ -130,8 +132,8 @@ def test_tum_reader_and_ground_truth(tum_rgbd: Path):
     R10 = Rotation.from_euler("yx", [10.0, -4.5], degrees=True).as_matrix()
     np.testing.assert_allclose(T[:3, :3], R10.T, atol=1e-8)
     ry = Rotation.from_euler("y", 10.0, degrees=True).as_matrix()
-    assert reg.rotation_error_deg(ry, np.eye(3)) == pytest.approx(10.0, abs=1e-6)
-    assert reg.rotation_error_deg(ry @ R10, R10) == pytest.approx(10.0, abs=1e-6)
+    assert rotation_error_deg(ry, np.eye(3)) == pytest.approx(10.0, abs=1e-6)
+    assert rotation_error_deg(ry @ R10, R10) == pytest.approx(10.0, abs=1e-6)
     # cam0 → cam1 maps a point seen by camera 0 into camera 1's frame
     Xw = np.array([0.3, -0.2, 5.0, 1.0])
     X0 = np.linalg.inv(cam_pose(0)) @ Xw
@@ -140,7 +142,7 @@ def test_tum_reader_and_ground_truth(tum_rgbd: Path):
 
 def test_turned_camera_projects_like_the_turned_image(tum_rgbd: Path):
     """A 180° image turn = camera turned about its axis, principal point at (W−1−cx, H−1−cy)."""
-    seq = pose.load_pose_sequence(tum_rgbd)
+    seq = sequences.load_pose_sequence(tum_rgbd)
     f = seq.frames[1]
     ft = pose.with_rotation(seq).frames[1]
     assert ft.rotated and not pose.with_rotation(seq).frames[0].rotated
@@ -173,7 +175,7 @@ def _sift(tmp_path: Path) -> FeatureSource:
 
 
 def test_rgbd_registration_and_180(tum_rgbd: Path, tmp_path: Path):
-    seq = pose.load_pose_sequence(tum_rgbd)
+    seq = sequences.load_pose_sequence(tum_rgbd)
     src = _sift(tmp_path)
     res = pose.evaluate_sequence(seq, src, "auto", num_ref=2, num_db=6)
     s = res["summary"]
@@ -194,7 +196,7 @@ def test_rgbd_registration_and_180(tum_rgbd: Path, tmp_path: Path):
 
 
 def test_essential_with_distortion_and_180(tum_distorted: Path, tmp_path: Path):
-    seq = pose.load_pose_sequence(tum_distorted)
+    seq = sequences.load_pose_sequence(tum_distorted)
     assert seq.dist is not None and not seq.has_depth
     src = _sift(tmp_path)
     res = pose.evaluate_sequence(seq, src, "auto", num_ref=2, num_db=6)
@@ -216,20 +218,20 @@ def test_pose_file_formats(tmp_path: Path):
     T = np.stack([cam_pose(i) for i in range(3)])
     kitti = tmp_path / "poses.txt"
     np.savetxt(kitti, T[:, :3, :].reshape(3, 12))
-    np.testing.assert_allclose(pose.read_kitti_poses(kitti), T, atol=1e-12)
+    np.testing.assert_allclose(poses_io.read_kitti_poses(kitti), T, atol=1e-12)
     sb = tmp_path / "pose.txt"
     q = Rotation.from_matrix(T[:, :3, :3]).as_quat()
     np.savetxt(sb, np.c_[T[:, :3, 3], q])
-    np.testing.assert_allclose(pose.read_slambook_poses(sb), T, atol=1e-12)
-    assert pose.read_poses_any(sb)[0] is None
+    np.testing.assert_allclose(poses_io.read_slambook_poses(sb), T, atol=1e-12)
+    assert poses_io.read_poses_any(sb)[0] is None
     bad = tmp_path / "bad.txt"
     bad.write_text("1 2 3\n")
     with pytest.raises(RordError, match="unknown pose format"):
-        pose.read_poses_any(bad)
+        poses_io.read_poses_any(bad)
     with pytest.raises(RordError, match="12 numbers"):
-        pose.read_kitti_poses(sb)
+        poses_io.read_kitti_poses(sb)
     with pytest.raises(RordError, match="no ground-truth pose"):
-        pose.associate(np.array([5.0]), np.array([1.0, 2.0]))
+        poses_io.associate(np.array([5.0]), np.array([1.0, 2.0]))
 
 
 def test_diverseview_csv(tum_rgbd: Path, tmp_path: Path):
@@ -237,7 +239,7 @@ def test_diverseview_csv(tum_rgbd: Path, tmp_path: Path):
     root = tmp_path / "data1"
     (root / "rgb").mkdir(parents=True)
     (root / "depth").mkdir()
-    seq = pose.load_pose_sequence(tum_rgbd)
+    seq = sequences.load_pose_sequence(tum_rgbd)
     for f in seq.frames:
         (root / "rgb" / f.image.name).write_bytes(f.image.read_bytes())
         (root / "depth" / f.image.name).write_bytes(f.depth.read_bytes())
@@ -249,7 +251,7 @@ def test_diverseview_csv(tum_rgbd: Path, tmp_path: Path):
     (root / "rtImagesRgb.csv").write_text("\n".join(",".join(r) for r in rows) + "\n")
     drows = [[c.replace("rgb/", "depth/") for c in r] for r in rows]
     (root / "rtImagesDepth.csv").write_text("\n".join(",".join(r) for r in drows) + "\n")
-    dv = pose.load_pose_sequence(root)
+    dv = sequences.load_pose_sequence(root)
     assert dv.fmt == "diverseview" and dv.has_depth and dv.depth_scale == 5000
     shown = [(dv.frames[i].image.name, dv.frames[j].image.name) for i, j in dv.pairs]
     assert shown == [
@@ -265,11 +267,11 @@ def test_diverseview_csv(tum_rgbd: Path, tmp_path: Path):
 
 @pytest.mark.shared_data("tum_fr2_desk", "kitti_odometry_00", "slambook2_rgbd")
 def test_real_readers():
-    tum = pose.load_pose_sequence(SHARED / "tum_fr2_desk")
+    tum = sequences.load_pose_sequence(SHARED / "tum_fr2_desk")
     assert tum.fmt == "tum" and len(tum.frames) == 20 and tum.dist is not None and not tum.has_depth
-    kit = pose.load_pose_sequence(SHARED / "kitti_odometry_00")
+    kit = sequences.load_pose_sequence(SHARED / "kitti_odometry_00")
     assert kit.fmt == "kitti" and len(kit.frames) == 20 and kit.K[0, 0] == pytest.approx(718.856)
-    sb = pose.load_pose_sequence(SHARED / "slambook2_rgbd")
+    sb = sequences.load_pose_sequence(SHARED / "slambook2_rgbd")
     assert sb.fmt == "slambook" and sb.has_depth and sb.depth_scale == 1000.0
     assert [f.depth.name for f in sb.frames] == [f"{i}.pgm" for i in range(1, 6)]
 
@@ -277,7 +279,7 @@ def test_real_readers():
 @pytest.mark.shared_data("kitti_odometry_00")
 def test_real_kitti_pair(tmp_path: Path):
     """KITTI frames 100 → 105 (a 15° turn): the essential matrix from SIFT is within a degree."""
-    seq = pose.load_pose_sequence(SHARED / "kitti_odometry_00")
+    seq = sequences.load_pose_sequence(SHARED / "kitti_odometry_00")
     rec = pose.estimate_pair(seq, 0, 5, _sift(tmp_path), "essential")
     assert rec["ok"] and rec["gt_rotation_deg"] > 10
     assert rec["rotation_error"] < 1.0 and rec["translation_error"] < 5.0

@@ -12,8 +12,9 @@ import torch
 
 from rord.cli import main
 from rord.errors import RordError
-from rord.eval import FeatureSource, vpr
-from rord.image_io import write_image
+from rord.eval import vpr
+from rord.eval.sources import FeatureSource
+from rord.io.images import write_image
 
 torch.set_num_threads(1)
 # six colour photos that ship inside scikit-image (a dependency): one per place

@@ -5,13 +5,13 @@ import numpy as np
 import pytest
 import torch
 
-from rord.features import Features
-from rord.geometry import rotation_homography, warp_points
+from rord.extractors import load_model
+from rord.geometry.homography import rotation_homography, warp_points
 from rord.matching import match_heads
-from rord.models import load_model
-from rord.models.base import fold_batchnorm
-from rord.models.compact import CompactNet
-from rord.models.equivariant import EquivariantNet, to_plain
+from rord.nets.base import fold_batchnorm
+from rord.nets.compact import CompactNet
+from rord.nets.equivariant import EquivariantNet, to_plain
+from rord.types import Features
 
 
 def _with_statistics(net):
@@ -124,8 +124,8 @@ def test_consensus_ratio_test_drops_ambiguous_matches():
 
 def test_heads_evaluated_at_points_equal_dense_sampling(real_photo):
     """describe() runs the heads only at the cells bilinear sampling reads: same descriptors."""
-    from rord.detection import sample_descriptors
-    from rord.features import DenseExtractor
+    from rord.extractors.dense import DenseExtractor
+    from rord.extractors.detection import sample_descriptors
 
     ex = DenseExtractor(_with_statistics(CompactNet()), {"device": "cpu", "precision": "fp32"})
     assert ex.point_heads is not None

@@ -1,8 +1,8 @@
 import numpy as np
 import torch
 
-from rord.features import Features
 from rord.matching import match_heads, mutual_nn, verify
+from rord.types import Features
 
 
 def unit(x):

@@ -10,33 +10,27 @@ import numpy as np
 import pytest
 
 from rord.errors import RordError
-from rord.geometry import warp_points
+from rord.geometry.camera import backproject
+from rord.geometry.homography import check_homography, warp_points
+from rord.io.camera import depth_to_metres, read_camera, read_depth
+from rord.io.homography import load_homography, save_homography
 from rord.ortho import (
     Plane,
-    TexturedPlane,
-    backproject,
-    check_homography,
-    depth_to_metres,
     fit_plane,
     ground_to_image,
     ipm_from_camera,
     ipm_from_points,
     ipm_sequence,
-    load_homography,
-    match_ortho,
-    noise_texture,
-    read_camera,
-    read_depth,
     rectify_plane,
     rectify_rgbd,
     region_mask,
-    render_planes,
     rotation_aligning,
-    save_homography,
     view_coverage,
     virtual_camera,
     warp_to_ortho,
 )
+from rord.pipelines.pair import match_ortho
+from rord.testing.scenes import TexturedPlane, noise_texture, render_planes
 
 from .conftest import SHARED
 
@@ -322,7 +316,7 @@ def _fit(src: np.ndarray, dst: np.ndarray, kind: str) -> tuple[float, np.ndarray
 @needs_data
 @pytest.mark.parametrize("name", NAMES)
 def test_authors_homographies_reproduce_their_views(name):
-    from rord.image_io import read_image
+    from rord.io.images import read_image
 
     npy, jpg = DATA / "rgb" / f"{name}.npy", DATA / "rgb" / f"{name}.jpg"
     H = load_homography(npy)
@@ -340,8 +334,8 @@ def test_authors_homographies_reproduce_their_views(name):
 
 @needs_data
 def test_authors_views_through_match_ortho_and_round_trip():
-    from rord.image_io import read_image
-    from rord.models import load_model
+    from rord.extractors import load_model
+    from rord.io.images import read_image
 
     a, b = read_image(DATA / "rgb" / "rgb4_1.jpg"), read_image(DATA / "rgb" / "rgb4_2.jpg")
     Ha, Hb = (
@@ -371,7 +365,7 @@ def _plane_coords(view, depth_m, K):
 @pytest.mark.parametrize("name", NAMES[:6])
 def test_own_rectification_matches_the_authors_plane(name):
     """Our view of the hand-picked plane is metric; the authors' is ours up to an x/y stretch."""
-    from rord.image_io import read_image
+    from rord.io.images import read_image
 
     cam = read_camera(DATA / "camera.txt")
     region = json.loads(REGIONS.read_text())[name]

@@ -12,10 +12,10 @@ import pytest
 import torch
 
 from rord.errors import RordError
-from rord.geometry import corner_error, rotation_homography, warp_points
+from rord.extractors import PEERS, load_peer, missing_requirement
+from rord.extractors.peers.deform_conv import deform_conv2d, torchvision_available
+from rord.geometry.homography import corner_error, rotation_homography, warp_points
 from rord.matching import match_heads, verify
-from rord.peers import PEERS, load_peer, missing_requirement
-from rord.peers.deform_conv import deform_conv2d, torchvision_available
 
 from .conftest import FREIBURG
 
@@ -151,7 +151,7 @@ def test_broken_torchvision_counts_as_absent(monkeypatch):
     """A torchvision whose import blows up (CUDA build beside a CPU torch) gets the stand-in."""
     import importlib.abc
 
-    from rord.peers.deform_conv import torchvision_standin
+    from rord.extractors.peers.deform_conv import torchvision_standin
 
     class Broken(importlib.abc.MetaPathFinder):
         def find_spec(self, name, path=None, target=None):
@@ -175,7 +175,7 @@ def test_broken_torchvision_counts_as_absent(monkeypatch):
 # -- homography recovery on a real photo ------------------------------------------------------
 def _real_pair(angle: float):
     """A real photo (≤480 px) and its rotation + mild perspective, with the true homography."""
-    from rord.image_io import read_image
+    from rord.io.images import read_image
 
     img = read_image(sorted(FREIBURG.glob("*.png"))[0])
     h, w = img.shape[:2]
@@ -301,7 +301,7 @@ def _superpoint_state(seed=0):
 
 
 def test_superpoint_loads_original_layout_value_by_value(tmp_path, real_photo):
-    from rord.peers.superpoint import SuperPointExtractor
+    from rord.extractors.peers.superpoint import SuperPointExtractor
 
     sd = _superpoint_state()
     path = tmp_path / "superpoint_v1.pth"
@@ -360,7 +360,7 @@ def test_superpoint_bad_weights(tmp_path):
 
 
 def test_superpoint_decoding_geometry():
-    from rord.peers.superpoint import heatmap_from_logits, nms, sample_descriptors
+    from rord.extractors.peers.superpoint import heatmap_from_logits, nms, sample_descriptors
 
     semi = torch.full((1, 65, 3, 4), -10.0)
     semi[0, 64] = 10.0  # dustbin everywhere

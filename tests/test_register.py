@@ -11,21 +11,16 @@ import pytest
 import torch
 
 from rord.errors import RordError
-from rord.ortho import TexturedPlane, noise_texture, render_planes
-from rord.register import (
-    depth_normals,
-    icp_point_to_plane,
-    kabsch,
-    organised_cloud,
-    ransac_rigid,
-    register_rgbd,
+from rord.geometry.camera import depth_normals, organised_cloud
+from rord.geometry.pose import (
     relative_pose_essential,
-    rigid_from_matches,
     rotation_error_deg,
-    to_matrix,
     translation_direction_error_deg,
     translation_error,
 )
+from rord.geometry.rigid import icp_point_to_plane, kabsch, ransac_rigid, to_matrix
+from rord.pipelines.rgbd import register_rgbd, rigid_from_matches
+from rord.testing.scenes import TexturedPlane, noise_texture, render_planes
 
 from .conftest import SHARED
 
@@ -65,7 +60,7 @@ def rgbd_pair():
 
 
 def sift():
-    from rord.models import load_model
+    from rord.extractors import load_model
 
     return load_model("sift", conf={"max_keypoints": 2000})
 
@@ -162,7 +157,7 @@ def test_icp_refines_a_perturbed_pose(rgbd_pair):
 
 
 def test_relative_pose_essential(rgbd_pair):
-    from rord.pipeline import match_images
+    from rord.pipelines.pair import match_images
 
     rgb0, _, rgb1, _, T = rgbd_pair
     m = match_images(rgb0, rgb1, sift(), geometry="none")["matches"]

@@ -17,23 +17,15 @@ import pytest
 import torch
 
 from rord.errors import RordError
-from rord.features import DenseExtractor
-from rord.image_io import read_image
+from rord.extractors import load_model
+from rord.extractors.dense import DenseExtractor
+from rord.io.h5store import FeatureStore, names_to_pair, parts_dir, read_matches
+from rord.io.images import list_images, read_image
+from rord.io.pairs import read_pairs, read_positions, write_pairs
 from rord.matching import match_heads
-from rord.models import load_model
-from rord.models.compact import CompactNet
-from rord.pairs import by_radius, exhaustive, read_pairs, read_positions, sequential, write_pairs
-from rord.store import (
-    FeatureStore,
-    extract_to_store,
-    extractor_meta,
-    iter_extract,
-    list_images,
-    match_to_store,
-    names_to_pair,
-    parts_dir,
-    read_matches,
-)
+from rord.nets.compact import CompactNet
+from rord.pipelines.pairs import by_radius, exhaustive, sequential
+from rord.pipelines.store import extract_to_store, extractor_meta, iter_extract, match_to_store
 
 from .conftest import FREIBURG, SHARED
 
@@ -167,7 +159,7 @@ def test_dual_head_store_runs_the_ensemble(images, tmp_path):
 
 
 def test_batched_extraction_equals_extract(images, tmp_path):
-    from rord.image_io import write_image
+    from rord.io.images import write_image
 
     root, names = list_images(images)
     for n in names:
@@ -191,9 +183,10 @@ KILL_SCRIPT = r"""
 import sys, time
 import torch
 torch.set_num_threads(1)
-from rord.models import load_model
-from rord.store import extract_to_store, extractor_meta, list_images
-import rord.store as st
+from rord.extractors import load_model
+from rord.io.images import list_images
+from rord.pipelines.store import extract_to_store, extractor_meta
+import rord.io.h5store as st
 ex = load_model("sift", conf={"max_keypoints": 512})
 root, names = list_images(sys.argv[1])
 orig = st.write_features
@@ -239,7 +232,7 @@ def test_interrupt_flushes_and_rerun_skips(images, tmp_path):
     meta = extractor_meta(ex, "sift", None, False)
     out = tmp_path / "f.h5"
     extract_to_store(ex, root, names[:2], out, meta, show_progress=False)  # a first, smaller run
-    import rord.store as st
+    import rord.pipelines.store as st
 
     orig = st.iter_extract
 
@@ -389,7 +382,7 @@ def test_pair_lists_by_radius_on_kitti_poses(tmp_path):
 
 
 def test_pairs_cli_and_match_checks(images, tmp_path):
-    from rord.pairs import cmd_pairs
+    from rord.cli.pairs import cmd_pairs
 
     out = tmp_path / "p.txt"
     ns = Namespace(
@@ -419,7 +412,7 @@ def test_pairs_cli_and_match_checks(images, tmp_path):
 
 
 def test_one_writer_per_store(images, tmp_path):
-    from rord.store import store_lock
+    from rord.io.h5store import store_lock
 
     root, names = list_images(images)
     ex = sift(64)

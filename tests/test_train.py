@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from rord.geometry import warp_points
+from rord.geometry.homography import warp_points
 from rord.train.loss import correspondences, d2_loss, soft_detection_scores
 from rord.train.pairs import make_pair
 from rord.train.trainer import build_net, export, train, trainable_parameters
@@ -126,7 +126,7 @@ def test_killed_run_resumes_to_the_same_weights(tiny_data, tmp_path):
 
 
 def test_export_is_loadable_by_the_registry(tiny_data, tmp_path):
-    from rord.models import load_model
+    from rord.extractors import load_model
 
     run = tmp_path / "run"
     train(tiny_conf(tiny_data, run, 2), progress=False)

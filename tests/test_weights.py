@@ -5,9 +5,9 @@ import pytest
 import torch
 
 from rord.errors import RordError
-from rord.models import load_model
-from rord.models.vgg import D2NetVGG
-from rord.models.weights import (
+from rord.extractors import load_model
+from rord.nets.vgg import D2NetVGG
+from rord.nets.weights import (
     ORIGINAL_PREFIX,
     expected_original_shapes,
     load_d2net_vgg,

@@ -1,8 +1,40 @@
-"""rord: rotation-robust local feature matching (RoRD, Parihar et al., IROS 2021)."""
+"""rord: rotation-robust local feature matching (RoRD, Parihar et al., IROS 2021).
 
-from rord.errors import RordError
-from rord.features import Features
-from rord.models import list_models, load_model
+The public API is imported on first use, so that ``import rord.errors`` (or any light module)
+does not load torch.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
 
 __version__ = "0.1.0"
-__all__ = ["Features", "RordError", "list_models", "load_model", "__version__"]
+
+# public name → the module that defines it
+_API = {
+    "RordError": "rord.errors",
+    "Features": "rord.types",
+    "Matches": "rord.types",
+    "read_image": "rord.io.images",
+    "write_image": "rord.io.images",
+    "DEFAULT_MODEL": "rord.extractors.registry",
+    "list_models": "rord.extractors.registry",
+    "load_model": "rord.extractors.registry",
+    "match_heads": "rord.matching.ensemble",
+    "verify": "rord.matching.verify",
+    "match_images": "rord.pipelines.pair",
+}
+__all__ = [*_API, "__version__"]
+
+
+def __getattr__(name: str) -> Any:
+    if name in _API:
+        value = getattr(importlib.import_module(_API[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'rord' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(__all__)

@@ -43,3 +43,12 @@ def draw_matches(
             canvas, title, (10, 25), cv2.FONT_HERSHEY_SIMPLEX, 0.7, (255, 255, 0), 1, cv2.LINE_AA
         )
     return canvas
+
+
+def stack_panels(top: np.ndarray, bottom: np.ndarray) -> np.ndarray:
+    """Two pictures one above the other (left-aligned, black padding)."""
+    w = max(top.shape[1], bottom.shape[1])
+    out = np.zeros((top.shape[0] + bottom.shape[0], w, 3), np.uint8)
+    out[: top.shape[0], : top.shape[1]] = top
+    out[top.shape[0] :, : bottom.shape[1]] = bottom
+    return out

@@ -18,11 +18,18 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from tqdm import tqdm
 
+from rord.conf import atomic_write_bytes, atomic_write_json
 from rord.errors import RordError
-from rord.eval import THRESHOLDS, FeatureSource
-from rord.geometry import corner_error, rotation_homography, warp_points
-from rord.utils import atomic_write_bytes, atomic_write_json
+from rord.eval import report
+from rord.eval.sources import FeatureSource
+from rord.geometry.homography import corner_error, rotation_homography, warp_points
+from rord.io.homography import format_homography, read_homography
+from rord.io.images import IMAGE_EXTS, read_image, write_image
+from rord.matching import match_heads, verify
+
+THRESHOLDS = list(range(1, 11))  # px, the D2-Net / RoRD MMA curves
 
 # The sequences D2-Net leaves out of its 108 (image size > 1200×1600 for some methods)
 D2NET_EXCLUDE = frozenset(
@@ -31,7 +38,6 @@ D2NET_EXCLUDE = frozenset(
         "v_artisans", "v_astronautis", "v_talent",
     }
 )  # fmt: skip
-IMAGE_EXTS = (".ppm", ".png", ".jpg", ".jpeg", ".pgm", ".bmp", ".tif", ".tiff")
 SPLITS = {"overall": "Overall", "i": "Illumination", "v": "Viewpoint"}
 
 
@@ -43,33 +49,6 @@ class HSequence:
     kind: str | None  # 'i', 'v' or None (counted in 'overall' only)
     ref: Path
     targets: list[tuple[int, Path, np.ndarray]] = field(default_factory=list)
-
-
-def read_homography(path: str | Path) -> np.ndarray:
-    """A 3×3 homography from plain text (HPatches/Oxford) or an OpenCV FileStorage file."""
-    p = Path(path)
-    if not p.is_file():
-        raise RordError(f"homography file not found: {p}")
-    if p.suffix.lower() in (".xml", ".yml", ".yaml", ".json"):
-        fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_READ)
-        try:
-            if not fs.isOpened():
-                raise RordError(f"cannot open OpenCV FileStorage file {p}")
-            node = fs.getFirstTopLevelNode()
-            H = node.mat() if node is not None and not node.empty() else None
-        finally:
-            fs.release()
-        if H is None:
-            raise RordError(f"{p} holds no matrix")
-    else:
-        try:
-            H = np.loadtxt(p, dtype=np.float64)
-        except ValueError as e:
-            raise RordError(f"cannot read homography {p}: {e}") from None
-    H = np.asarray(H, np.float64)
-    if H.shape != (3, 3) or not np.all(np.isfinite(H)) or abs(np.linalg.det(H)) < 1e-12:
-        raise RordError(f"{p} is not an invertible 3×3 homography (shape {H.shape})")
-    return H / H[2, 2] if abs(H[2, 2]) > 1e-12 else H
 
 
 def _image_for_index(folder: Path, k: int) -> Path | None:
@@ -161,8 +140,6 @@ def rotate_dataset(seqs: list[HSequence], dst: str | Path, seed: int = 0) -> lis
     Image 1 is kept; target k becomes R_k(image k) and its ground truth R_k · H_1_k. The output
     is in the HPatches layout (``<seq>/1.ppm … k.ppm``, ``H_1_k``) plus ``rotations.json``.
     """
-    from rord.image_io import read_image, write_image
-
     dst = Path(dst)
     angles: dict[str, dict[str, float]] = {}
     for seq in seqs:
@@ -185,15 +162,11 @@ def rotate_dataset(seqs: list[HSequence], dst: str | Path, seed: int = 0) -> lis
             )
             write_image(out / f"{k}.ppm", rot)
             Hk = R @ H
-            atomic_write_bytes(out / f"H_1_{k}", _format_h(Hk / Hk[2, 2]).encode())
+            atomic_write_bytes(out / f"H_1_{k}", format_homography(Hk / Hk[2, 2]).encode())
             angles[seq.name][str(k)] = round(a, 6)
         atomic_write_json(out / "rotations.json", {"seed": seed, "angles_deg": angles[seq.name]})
     atomic_write_json(dst / "rotations.json", {"seed": seed, "angles_deg": angles})
     return load_dataset(dst, sequences=[s.name for s in seqs])
-
-
-def _format_h(H: np.ndarray) -> str:
-    return "\n".join(" ".join(f"{v:.10g}" for v in row) for row in H) + "\n"
 
 
 # -- evaluation -----------------------------------------------------------------------------
@@ -235,10 +208,6 @@ def evaluate(
     progress: bool = False,
 ) -> dict:
     """MMA curves (and optionally RANSAC homography accuracy) of one method on a dataset."""
-    from tqdm import tqdm
-
-    from rord.matching import match_heads, verify
-
     pairs = []
     n_feats: dict[str, int] = {}
     todo = [(s, t) for s in seqs for t in s.targets]
@@ -309,8 +278,6 @@ def evaluate_methods(
 
 def write_outputs(results: dict, out: str | Path, datasets: dict[str, list[HSequence]]) -> dict:
     """results.json, results.md (paper layout) and one MMA plot per dataset."""
-    from rord.eval import report
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     files = {

@@ -5,7 +5,7 @@ from __future__ import annotations
 import io
 from pathlib import Path
 
-from rord.utils import atomic_write_bytes
+from rord.conf import atomic_write_bytes
 
 PAPER_THRESHOLDS = (6, 8, 10)  # the columns of the RoRD paper's HPatches table
 DETAIL_THRESHOLDS = (1, 3, 5, 10)

@@ -22,10 +22,15 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from tqdm import tqdm
 
+from rord.conf import atomic_write_bytes, atomic_write_json
 from rord.errors import RordError
-from rord.eval import FeatureSource
-from rord.utils import atomic_write_bytes, atomic_write_json
+from rord.eval import report
+from rord.eval.sources import FeatureSource
+from rord.io.homography import load_homography
+from rord.io.images import IMAGE_EXTS, read_image, to_rgb_uint8
+from rord.matching import match_heads, verify
 
 # pattern of the sensor's top-left 2×2 block → OpenCV code (OpenCV names the pattern one
 # pixel further in, hence the apparent mismatch)
@@ -98,7 +103,7 @@ def load_camera(root: str | Path, camera: str, step: int = 1) -> list[PlacedImag
         raise RordError(f"camera folder not found: {folder}")
     files = []
     for p in folder.iterdir():
-        if p.suffix.lower() in (".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".tif", ".tiff"):
+        if p.suffix.lower() in IMAGE_EXTS:
             try:
                 files.append((int(p.stem), p))
             except ValueError:
@@ -123,15 +128,8 @@ def debayer(raw: np.ndarray, pattern: str) -> np.ndarray:
 
 
 def read_ipm(path: str | Path | None) -> np.ndarray | None:
-    if path is None:
-        return None
-    try:
-        H = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as e:
-        raise RordError(f"cannot read IPM homography {path}: {e}") from None
-    if H.shape != (3, 3) or not np.all(np.isfinite(H)) or abs(np.linalg.det(H)) < 1e-12:
-        raise RordError(f"{path}: the IPM homography must be an invertible 3×3 array")
-    return H.astype(np.float64)
+    """A camera's IPM homography (``rord ipm --save``), or None."""
+    return None if path is None else load_homography(path)
 
 
 @dataclass
@@ -160,8 +158,6 @@ class View:
         return "-".join(parts)
 
     def load(self, path: Path) -> np.ndarray:
-        from rord.image_io import read_image, to_rgb_uint8
-
         raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
         pat = self.pattern(raw) if raw is not None else None
         img = to_rgb_uint8(debayer(raw, pat)) if pat else read_image(path)
@@ -186,10 +182,6 @@ def evaluate(
     progress: bool = False,
 ) -> dict:
     """Recall of inlier-count retrieval among the database images near each query's prior."""
-    from tqdm import tqdm
-
-    from rord.matching import match_heads, verify
-
     if not queries or not database:
         raise RordError("no query or no database image with a position")
     own_cache = None
@@ -247,7 +239,8 @@ def evaluate(
     }  # fmt: skip
 
 
-def _parse_size(s: str | None) -> tuple[int, int] | None:
+def parse_size(s: str | None) -> tuple[int, int] | None:
+    """``WxH`` → (w, h)."""
     if s is None:
         return None
     try:
@@ -259,33 +252,11 @@ def _parse_size(s: str | None) -> tuple[int, int] | None:
     return w, h
 
 
-def run_cli(args, sources: list[FeatureSource], match_conf: dict) -> list[dict]:
-    from rord.eval.report import vpr_markdown
-
-    for name in ("radius", "tolerance", "threshold"):
-        if getattr(args, name) <= 0:
-            raise RordError(f"--{name} must be positive")
-    size = _parse_size(args.ipm_size)
-    qview = View(args.query_camera, args.debayer, read_ipm(args.query_ipm), size)
-    dview = View(args.database_camera, args.debayer, read_ipm(args.database_ipm), size)
-    queries = load_camera(args.root, args.query_camera, args.query_step)
-    if args.max_queries:
-        queries = queries[: args.max_queries]
-    database = load_camera(
-        args.database_root or args.root, args.database_camera, args.database_step
-    )
-    rows = []
-    for s in sources:
-        r = evaluate(queries, database, s, qview, dview, args.radius, args.tolerance,
-                     args.geometry, args.threshold, args.min_inliers, match_conf, progress=True)  # fmt: skip
-        print(f"{s.label}: recall {r['recall']:.3f} ({r['correct']}/{r['queries']}), "
-              f"upper bound {r['recall_upper_bound']:.3f}")  # fmt: skip
-        rows.append(r)
-    out = Path(args.out)
+def write_outputs(rows: list[dict], out: str | Path) -> dict[str, str]:
+    """vpr_results.json and vpr_results.md (``rord.eval.report.vpr_markdown``)."""
+    out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(out / "vpr_results.json", rows)
-    md = vpr_markdown(rows)
-    atomic_write_bytes(out / "vpr_results.md", md.encode())
-    print(md)
-    print(f"wrote {out / 'vpr_results.json'}\nwrote {out / 'vpr_results.md'}")
-    return rows
+    files = {"json": str(out / "vpr_results.json"), "markdown": str(out / "vpr_results.md")}
+    atomic_write_json(files["json"], rows)
+    atomic_write_bytes(files["markdown"], report.vpr_markdown(rows).encode())
+    return files

@@ -13,7 +13,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from rord.geometry import warp_points
+from rord.geometry.homography import warp_points
 from rord.train.megadepth import correspondences_from_points
 
 

@@ -20,6 +20,8 @@ import cv2
 import numpy as np
 
 from rord.errors import RordError
+from rord.io import camera as camera_io
+from rord.io.images import read_image
 
 SCENE_KEYS = (
     "image_paths",
@@ -166,19 +168,8 @@ def _crop_origin(centre: float, length: int, size: int) -> int:
 
 
 def read_depth(path: Path) -> np.ndarray:
-    import h5py
-
-    if not path.is_file():
-        raise RordError(f"depth map not found: {path}")
-    try:
-        with h5py.File(path, "r") as f:
-            if "depth" not in f:
-                raise RordError(f"depth map {path} has no dataset 'depth'")
-            d = np.asarray(f["depth"], np.float32)
-    except OSError as e:
-        raise RordError(f"cannot read depth map {path}: {e}") from None
-    if d.ndim != 2:
-        raise RordError(f"depth map {path} is not 2-D (shape {d.shape})")
+    """A MegaDepth depth map (HDF5 dataset ``depth``, metres) as float32, 0 where invalid."""
+    d = camera_io.read_depth(path).astype(np.float32)
     return np.where(np.isfinite(d) & (d > 0), d, 0).astype(np.float32)
 
 
@@ -277,8 +268,6 @@ class MegaDepthPairs:
 
     def load_view(self, scene: str, i: int) -> tuple[np.ndarray, np.ndarray]:
         """Gray image and depth map of image i of a scene (same size, or RordError)."""
-        from rord.image_io import read_image
-
         info = self.scenes[scene]
         img_path = self.root / _as_str(info["image_paths"][i])
         depth = read_depth(self.root / _as_str(info["depth_paths"][i]))

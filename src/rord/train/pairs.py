@@ -16,9 +16,8 @@ import numpy as np
 from tqdm import tqdm
 
 from rord.errors import RordError
-from rord.geometry import random_homography
-
-IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".ppm", ".pgm", ".bmp", ".tif", ".tiff", ".webp"}
+from rord.geometry.homography import random_homography
+from rord.io.images import IMAGE_EXTS
 
 MODES = {
     # rotation, scale range, shear, perspective (per pixel, for a 256 crop), translation

@@ -1,7 +1,7 @@
 """`rord train`: resumable training runs (checkpoints written atomically, exact resume).
 
 A run folder holds config.json, checkpoint.pt (weights, optimiser, step, RNG), log.jsonl and,
-at the end, model.safetensors (loadable by the registry). Pairs are a function of (seed, step), so
+at the end, model.safetensors (loadable by ``rord.extractors.load_model``). Pairs are a function of (seed, step), so
 a killed run resumed from its last checkpoint continues with exactly the data it would have seen.
 """
 
@@ -13,17 +13,23 @@ import math
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 from tqdm import tqdm
 
+from rord.conf import atomic_write_bytes, atomic_write_json, merge_conf
 from rord.errors import RordError
-from rord.models.compact import CompactNet
-from rord.models.equivariant import EquivariantNet
+from rord.extractors.dense import DenseExtractor
+from rord.geometry.homography import warp_points
+from rord.io.images import write_image
+from rord.matching import mutual_nn
+from rord.nets.compact import CompactNet
+from rord.nets.equivariant import EquivariantNet
+from rord.nets.weights import load_model_file, save_model
 from rord.train.loss import d2_loss
 from rord.train.megadepth import MegaDepthPairs, pair_target
 from rord.train.pairs import batch_pairs, list_images, load_gray_images, make_pair
-from rord.utils import atomic_write_bytes, atomic_write_json, merge_conf
 
 TRAIN_CONF = {
     "data": [],
@@ -77,8 +83,6 @@ def new_net(conf: dict) -> CompactNet | EquivariantNet:
 def build_net(conf: dict) -> CompactNet | EquivariantNet:
     net = new_net(conf)
     if conf["init"]:
-        from rord.models.weights import load_model_file
-
         p = Path(conf["init"])
         src, _ = load_model_file(p / "model.safetensors" if p.is_dir() else p)
         missing, unexpected = net.load_state_dict(src.state_dict(), strict=False)
@@ -144,10 +148,6 @@ def validation_mma(
     net: CompactNet, head: str, images: list[np.ndarray], conf: dict, mode: str
 ) -> float:
     """MMA@3 of MNN matches on seeded held-out pairs (384 px crops)."""
-    from rord.features import DenseExtractor
-    from rord.geometry import warp_points
-    from rord.matching import mutual_nn
-
     if not images:
         return float("nan")
     ex = DenseExtractor(net, {"heads": [head], "max_keypoints": 1024, "device": "cpu"})
@@ -281,8 +281,6 @@ def train(user_conf: dict, progress: bool = True, stop_at: int | None = None) ->
 
 def export(run: str | Path, dest: str | Path | None = None) -> Path:
     """A run's weights → model.safetensors with its config and provenance."""
-    from rord.models.weights import save_model
-
     run = Path(run)
     if not (run / "checkpoint.pt").is_file():
         raise RordError(f"{run} is not a training run (no checkpoint.pt)")
@@ -302,11 +300,6 @@ def export(run: str | Path, dest: str | Path | None = None) -> Path:
 
 def plot_pair(pair, net, path: Path) -> None:
     """Picture of a training pair with a sample of its ground-truth correspondences."""
-    import cv2
-
-    from rord.geometry import warp_points
-    from rord.image_io import write_image
-
     s = pair.a.shape[0]
     canvas = np.concatenate([pair.a, pair.b], 1)
     canvas = cv2.cvtColor(canvas, cv2.COLOR_GRAY2RGB)

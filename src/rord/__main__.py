@@ -1,0 +1,7 @@
+"""``python -m rord``."""
+
+import sys
+
+from rord.cli import main
+
+sys.exit(main())

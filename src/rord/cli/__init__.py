@@ -1,0 +1,40 @@
+"""The `rord` command line: one module per command family, shared flags in ``rord.cli.common``.
+Every user error ends as one line on stderr and exit code 2. Nothing outside this package
+imports it."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from rord.cli import colmap, evaluate, extract, match, models, ortho, pairs, train
+from rord.errors import RordError
+
+# the command families, in the order `rord --help` lists them
+FAMILIES = [extract, match, models, train, ortho, evaluate, pairs, colmap]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="rord", description="Rotation-robust local feature matching (RoRD)."
+    )
+    sub = p.add_subparsers(dest="command", required=True)
+    for family in FAMILIES:
+        family.register_cli(sub)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except RordError as e:
+        print(f"rord: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("rord: interrupted", file=sys.stderr)
+        return 130
+
+
+__all__ = ["build_parser", "main"]

@@ -1,0 +1,56 @@
+"""`rord colmap`: a feature + match store into a COLMAP database, and COLMAP's mapper on it."""
+
+from __future__ import annotations
+
+import argparse
+
+from rord.errors import RordError
+from rord.pipelines.colmap import export_colmap, parse_camera, reconstruct
+
+
+def cmd_colmap(args: argparse.Namespace) -> int:
+    camera = parse_camera(args.camera) if args.camera else None
+    stats = export_colmap(
+        args.features,
+        args.matches,
+        args.database,
+        camera,
+        args.single_camera,
+        verify=not args.no_verify,
+    )
+    print(
+        f"{args.database}: {stats['images']} images, {stats['pairs']} matched pairs, "
+        f"{stats['verified_pairs']} verified"
+    )
+    if args.reconstruct:
+        if not args.images:
+            raise RordError("--reconstruct needs --images DIR (for the points' colours)")
+        rows = reconstruct(args.database, args.images, args.reconstruct)
+        if not rows:
+            raise RordError("the mapper found no model (too few verified matches?)")
+        for r in rows:
+            print(
+                f"model {r['model']}: {r['registered_images']}/{stats['images']} images, "
+                f"{r['points3D']} points, reprojection error "
+                f"{r['mean_reprojection_error']:.2f} px -> {r['path']}"
+            )
+    return 0
+
+
+def register_cli(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("colmap", help="export features.h5 + matches.h5 to COLMAP (pycolmap)")
+    p.add_argument("--features", required=True)
+    p.add_argument("--matches", required=True)
+    p.add_argument("--database", required=True, help="database.db to write (replaced)")
+    p.add_argument(
+        "--camera", default=None, help="shared intrinsics: 'MODEL p1 p2 …' or a file (fx fy cx cy)"
+    )
+    p.add_argument("--single-camera", action="store_true", help="one camera for all images")
+    p.add_argument(
+        "--no-verify",
+        action="store_true",
+        help="take the matches as verified (skip COLMAP's two-view geometry)",
+    )
+    p.add_argument("--reconstruct", default=None, metavar="DIR", help="run the incremental mapper")
+    p.add_argument("--images", default=None, help="image folder (with --reconstruct)")
+    p.set_defaults(func=cmd_colmap)

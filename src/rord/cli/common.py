@@ -1,0 +1,115 @@
+"""Flags every command family shares, defined once: the model and its extraction options, the
+correspondence ensemble, and the report of a two-image match (stdout, ``--json``, ``--viz``)."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from rord.conf import atomic_write_json
+from rord.extractors.registry import DEFAULT_MODEL, SPEC_KEYS, build_extractor
+from rord.io.images import write_image
+from rord.matching.ensemble import ENSEMBLE_CONF, RULES, ensemble_conf
+from rord.pipelines.pair import result_to_json
+from rord.viz import draw_matches
+
+
+def add_extraction_args(p: argparse.ArgumentParser | Any, max_edge: int = 1600) -> None:
+    """--device, --max-keypoints, --multiscale, --max-edge (any model; see ``extraction_conf``)."""
+    p.add_argument("--device", default="auto", help="auto | cpu | cuda")
+    p.add_argument(
+        "--max-keypoints",
+        type=int,
+        default=None,
+        help="keep the top-k keypoints by score (default: the model's own)",
+    )
+    p.add_argument(
+        "--multiscale", action="store_true", help="D2-Net multi-scale extraction (0.5, 1, 2)"
+    )
+    p.add_argument(
+        "--max-edge",
+        type=int,
+        default=max_edge,
+        help="downscale images whose longer edge exceeds this",
+    )
+
+
+def add_model_args(p: argparse.ArgumentParser) -> None:
+    """--model, --weights and the extraction options."""
+    p.add_argument(
+        "--model",
+        default=DEFAULT_MODEL,
+        help=f"model name (see `rord models`; default {DEFAULT_MODEL})",
+    )
+    p.add_argument(
+        "--weights",
+        action="append",
+        default=None,
+        metavar="PATH",
+        help="weights file; give twice for an ensemble of two original checkpoints",
+    )
+    add_extraction_args(p)
+
+
+def extractor_spec(args: argparse.Namespace) -> dict:
+    """The model options of the command line (``SPEC_KEYS``; Dask workers get this dict)."""
+    return {k: getattr(args, k, None) for k in SPEC_KEYS}
+
+
+def get_extractor(args: argparse.Namespace) -> Any:
+    return build_extractor(extractor_spec(args))
+
+
+def add_ensemble_args(p: argparse.ArgumentParser | Any) -> None:
+    """--keep-fraction and --ensemble-rule (how two heads' matches combine)."""
+    p.add_argument(
+        "--keep-fraction",
+        type=float,
+        default=ENSEMBLE_CONF["keep_fraction"],
+        help="ensemble rule 'distance': fraction of pooled matches kept, in (0, 1] (paper: 0.5)",
+    )
+    p.add_argument(
+        "--ensemble-rule",
+        default=ENSEMBLE_CONF["rule"],
+        choices=list(RULES),
+        help="how two heads' matches combine: the paper's 'distance' (pooled, best "
+        "--keep-fraction), 'consensus' (found by both heads; needs shared keypoints); "
+        "auto: consensus when the heads share keypoints",
+    )
+
+
+def get_ensemble_conf(args: argparse.Namespace) -> dict:
+    """The ensemble options of the command line, checked before any work starts."""
+    conf = {"keep_fraction": args.keep_fraction, "rule": args.ensemble_rule}
+    ensemble_conf(conf)  # one-line error (exit 2) for a keep fraction outside (0, 1]
+    return conf
+
+
+def report(
+    res: dict, args: argparse.Namespace, img0: Any, img1: Any, extra: dict | None = None
+) -> dict:
+    """Print a match result's summary line; write ``--json`` and ``--viz`` when asked."""
+    m = res["matches"]
+    data = result_to_json(res, args.model) | (extra or {})
+    n0, n1 = len(res["keypoints0"]), len(res["keypoints1"])
+    line = f"{n0} / {n1} keypoints, {len(m)} matches"
+    if m.geometry != "none":
+        line += f", {m.num_inliers} {m.geometry} inliers"
+    if "verify" in m.info:
+        line += f" ({m.info['verify']})"
+    print(line)
+    if args.json:
+        atomic_write_json(args.json, data)
+        print(f"wrote {args.json}")
+    if args.viz:
+        pic = draw_matches(
+            img0,
+            img1,
+            m.pts0,
+            m.pts1,
+            m.inliers,
+            title=f"{args.model}: {m.num_inliers}/{len(m)} inliers",
+        )
+        write_image(args.viz, pic)
+        print(f"wrote {args.viz}")
+    return data

@@ -1,0 +1,214 @@
+"""`rord ortho` (orthographic view of a plane from RGB-D), `rord ipm` (road bird's-eye views) and
+`rord register` (rigid motion between two RGB-D frames)."""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from rord.cli.common import add_ensemble_args, add_model_args, get_ensemble_conf, get_extractor
+from rord.conf import atomic_write_json
+from rord.errors import RordError
+from rord.io.camera import DEFAULT_MAX_DEPTH, check_depth_shape, read_camera, read_depth
+from rord.io.homography import load_homography, save_homography
+from rord.io.images import read_image
+from rord.ortho.ipm import ipm_from_camera, ipm_from_points, ipm_sequence
+from rord.ortho.rectify import DEFAULT_SIZE, rectify_rgbd
+from rord.ortho.regions import parse_region, pick_region
+from rord.pipelines.rgbd import register_rgbd
+
+
+def cmd_ortho(args: argparse.Namespace) -> int:
+    cam = read_camera(args.camera)
+    rgb = read_image(args.image)
+    depth = read_depth(args.depth)
+    region = pick_region(parse_region(args.region), args.image)
+    view = rectify_rgbd(
+        rgb,
+        depth,
+        cam,
+        region,
+        size=args.size,
+        max_depth=args.max_depth,
+        threshold=args.plane_threshold,
+    )
+    npy, png = view.save(args.out)
+    i = view.info
+    print(
+        f"plane normal {i['normal']}, {i['distance_m']:.3f} m away, seen at "
+        f"{i['view_angle_deg']:.1f}°, RMSE {i['plane_rmse_m'] * 1000:.1f} mm, "
+        f"{i['inlier_fraction']:.0%} inliers"
+    )
+    print(f"wrote {npy} and {png}")
+    return 0
+
+
+def cmd_ipm(args: argparse.Namespace) -> int:
+    size = (args.width, args.height_px)
+    if args.load:
+        H = load_homography(args.load)
+    elif args.points:
+        pts = np.array([[float(v) for v in p.split(",")] for p in args.points.split()], np.float64)
+        H = ipm_from_points(pts, size)
+    elif args.cam_height is not None and args.pitch is not None and args.camera:
+        cam = read_camera(args.camera)
+        H = ipm_from_camera(
+            cam.K,
+            args.cam_height,
+            args.pitch,
+            size,
+            tuple(args.x_range),
+            tuple(args.z_range),
+            args.roll,
+        )
+    else:
+        raise RordError(
+            "give --load H.npy, --points 'x,y x,y x,y x,y', or "
+            "--camera with --cam-height and --pitch"
+        )
+    if args.save:
+        save_homography(args.save, H)
+        print(f"wrote {args.save}")
+    if args.images:
+        if not args.out:
+            raise RordError("--out DIR is needed to write the bird's-eye views")
+        read_image(args.images[0])  # fail early on a bad first frame
+        written = ipm_sequence(args.images, H, size, args.out)
+        print(f"wrote {len(written)} bird's-eye view(s) to {args.out}")
+    return 0
+
+
+def register_cli(subparsers: argparse._SubParsersAction) -> None:
+    """``rord ortho`` (rectify one RGB-D image), ``rord ipm`` (road bird's-eye views) and
+    ``rord register`` (the rigid motion between two RGB-D frames)."""
+    o = subparsers.add_parser("ortho", help="orthographic view of a plane from RGB-D (.npy + .png)")
+    o.add_argument("image")
+    o.add_argument("--depth", required=True, help="16-bit depth registered to the image")
+    o.add_argument("--camera", required=True, help="camera file: fx fy cx cy [depth_scale]")
+    o.add_argument(
+        "--region",
+        default="auto",
+        help="auto | regions.json | mask.png | 'x0,y0,x1,y1' | 'x,y x,y x,y …'",
+    )
+    o.add_argument("--size", type=int, default=DEFAULT_SIZE)
+    o.add_argument("--max-depth", type=float, default=DEFAULT_MAX_DEPTH)
+    o.add_argument("--plane-threshold", type=float, default=None, help="RANSAC distance (m)")
+    o.add_argument("--out", required=True, help="output prefix: writes PREFIX.npy and PREFIX.png")
+    o.set_defaults(func=cmd_ortho)
+
+    p = subparsers.add_parser(
+        "ipm", help="inverse perspective mapping (bird's-eye view) of a camera"
+    )
+    p.add_argument("images", nargs="*", help="frames of one camera to warp")
+    p.add_argument(
+        "--points",
+        default=None,
+        help="four road points 'x,y x,y x,y x,y' (near left, near right, far right, far left)",
+    )
+    p.add_argument("--camera", default=None, help="camera file (with --cam-height, --pitch)")
+    p.add_argument("--cam-height", type=float, default=None, help="camera height above ground (m)")
+    p.add_argument("--pitch", type=float, default=None, help="downward pitch (degrees)")
+    p.add_argument("--roll", type=float, default=0.0)
+    p.add_argument(
+        "--x-range", type=float, nargs=2, default=[-10.0, 10.0], metavar=("LEFT", "RIGHT")
+    )
+    p.add_argument("--z-range", type=float, nargs=2, default=[3.0, 40.0], metavar=("NEAR", "FAR"))
+    p.add_argument("--width", type=int, default=DEFAULT_SIZE)
+    p.add_argument("--height-px", type=int, default=DEFAULT_SIZE)
+    p.add_argument("--save", default=None, help="save the homography (.npy) for the sequence")
+    p.add_argument("--load", default=None, help="reuse a saved homography")
+    p.add_argument("--out", default=None, help="folder for the warped frames")
+    p.set_defaults(func=cmd_ipm)
+    r = subparsers.add_parser(
+        "register", help="register two RGB-D frames (3D transform from matches)"
+    )
+    r.add_argument("--rgb1", required=True)
+    r.add_argument("--depth1", required=True, help="16-bit depth registered to --rgb1")
+    r.add_argument("--rgb2", required=True)
+    r.add_argument("--depth2", required=True)
+    r.add_argument("--camera", required=True, help="camera file: fx fy cx cy [depth_scale]")
+    add_model_args(r)
+    add_ensemble_args(r)
+    r.add_argument("--icp", action="store_true", help="refine with point-to-plane ICP")
+    r.add_argument("--ply", default=None, help="write both clouds, registered, as PLY")
+    r.add_argument("--viz", default=None, help="write a picture of the matches (PNG)")
+    r.add_argument("--json", default=None, help="write the result as JSON")
+    r.add_argument("--inlier-threshold", type=float, default=0.05, help="3D RANSAC threshold (m)")
+    r.add_argument(
+        "--max-depth", type=float, default=DEFAULT_MAX_DEPTH, help="ignore depth beyond (m)"
+    )
+    r.add_argument(
+        "--geometry",
+        default="none",
+        choices=["none", "fundamental", "homography"],
+        help="2D pre-filter of the matches before 3D RANSAC",
+    )
+    r.add_argument(
+        "--ortho-a", default=None, help="match in orthographic views: homography of rgb1"
+    )
+    r.add_argument("--ortho-b", default=None, help="homography of rgb2 (.npy)")
+    r.add_argument("--ortho-size", type=int, default=400)
+    r.set_defaults(func=cmd_register)
+
+
+def cmd_register(args: argparse.Namespace) -> int:
+    ensemble = get_ensemble_conf(args)
+    cam = read_camera(args.camera)
+    rgb0, rgb1 = read_image(args.rgb1), read_image(args.rgb2)
+    d0, d1 = read_depth(args.depth1), read_depth(args.depth2)
+    check_depth_shape(d0, rgb0.shape, f"depth {args.depth1}")
+    check_depth_shape(d1, rgb1.shape, f"depth {args.depth2}")
+    conf = {
+        "icp": args.icp,
+        "ply": args.ply,
+        "viz": args.viz,
+        "inlier_threshold": args.inlier_threshold,
+        "max_depth": args.max_depth,
+        "geometry": args.geometry,
+        "ortho_size": args.ortho_size,
+        "ensemble": ensemble,
+    }
+    if args.ortho_a or args.ortho_b:
+        conf["homographies"] = (
+            load_homography(args.ortho_a) if args.ortho_a else None,
+            load_homography(args.ortho_b) if args.ortho_b else None,
+        )
+    out = register_rgbd(rgb0, d0, rgb1, d1, cam.K, cam.depth_scale, get_extractor(args), conf)
+    np.set_printoptions(precision=5, suppress=True)
+    print("transform (maps camera-1 points into camera 2):")
+    print(out["T"])
+    print(
+        f"{len(out['matches'])} matches, {out['num_valid']} with valid depth, "
+        f"{out['num_inliers']} 3D inliers; 3D inlier residual RMSE {out['residual_rmse']:.4f} m"
+    )
+    if "icp" in out:
+        print(
+            f"ICP: fitness {out['icp']['fitness']:.3f}, point-to-plane RMSE {out['icp']['rmse']:.4f} m, "
+            f"match residual after ICP {out['residual_rmse_icp']:.4f} m"
+        )
+    for key in ("ply", "viz"):
+        if key in out:
+            print(f"wrote {out[key]}")
+    if args.json:
+        data = {
+            "model": args.model,
+            "transform": out["T"].tolist(),
+            "num_matches": len(out["matches"]),
+            "num_valid_depth": out["num_valid"],
+            "num_inliers": out["num_inliers"],
+            "residual_rmse_m": out["residual_rmse"],
+            "inlier_threshold_m": args.inlier_threshold,
+            "inliers": out["match_inliers"].tolist(),
+            "pts0": out["matches"].pts0.round(2).tolist(),
+            "pts1": out["matches"].pts1.round(2).tolist(),
+        }
+        if "icp" in out:
+            data |= {
+                "transform_ransac": out["T_ransac"].tolist(),
+                "icp": out["icp"],
+                "residual_rmse_icp_m": out["residual_rmse_icp"],
+            }
+        atomic_write_json(args.json, data)
+        print(f"wrote {args.json}")
+    return 0

@@ -1,0 +1,1 @@
+"""Geometry: homographies, pinhole cameras with depth, rigid motions and pose errors (numpy/OpenCV)."""

@@ -1,0 +1,108 @@
+"""Homography helpers shared by matching, training, orthographic views and evaluation."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from rord.errors import RordError
+
+
+def warp_points(H: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Apply a 3×3 homography to N×2 points (x, y). Points at infinity become NaN."""
+    pts = np.asarray(pts, np.float64).reshape(-1, 2)
+    ph = np.concatenate([pts, np.ones((len(pts), 1))], axis=1) @ np.asarray(H, np.float64).T
+    z = ph[:, 2:3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = ph[:, :2] / np.where(np.abs(z) < 1e-12, np.nan, z)
+    return out
+
+
+def check_homography(H: Any, name: str = "homography") -> np.ndarray:
+    """A finite, invertible, well-conditioned 3×3 matrix scaled to H[2,2] = 1 where possible."""
+    H = np.asarray(H, np.float64)
+    if H.shape != (3, 3):
+        raise RordError(f"{name} must be 3×3, got shape {H.shape}")
+    if not np.isfinite(H).all():
+        raise RordError(f"{name} contains NaN or infinite values")
+    big = np.abs(H).max()
+    sv = np.linalg.svd(H / big, compute_uv=False) if big > 0 else np.zeros(3)
+    if big == 0 or sv[-1] < 1e-10 * sv[0]:
+        raise RordError(f"{name} is degenerate (not invertible)")
+    if abs(H[2, 2]) > 1e-12 * np.abs(H).max():
+        H = H / H[2, 2]
+    return H
+
+
+def corner_error(H_est: np.ndarray | None, H_gt: np.ndarray, width: int, height: int) -> float:
+    """Mean distance of the four image corners mapped by the estimated vs true homography."""
+    if H_est is None:
+        return float("inf")
+    c = np.array([[0, 0], [width - 1, 0], [width - 1, height - 1], [0, height - 1]], np.float64)
+    d = np.linalg.norm(warp_points(H_est, c) - warp_points(H_gt, c), axis=1)
+    return float(np.mean(d)) if np.all(np.isfinite(d)) else float("inf")
+
+
+def rotation_homography(
+    angle_deg: float, width: int, height: int
+) -> tuple[np.ndarray, tuple[int, int]]:
+    """In-plane rotation about the image centre on a canvas enlarged so nothing is cut off.
+
+    Returns H (source → rotated pixels) and the (width, height) of the new canvas.
+    """
+    a = np.deg2rad(angle_deg)
+    c, s = np.cos(a), np.sin(a)
+    nw = int(np.ceil(abs(width * c) + abs(height * s)))
+    nh = int(np.ceil(abs(width * s) + abs(height * c)))
+    cx, cy = (width - 1) / 2, (height - 1) / 2
+    ncx, ncy = (nw - 1) / 2, (nh - 1) / 2
+    R = np.array([[c, s, 0], [-s, c, 0], [0, 0, 1]])  # counter-clockwise on screen for a > 0
+    T0 = np.array([[1, 0, -cx], [0, 1, -cy], [0, 0, 1]])
+    T1 = np.array([[1, 0, ncx], [0, 1, ncy], [0, 0, 1]])
+    return T1 @ R @ T0, (nw, nh)
+
+
+def homography_angle(H: np.ndarray, x: float, y: float) -> float:
+    """In-plane rotation (degrees, 0–180) that H applies around point (x, y)."""
+    p = warp_points(H, np.array([[x, y], [x + 10.0, y]]))
+    v = p[1] - p[0]
+    return float(abs(np.degrees(np.arctan2(v[1], v[0]))))
+
+
+def random_homography(
+    rng: np.random.Generator,
+    width: int,
+    height: int,
+    max_angle: float = 0.0,
+    full_rotation: bool = False,
+    scale: tuple[float, float] = (1.0, 1.0),
+    shear: float = 0.0,
+    perspective: float = 0.0,
+    translation: float = 0.0,
+) -> np.ndarray:
+    """H = H_rot · H_shear · H_persp · H_scale about the image centre (the RoRD recipe's order)."""
+    cx, cy = width / 2, height / 2
+    theta = (
+        rng.uniform(0, 2 * np.pi)
+        if full_rotation
+        else np.deg2rad(rng.uniform(-max_angle, max_angle))
+    )
+    c, s = np.cos(theta), np.sin(theta)
+    Hr = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+    Hsh = np.array(
+        [[1, rng.uniform(-shear, shear), 0], [rng.uniform(-shear, shear), 1, 0], [0, 0, 1.0]]
+    )
+    Hp = np.array(
+        [
+            [1, 0, 0],
+            [0, 1, 0],
+            [rng.uniform(-perspective, perspective), rng.uniform(-perspective, perspective), 1.0],
+        ]
+    )
+    sc = np.exp(rng.uniform(np.log(scale[0]), np.log(scale[1])))
+    Hs = np.diag([sc, sc, 1.0])
+    tx, ty = rng.uniform(-translation, translation, 2) * np.array([width, height])
+    T0 = np.array([[1, 0, -cx], [0, 1, -cy], [0, 0, 1.0]])
+    T1 = np.array([[1, 0, cx + tx], [0, 1, cy + ty], [0, 0, 1.0]])
+    return T1 @ Hr @ Hsh @ Hp @ Hs @ T0

@@ -1,0 +1,226 @@
+"""Export a rord feature + match store to a COLMAP database (pycolmap), and reconstruct from it.
+
+Keypoints move by +0.5 px on the way: rord and hloc's features.h5 put the centre of the top-left
+pixel at (0, 0), COLMAP at (0.5, 0.5). The database follows COLMAP ≥ 3.12 (one rig per camera,
+one frame per image). Geometric verification is COLMAP's own (``pycolmap.verify_matches``: E, F
+or H with the right two-view configuration), which is what the incremental mapper needs, even
+when the matches were already filtered by rord's ``--geometry``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import uuid
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from rord.errors import RordError
+from rord.io.camera import read_camera
+from rord.io.h5store import FeatureStore, list_items
+
+DEFAULT_FOCAL_FACTOR = 1.2  # COLMAP's prior for images without EXIF: f = 1.2 · max(w, h)
+
+
+def _pycolmap() -> Any:
+    try:
+        import pycolmap
+    except ImportError:
+        raise RordError("COLMAP export needs pycolmap: pip install 'pycolmap>=3.12'") from None
+    if not hasattr(pycolmap, "Frame"):
+        raise RordError("pycolmap >= 3.12 is needed (rigs and frames in the database)")
+    return pycolmap
+
+
+@contextlib.contextmanager
+def quiet(pycolmap: Any, level: int = 1):
+    """COLMAP logs every step at INFO; keep warnings and errors only (level 1 = WARNING)."""
+    old = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = max(old, level)
+    try:
+        yield
+    finally:
+        pycolmap.logging.minloglevel = old
+
+
+def parse_camera(spec: str) -> tuple[str, list[float]]:
+    """A camera from 'MODEL p1 p2 …', or a file with that line or rord's 'fx fy cx cy [depth]'.
+
+    Bare numbers: 3 → SIMPLE_PINHOLE (f cx cy), 4 or 5 → PINHOLE (fx fy cx cy; a fifth number is
+    the depth scale of rord's camera files and is ignored). rord's camera files are read by
+    ``rord.io.camera.read_camera``, as everywhere else.
+    """
+    text = Path(spec).read_text() if Path(spec).is_file() else spec
+    lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
+    tok = lines[0].split() if lines else []
+    if not tok:
+        raise RordError(f"empty camera: {spec!r}")
+    try:
+        if tok[0][0].isalpha():
+            return tok[0].upper(), [float(v) for v in tok[1:]]
+        vals = [float(v) for v in tok]
+    except ValueError:
+        raise RordError(f"cannot read camera {spec!r}: expected 'MODEL p1 p2 ...'") from None
+    if len(vals) == 3:
+        return "SIMPLE_PINHOLE", vals
+    if len(vals) in (4, 5):
+        if Path(spec).is_file():
+            cam = read_camera(spec)
+            return "PINHOLE", [cam.fx, cam.fy, cam.cx, cam.cy]
+        return "PINHOLE", vals[:4]
+    raise RordError(f"camera {spec!r}: give 'MODEL params…' or 3-5 numbers (fx fy cx cy)")
+
+
+def _make_camera(pycolmap: Any, size: tuple[int, int], camera: tuple[str, list[float]] | None):
+    w, h = size
+    if camera is None:
+        f = DEFAULT_FOCAL_FACTOR * max(w, h)
+        return pycolmap.Camera(
+            model="SIMPLE_RADIAL", width=w, height=h, params=[f, w / 2, h / 2, 0.0]
+        )
+    model, params = camera
+    try:
+        cam = pycolmap.Camera(model=model, width=w, height=h, params=params)
+    except (ValueError, TypeError) as e:
+        raise RordError(f"bad camera {model} {params}: {e}") from None
+    if not cam.verify_params():
+        raise RordError(f"camera model {model} does not take {len(params)} parameters")
+    cam.has_prior_focal_length = True
+    return cam
+
+
+def export_colmap(
+    features: str | Path,
+    matches: str | Path,
+    database: str | Path,
+    camera: tuple[str, list[float]] | None = None,
+    single_camera: bool = False,
+    verify: bool = True,
+    min_matches: int = 15,
+) -> dict:
+    """Write ``database`` (replaced atomically) with cameras, keypoints, matches, two-view geometry.
+
+    ``camera``: known intrinsics shared by all images (implies one camera); otherwise COLMAP's
+    prior, one camera per image unless ``single_camera``. Pairs with fewer than ``min_matches``
+    matches are left out (COLMAP would reject them anyway). Self-pairs are skipped.
+    """
+    pycolmap = _pycolmap()
+    database = Path(database)
+    tmp = database.with_name(f".{database.name}.{uuid.uuid4().hex[:8]}.tmp")
+    pairs_txt = tmp.with_suffix(".pairs.txt")
+    stats = {"images": 0, "pairs": 0, "verified_pairs": 0}
+    try:
+        with FeatureStore(features) as fs, h5py.File(matches, "r") as mf:
+            names = fs.names()
+            if any(any(c.isspace() for c in n) for n in names):
+                raise RordError("COLMAP pair lists cannot hold image names with spaces")
+            by_key = {n.replace("/", "-"): n for n in names}
+            if len(by_key) != len(names):
+                raise RordError("two image names differ only by '/' vs '-': pairs are ambiguous")
+            sizes = {n: tuple(int(v) for v in fs.file[n]["image_size"][()]) for n in names}
+            shared = single_camera or camera is not None
+            if shared and len(set(sizes.values())) > 1:
+                raise RordError(
+                    "one shared camera needs images of one size "
+                    f"(found {len(set(sizes.values()))} sizes)"
+                )
+            db = pycolmap.Database.open(str(tmp))
+            ids: dict[str, int] = {}
+            cam_id = rig_id = None
+            for n in names:
+                if cam_id is None or not shared:
+                    cam_id = db.write_camera(_make_camera(pycolmap, sizes[n], camera))
+                    sensor = pycolmap.sensor_t(type=pycolmap.SensorType.CAMERA, id=cam_id)
+                    rig = pycolmap.Rig()
+                    rig.add_ref_sensor(sensor)
+                    rig_id = db.write_rig(rig)
+                image_id = db.write_image(pycolmap.Image(name=n, camera_id=cam_id))
+                frame = pycolmap.Frame()
+                frame.rig_id = rig_id
+                frame.add_data_id(pycolmap.data_t(sensor_id=sensor, id=image_id))
+                db.write_frame(frame)
+                kp = fs.file[n]["keypoints"][()].astype(np.float32) + 0.5  # COLMAP origin
+                db.write_keypoints(image_id, np.ascontiguousarray(kp))
+                ids[n] = image_id
+            stats["images"] = len(names)
+            done: set[frozenset] = set()
+            lines = []
+            for key in sorted(list_items(mf, "matches")):
+                k0, k1 = key.split("/")
+                if k0 not in by_key or k1 not in by_key:
+                    raise RordError(f"pair {key} of {matches} names an image not in {features}")
+                n0, n1 = by_key[k0], by_key[k1]
+                pair = frozenset((ids[n0], ids[n1]))
+                if n0 == n1 or pair in done:
+                    continue
+                m0 = mf[key]["matches0"][()]
+                idx = np.flatnonzero(m0 >= 0)
+                if len(idx) < min_matches:
+                    continue
+                m = np.stack([idx, m0[idx]], 1).astype(np.uint32)
+                db.write_matches(ids[n0], ids[n1], m)
+                if not verify:  # trust the store's matches, as hloc's skip_geometric_verification
+                    tvg = pycolmap.TwoViewGeometry()
+                    tvg.config = pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED
+                    tvg.inlier_matches = m
+                    db.write_two_view_geometry(ids[n0], ids[n1], tvg)
+                done.add(pair)
+                lines.append(f"{n0} {n1}\n")
+            db.close()
+        stats["pairs"] = len(lines)
+        if verify and lines:
+            pairs_txt.write_text("".join(lines))
+            with quiet(pycolmap):
+                pycolmap.verify_matches(str(tmp), str(pairs_txt))
+        db = pycolmap.Database.open(str(tmp))
+        stats["verified_pairs"] = int(db.num_verified_image_pairs())
+        db.close()
+        os.replace(tmp, database)
+    except OSError as e:
+        raise RordError(f"cannot export to COLMAP: {e}") from None
+    finally:
+        for p in (tmp, pairs_txt):
+            with contextlib.suppress(OSError):
+                p.unlink()
+    return stats
+
+
+def reconstruct(
+    database: str | Path, image_dir: str | Path, output: str | Path, options: dict | None = None
+) -> list[dict]:
+    """COLMAP's incremental mapper on ``database``; models land in ``output/0``, ``output/1`` …
+
+    Built in a temporary folder and moved into place, so ``output`` is never half written.
+    Returns a summary per model, largest first.
+    """
+    pycolmap = _pycolmap()
+    output = Path(output)
+    tmp = output.with_name(f".{output.name}.{uuid.uuid4().hex[:8]}.tmp")
+    tmp.mkdir(parents=True)
+    try:
+        opts = pycolmap.IncrementalPipelineOptions(options or {})
+        with quiet(pycolmap):
+            models = pycolmap.incremental_mapping(str(database), str(image_dir), str(tmp), opts)
+        if output.exists():
+            shutil.rmtree(output)
+        os.replace(tmp, output)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    rows = []
+    for idx, rec in models.items():
+        rows.append(
+            {
+                "model": int(idx),
+                "registered_images": int(rec.num_reg_images()),
+                "points3D": int(rec.num_points3D()),
+                "mean_track_length": float(rec.compute_mean_track_length()),
+                "mean_reprojection_error": float(rec.compute_mean_reprojection_error()),
+                "registered": sorted(rec.images[i].name for i in rec.reg_image_ids()),
+                "path": str(output / str(idx)),
+            }
+        )
+    return sorted(rows, key=lambda r: -r["registered_images"])

@@ -1,0 +1,317 @@
+"""Sharded extraction and matching on a Dask cluster (dask.distributed, an optional package).
+
+Each task takes a contiguous shard of the image (or pair) list and writes one part file of the
+store (``rord.io.h5store``: built under a temporary name, renamed when whole); ``merge_parts`` then
+publishes the single store, as the single-process path does. Why this is safe against lost
+workers: a part's name is a function of its shard, a task whose part already exists returns at
+once, and the merge takes every item once. When a worker dies, the scheduler reruns its tasks
+elsewhere; a half-written temporary file of the dead task is never renamed and is swept at the
+merge. Nothing is lost or counted twice, and the store equals a single-process run's.
+
+Workers need the images, the parts folder (next to ``--out``) and, for matching, features.h5 at
+the same paths as the client: a local cluster, or a shared file system for ``tcp://`` ones.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import math
+import os
+import time
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import h5py
+import torch
+
+from rord.errors import RordError
+from rord.extractors.registry import build_extractor
+from rord.io.h5store import (
+    list_items,
+    merge_parts,
+    names_to_pair,
+    part_name,
+    parts_dir,
+    scan_done,
+    store_lock,
+)
+from rord.pipelines.store import (
+    extract_names,
+    extractor_meta,
+    match_conf,
+    match_names,
+    plan_matching,
+)
+
+_EXTRACTORS: dict[str, Any] = {}  # per worker process: models are built once, not per shard
+
+
+def default_workers() -> int:
+    n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return max(1, n or 1)
+
+
+def check_scheduler(scheduler: str | None, workers: int | None) -> None:
+    """Fail on bad options before anything is started or written."""
+    if workers is not None and workers < 1:
+        raise RordError(f"--workers must be at least 1 (got {workers})")
+    schemes = ("tcp://", "tls://", "ws://", "wss://", "inproc://")
+    if scheduler not in (None, "local") and not scheduler.startswith(schemes):
+        raise RordError(
+            f"--scheduler must be 'local' or an address like tcp://host:8786: {scheduler}"
+        )
+
+
+@contextlib.contextmanager
+def get_client(scheduler: str | None = None, workers: int | None = None) -> Iterator[Any]:
+    """A client for ``scheduler`` ('tcp://host:port'), or a local cluster ('local' / None)."""
+    try:
+        from distributed import Client, LocalCluster
+    except ImportError:
+        raise RordError(
+            "--scheduler/--workers need dask: pip install 'distributed>=2024.1'"
+        ) from None
+    check_scheduler(scheduler, workers)
+    if scheduler in (None, "local"):
+        cluster = LocalCluster(
+            n_workers=workers or default_workers(),
+            threads_per_worker=1,  # one torch thread per process: no oversubscription
+            processes=True,
+            dashboard_address=None,
+            silence_logs=logging.ERROR,
+        )
+        try:
+            with Client(cluster) as client:
+                yield client
+        finally:
+            cluster.close()
+        return
+    try:
+        client = Client(scheduler, timeout="20s")
+    except (OSError, TimeoutError) as e:
+        raise RordError(f"cannot reach Dask scheduler {scheduler}: {e}") from None
+    with client:
+        yield client
+
+
+def _worker_threads() -> int:
+    try:
+        from distributed import get_worker
+
+        w = get_worker()
+        return int(getattr(getattr(w, "state", w), "nthreads", 1) or 1)
+    except (ImportError, ValueError):
+        return 1
+
+
+def _extractor(spec: dict) -> Any:
+    key = json.dumps(spec, sort_keys=True)
+    if key not in _EXTRACTORS:
+        _EXTRACTORS[key] = build_extractor(spec)
+    return _EXTRACTORS[key]
+
+
+def meta_task(spec: dict, fp16: bool) -> dict:
+    """The store's metadata as a worker's extractor sees it (its device decides the precision)."""
+    return extractor_meta(_extractor(spec), spec["model"], spec["weights"], fp16)
+
+
+def _items_of_part(out: Path, part: str, kind: str) -> set[str] | None:
+    path = parts_dir(out) / part
+    if not path.exists():
+        return None
+    with h5py.File(path, "r") as f:
+        return set(list_items(f, kind))
+
+
+def _check_merged(added: int, results: list[dict], out: Path) -> None:
+    expected = sum(r["n"] for r in results)
+    if added < expected:
+        raise RordError(
+            f"workers reported {expected} new items but only {added} reached {out}: the workers "
+            f"must write to {parts_dir(out)} on a file system the client shares"
+        )
+
+
+def extract_task(task: dict) -> dict:
+    """Extract one shard into its own part; a no-op when that part already exists (a rerun)."""
+    out = Path(task["out"])
+    t0 = time.perf_counter()
+    done = _items_of_part(out, task["part"], "features")
+    if done is not None:  # an earlier attempt finished; its worker died before it reported
+        missing = [
+            f"{n}: not extracted (an earlier attempt failed on it)"
+            for n in task["names"]
+            if n not in done
+        ]
+        return {"part": task["part"], "n": len(done), "errors": missing, "seconds": 0.0}
+    torch.set_num_threads(_worker_threads())
+    ex = _extractor(task["spec"])
+    meta = extractor_meta(ex, task["spec"]["model"], task["spec"]["weights"], task["meta"]["fp16"])
+    if json.dumps(meta, sort_keys=True) != json.dumps(task["meta"], sort_keys=True):
+        raise RordError("a worker builds a different extractor than the first one (device?)")
+    n, errors = extract_names(
+        ex, Path(task["root"]), task["names"], out, task["meta"], num_workers=0, part=task["part"]
+    )
+    return {"part": task["part"], "n": n, "errors": errors, "seconds": time.perf_counter() - t0}
+
+
+def match_task(task: dict) -> dict:
+    out = Path(task["out"])
+    t0 = time.perf_counter()
+    done = _items_of_part(out, task["part"], "matches")
+    if done is not None:
+        return {"part": task["part"], "n": len(done), "loads": 0, "seconds": 0.0}
+    torch.set_num_threads(_worker_threads())
+    pairs = [tuple(p) for p in task["pairs"]]
+    stats = match_names(
+        Path(task["features"]), pairs, out, task["meta"], task["conf"], part=task["part"]
+    )
+    return {
+        "part": task["part"],
+        "n": stats["pairs"],
+        "loads": stats["loads"],
+        "seconds": time.perf_counter() - t0,
+    }
+
+
+def shard_size(n_items: int, n_workers: int, cap: int) -> int:
+    """About four shards per worker (load balance, small redo on a lost worker), at most ``cap``."""
+    return max(1, min(cap, math.ceil(n_items / (4 * max(1, n_workers)))))
+
+
+def _run(
+    client: Any,
+    fn: Callable,
+    tasks: list[dict],
+    kind: str,
+    on_done: Callable[[dict, Any], None] | None,
+) -> list[dict]:
+    from distributed import as_completed
+
+    futures = [client.submit(fn, t, key=f"rord-{kind}-{t['part']}", pure=False) for t in tasks]
+    results = []
+    try:
+        for fut in as_completed(futures):
+            res = fut.result()  # a task's exception (e.g. RordError) is raised here
+            results.append(res)
+            if on_done is not None:
+                on_done(res, client)
+    except BaseException:
+        client.cancel(futures)
+        raise
+    return results
+
+
+def extract_distributed(
+    root: str | Path,
+    names: Sequence[str],
+    out: str | Path,
+    spec: dict,
+    fp16: bool = False,
+    scheduler: str | None = None,
+    workers: int | None = None,
+    client: Any = None,
+    shard: int | None = None,
+    on_done: Callable[[dict, Any], None] | None = None,
+) -> dict:
+    """Extraction sharded over Dask workers into ``out`` (resumes like the single-process path).
+
+    ``spec`` holds the command-line model options (``rord.extractors.registry.SPEC_KEYS``); ``on_done(result,
+    client)`` is called as each shard finishes (progress, tests).
+    """
+    out = Path(out).absolute()
+    if client is None:
+        check_scheduler(scheduler, workers)
+    with store_lock(out), contextlib.ExitStack() as stack:
+        if client is None:
+            client = stack.enter_context(get_client(scheduler, workers))
+        meta = client.submit(meta_task, spec, fp16, pure=False).result()
+        done = scan_done(out, meta)
+        todo = [(i, n) for i, n in enumerate(names) if n not in done]
+        n_workers = len(client.scheduler_info()["workers"]) or 1
+        size = shard or shard_size(len(todo), n_workers, 64)
+        tasks = []
+        for s in range(0, len(todo), size):
+            chunk = todo[s : s + size]
+            items = [n for _, n in chunk]
+            tasks.append(
+                {
+                    "root": str(Path(root).absolute()),
+                    "names": items,
+                    "out": str(out),
+                    "part": part_name("features", chunk[0][0], items),
+                    "meta": meta,
+                    "spec": spec,
+                }
+            )
+        t0 = time.perf_counter()
+        results = _run(client, extract_task, tasks, "extract", on_done)
+        seconds = time.perf_counter() - t0
+        stack.close()  # a local cluster's memory back before the merge
+        _check_merged(merge_parts(out, meta), results, out)
+    errors = [e for r in results for e in r["errors"]]
+    return {
+        "new": sum(r["n"] for r in results),
+        "skipped": len(names) - len(todo),
+        "errors": errors,
+        "seconds": seconds,
+        "shards": len(tasks),
+        "workers": n_workers,
+    }
+
+
+def match_distributed(
+    features: str | Path,
+    pairs: Sequence[tuple[str, str]],
+    out: str | Path,
+    conf: dict | None = None,
+    scheduler: str | None = None,
+    workers: int | None = None,
+    client: Any = None,
+    shard: int | None = None,
+    on_done: Callable[[dict, Any], None] | None = None,
+) -> dict:
+    """Matching sharded over Dask workers; each shard reads its images' features once."""
+    features, out = Path(features).absolute(), Path(out).absolute()
+    conf = match_conf(conf)
+    if client is None:
+        check_scheduler(scheduler, workers)
+    if not features.is_file():
+        raise RordError(f"feature store not found: {features}")
+    with store_lock(out), contextlib.ExitStack() as stack:
+        meta, todo, skipped = plan_matching(features, pairs, out, conf)
+        if client is None:
+            client = stack.enter_context(get_client(scheduler, workers))
+        n_workers = len(client.scheduler_info()["workers"]) or 1
+        size = shard or shard_size(len(todo), n_workers, 2048)
+        tasks = []
+        for s in range(0, len(todo), size):
+            chunk = todo[s : s + size]
+            keys = [names_to_pair(a, b) for a, b in chunk]
+            tasks.append(
+                {
+                    "features": str(features),
+                    "pairs": [list(p) for p in chunk],
+                    "out": str(out),
+                    "part": part_name("matches", s, keys),
+                    "meta": meta,
+                    "conf": conf,
+                }
+            )
+        t0 = time.perf_counter()
+        results = _run(client, match_task, tasks, "match", on_done)
+        seconds = time.perf_counter() - t0
+        stack.close()
+        _check_merged(merge_parts(out, meta), results, out)
+    return {
+        "new": sum(r["n"] for r in results),
+        "skipped": skipped,
+        "loads": sum(r["loads"] for r in results),
+        "seconds": seconds,
+        "shards": len(tasks),
+        "workers": n_workers,
+    }
