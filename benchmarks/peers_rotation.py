@@ -26,6 +26,7 @@ from rord.conf import atomic_write_json
 from rord.geometry.homography import random_homography, warp_points
 from rord.io.images import read_image
 from rord.matching import match_heads
+from rord.testing.pairs import rotated_pair
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 BINS = [(0, 45), (45, 90), (90, 135), (135, 180)]
@@ -52,19 +53,10 @@ def to_640x480(img: np.ndarray) -> np.ndarray:
 
 
 def make_pair(img: np.ndarray, angle: float, rng: np.random.Generator):
+    """A mild random homography, then the rotation about the centre, on a canvas that holds it."""
     h, w = img.shape[:2]
     mild = random_homography(rng, w, h, scale=(0.9, 1.1), shear=0.05, perspective=1e-4)
-    a = np.deg2rad(angle)
-    c, s = np.cos(a), np.sin(a)
-    rot = np.array([[c, s, 0], [-s, c, 0], [0, 0, 1.0]])
-    centre = np.array([[1, 0, -w / 2], [0, 1, -h / 2], [0, 0, 1.0]])
-    H = np.linalg.inv(centre) @ rot @ centre @ mild
-    corners = np.array([[0, 0], [w, 0], [w, h], [0, h]], np.float64)
-    wc = warp_points(H, corners)
-    H = np.array([[1, 0, -wc[:, 0].min()], [0, 1, -wc[:, 1].min()], [0, 0, 1.0]]) @ H
-    wc = warp_points(H, corners)
-    size = (int(np.ceil(wc[:, 0].max())), int(np.ceil(wc[:, 1].max())))
-    return cv2.warpPerspective(img, H, size, flags=cv2.INTER_LINEAR), H
+    return rotated_pair(img, angle, mild, fit=True)
 
 
 def build(name: str, max_kp: int):

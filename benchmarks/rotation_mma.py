@@ -27,6 +27,7 @@ from rord.extractors.registry import REGISTRY, load_model
 from rord.geometry.homography import warp_points
 from rord.io.images import read_image
 from rord.matching import match_heads
+from rord.testing.pairs import centred, rotated_pair
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 SOURCES = [
@@ -71,7 +72,6 @@ def photometric(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 def make_pair(img: np.ndarray, rng: np.random.Generator, rotate: bool):
     """Target = image warped by H, on a canvas that holds the whole warped image."""
     h, w = img.shape[:2]
-    c = np.array([[1, 0, -w / 2], [0, 1, -h / 2], [0, 0, 1.0]])
     a = np.deg2rad(rng.uniform(-15, 15))
     s = np.exp(rng.uniform(np.log(0.8), np.log(1.25)))
     A = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]]) * [
@@ -86,18 +86,9 @@ def make_pair(img: np.ndarray, rng: np.random.Generator, rotate: bool):
             [rng.uniform(-4e-4, 4e-4), rng.uniform(-4e-4, 4e-4), 1],
         ]
     )
-    H = A @ P
-    theta = 0.0
-    if rotate:
-        theta = rng.uniform(0, 360)
-        t = np.deg2rad(theta)
-        H = np.array([[np.cos(t), -np.sin(t), 0], [np.sin(t), np.cos(t), 0], [0, 0, 1]]) @ H
-    H = H @ c
-    corners = warp_points(H, np.array([[0, 0], [w, 0], [w, h], [0, h]], float))
-    lo = corners.min(0)
-    size = np.ceil(corners.max(0) - lo).astype(int)
-    H = np.array([[1, 0, -lo[0]], [0, 1, -lo[1]], [0, 0, 1]]) @ H
-    target = cv2.warpPerspective(img, H, (int(size[0]), int(size[1])), flags=cv2.INTER_LINEAR)
+    theta = rng.uniform(0, 360) if rotate else 0.0
+    # A·P about the centre, then turned by theta clockwise on screen (x right, y down)
+    target, H = rotated_pair(img, -theta, centred(A @ P, w, h), fit=True)
     angle = theta if theta <= 180 else 360 - theta
     return photometric(target, rng), H, angle
 

@@ -7,19 +7,16 @@ import numpy as np
 import pytest
 
 from rord.cli import main
-from rord.geometry.homography import corner_error, rotation_homography
+from rord.geometry.homography import corner_error
 from rord.io.images import read_image
+from rord.testing import pairs as testing_pairs
+from rord.testing.pairs import centred
 
 
 def rotated_pair(img, angle, tmp_path, perspective=True):
     h, w = img.shape[:2]
-    R, (nw, nh) = rotation_homography(angle, w, h)
-    P = np.eye(3)
-    if perspective:
-        c = np.array([[1, 0, -w / 2], [0, 1, -h / 2], [0, 0, 1.0]])
-        P = np.linalg.inv(c) @ np.array([[1, 0.02, 0], [0.01, 1, 0], [1e-5, -2e-5, 1]]) @ c
-    H = R @ P
-    warped = cv2.warpPerspective(img, H, (nw, nh))
+    P = np.array([[1, 0.02, 0], [0.01, 1, 0], [1e-5, -2e-5, 1]])
+    warped, H = testing_pairs.rotated_pair(img, angle, centred(P, w, h) if perspective else None)
     a, b = tmp_path / "a.png", tmp_path / f"b{int(angle)}.png"
     cv2.imwrite(str(a), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
     cv2.imwrite(str(b), cv2.cvtColor(warped, cv2.COLOR_RGB2BGR))
@@ -119,3 +116,12 @@ def test_extract_writes_d2net_npz(tmp_path, real_photo):
     with np.load(tmp_path / "f" / "img.npz") as z:
         assert set(z.files) >= {"keypoints", "scores", "descriptors"}
         assert z["keypoints"].shape[1] == 3 and len(z["descriptors"]) == len(z["keypoints"]) > 100
+
+
+def test_keep_fraction_out_of_range_is_a_one_line_error(tmp_path, real_photo):
+    good = tmp_path / "good.png"
+    cv2.imwrite(str(good), real_photo[:, :, ::-1])
+    for kf in ("2", "0", "-0.5"):
+        rc, out, err = run_cli("match", str(good), str(good), "--keep-fraction", kf)
+        assert rc == 2 and "Traceback" not in err, err
+        assert len(err.strip().splitlines()) == 1 and "--keep-fraction must be in (0, 1]" in err

@@ -1,16 +1,16 @@
 """The default model's detector and ensemble rule: DoG keypoints shared by both heads, consensus."""
 
-import cv2
 import numpy as np
 import pytest
 import torch
 
 from rord.extractors import load_model
-from rord.geometry.homography import rotation_homography, warp_points
+from rord.geometry.homography import warp_points
 from rord.matching import match_heads
 from rord.nets.base import fold_batchnorm
 from rord.nets.compact import CompactNet
 from rord.nets.equivariant import EquivariantNet, to_plain
+from rord.testing.pairs import centred, rotated_pair
 from rord.types import Features
 
 
@@ -41,15 +41,8 @@ def test_folded_batchnorm_computes_the_same_function(make):
 
 def _warped(img, angle):
     h, w = img.shape[:2]
-    R, _ = rotation_homography(angle, w, h)
-    c = np.array([[1, 0, -w / 2], [0, 1, -h / 2], [0, 0, 1.0]])
-    P = np.linalg.inv(c) @ np.array([[1.1, 0.03, 0], [0.02, 1.05, 0], [1e-4, -1e-4, 1]]) @ c
-    H = R @ P
-    corners = warp_points(H, np.array([[0, 0], [w, 0], [w, h], [0, h]], float))
-    lo = corners.min(0)
-    size = np.ceil(corners.max(0) - lo).astype(int)
-    H = np.array([[1, 0, -lo[0]], [0, 1, -lo[1]], [0, 0, 1]]) @ H
-    return cv2.warpPerspective(img, H, (int(size[0]), int(size[1]))), H
+    P = np.array([[1.1, 0.03, 0], [0.02, 1.05, 0], [1e-4, -1e-4, 1]])
+    return rotated_pair(img, angle, centred(P, w, h), fit=True)
 
 
 def test_default_model_shares_dog_keypoints_across_heads_and_views(real_photo):

@@ -542,3 +542,40 @@ def test_cli_bad_input(tmp_path, capsys):
         capsys,
         "cannot parse region",
     )
+
+
+def test_ensemble_options_reach_orthographic_and_rgbd_matching(tmp_path, capsys):
+    """--ensemble-rule and --keep-fraction apply with --ortho-a/-b and with --ortho auto (RGB-D):
+    the paper's rule keeps ceil(fraction × pooled matches), the default rule (consensus) others."""
+    from rord.cli import main
+
+    files = rgbd_files(tmp_path)
+    ha, hb = [
+        rectify_rgbd(
+            cv2.imread(files[k])[:, :, ::-1].copy(),
+            read_depth(files[f"depth_{k}"]),
+            read_camera(files["camera"]),
+            "auto",
+        ).H
+        for k in ("a", "b")
+    ]
+    save_homography(tmp_path / "ha.npy", ha)
+    save_homography(tmp_path / "hb.npy", hb)
+    modes = {
+        "files": ["--ortho-a", str(tmp_path / "ha.npy"), "--ortho-b", str(tmp_path / "hb.npy")],
+        "rgbd": ["--ortho", "auto", "--depth-a", files["depth_a"], "--depth-b", files["depth_b"]]
+        + ["--camera", files["camera"]],
+    }
+    for mode, extra in modes.items():
+        n = {}
+        for rule, kf in (("auto", "0.5"), ("distance", "1.0"), ("distance", "0.5")):
+            j = tmp_path / f"{mode}_{rule}_{kf}.json"
+            argv = ["match", files["a"], files["b"], "--device", "cpu", *extra]
+            assert (
+                main([*argv, "--ensemble-rule", rule, "--keep-fraction", kf, "--json", str(j)]) == 0
+            )
+            n[rule, kf] = json.loads(j.read_text())["orthographic"]["num_matches"]
+        capsys.readouterr()
+        assert n["distance", "1.0"] > 50, (mode, n)
+        assert n["distance", "0.5"] == int(np.ceil(0.5 * n["distance", "1.0"])), (mode, n)
+        assert n["auto", "0.5"] != n["distance", "0.5"], (mode, n)  # consensus is another rule

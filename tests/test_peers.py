@@ -14,8 +14,9 @@ import torch
 from rord.errors import RordError
 from rord.extractors import PEERS, load_peer, missing_requirement
 from rord.extractors.peers.deform_conv import deform_conv2d, torchvision_available
-from rord.geometry.homography import corner_error, rotation_homography, warp_points
+from rord.geometry.homography import corner_error
 from rord.matching import match_heads, verify
+from rord.testing.pairs import centred, rotated_pair
 
 from .conftest import FREIBURG
 
@@ -182,16 +183,9 @@ def _real_pair(angle: float):
     s = 480 / max(h, w)
     img = cv2.resize(img, (round(w * s), round(h * s)), interpolation=cv2.INTER_AREA)
     h, w = img.shape[:2]
-    rot, _ = rotation_homography(angle, w, h)
-    c = np.array([[1, 0, -w / 2], [0, 1, -h / 2], [0, 0, 1.0]])
     persp = np.array([[1, 0, 0], [0, 1, 0], [2e-4, -1e-4, 1.0]])
-    H = rot @ np.linalg.inv(c) @ persp @ c
-    corners = np.array([[0, 0], [w, 0], [w, h], [0, h]], np.float64)
-    wc = warp_points(H, corners)
-    H = np.array([[1, 0, -wc[:, 0].min()], [0, 1, -wc[:, 1].min()], [0, 0, 1.0]]) @ H
-    wc = warp_points(H, corners)
-    size = (int(np.ceil(wc[:, 0].max())), int(np.ceil(wc[:, 1].max())))
-    return img, cv2.warpPerspective(img, H, size, flags=cv2.INTER_LINEAR), H
+    warped, H = rotated_pair(img, angle, centred(persp, w, h), fit=True)
+    return img, warped, H
 
 
 @pytest.fixture

@@ -263,3 +263,27 @@ def test_cli_register_bad_input(tmp_path, capsys, rgbd_pair):
     cv2.imwrite(str(zero), np.zeros((480, 640), np.uint16))
     assert main([*base, "--depth1", str(zero)]) == 2
     assert "no valid pixels" in capsys.readouterr().err
+
+
+def test_register_uses_the_ensemble_options(rgbd_pair, tmp_path, capsys):
+    """`rord register` and ``register_rgbd`` pass the ensemble's rule and keep fraction on."""
+    from rord.cli import main
+    from rord.extractors import load_model
+
+    rgb0, d0, rgb1, d1, _ = rgbd_pair
+    ex = load_model("rord-ce", conf={"device": "cpu"})
+    n = {}
+    for rule, kf in (("auto", 0.5), ("distance", 1.0), ("distance", 0.5)):
+        conf = {"ensemble": {"rule": rule, "keep_fraction": kf}}
+        out = register_rgbd(rgb0, d0, rgb1, d1, K, 1000.0, ex, conf)
+        assert out["matches"].info["ensemble_rule"] == ("consensus" if rule == "auto" else rule)
+        n[rule, kf] = len(out["matches"])
+    assert n["distance", 0.5] == int(np.ceil(0.5 * n["distance", 1.0])) > 20, n
+    base, depth1 = _rendered_register_args(rgbd_pair, tmp_path)
+    j = tmp_path / "r.json"
+    argv = [*base, "--depth1", depth1, "--model", "rord-ce", "--device", "cpu", "--json", str(j)]
+    assert main([*argv, "--ensemble-rule", "distance", "--keep-fraction", "1.0"]) == 0
+    assert json.loads(j.read_text())["num_matches"] == n["distance", 1.0]
+    assert main([*argv, "--keep-fraction", "2"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("rord: error:") and "\n" not in err and "keep-fraction" in err

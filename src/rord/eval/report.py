@@ -80,6 +80,8 @@ def hpatches_markdown(results: dict, datasets: list[str]) -> str:
 
 
 def _figure():
+    # imported here on purpose: pyplot picks a GUI backend at import, so the headless Agg
+    # backend must be chosen first, and only when a plot is drawn (not for every importer)
     import matplotlib
 
     matplotlib.use("Agg", force=True)

@@ -237,7 +237,7 @@ def store_lock(out: str | Path) -> Iterator[None]:
     Under it, temporary files of a merge that was killed are swept. The small lock file stays
     (removing it would let two later runs lock different files).
     """
-    import fcntl
+    import fcntl  # POSIX only: imported where stores are written, not wherever they are read
 
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)

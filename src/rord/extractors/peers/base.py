@@ -14,6 +14,7 @@ from collections.abc import Iterator
 import cv2
 import numpy as np
 import torch
+import torch.hub as hub
 
 from rord.conf import merge_conf
 from rord.errors import RordError
@@ -37,7 +38,6 @@ class NetworkBlocked(RordError):
 @contextlib.contextmanager
 def no_downloads() -> Iterator[None]:
     """Make torch.hub downloads fail loudly while a peer is built (offline guarantee)."""
-    import torch.hub as hub
 
     def refuse(*args, **kwargs):
         url = args[0] if args else kwargs.get("url", "?")
