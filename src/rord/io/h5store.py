@@ -14,7 +14,7 @@ groups, as in hloc):
                                the head names are the file attribute ``heads`` (e.g. vanilla, rord)
 Keypoint convention: the centre of the top-left pixel is (0, 0), the OpenCV / rord / hloc-h5
 convention. COLMAP puts it at (0.5, 0.5); hloc adds 0.5 when it imports into COLMAP and so does
-``rord.colmap``. The convention is also written to the file attribute ``keypoint_origin``.
+``rord.pipelines.colmap``. The convention is also written to the file attribute ``keypoint_origin``.
 
 matches.h5, one group ``name0/name1`` per pair (names with '/' replaced by '-', as hloc's
 ``names_to_pair``): ``matches0`` (N0 int32, index into image 1's keypoints or -1) and

@@ -37,7 +37,7 @@ TRAIN_CONF = {
     # when "data" is given too
     "megadepth": None,
     "out": "runs/default",
-    "arch": "compact",  # 'compact' | 'c4' (exactly 90°-equivariant, rord.models.equivariant)
+    "arch": "compact",  # 'compact' | 'c4' (exactly 90°-equivariant, rord.nets.equivariant)
     "width": [32, 64, 128, 128],
     "descriptor_dim": 128,
     "init": None,  # rord .safetensors model or run folder to start from
