@@ -9,8 +9,6 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-__version__ = "0.1.0"
-
 # public name → the module that defines it
 _API = {
     "RordError": "rord.errors",
@@ -29,6 +27,11 @@ __all__ = [*_API, "__version__"]
 
 
 def __getattr__(name: str) -> Any:
+    if name == "__version__":
+        from rord.conf import package_version
+
+        globals()[name] = value = package_version()
+        return value
     if name in _API:
         value = getattr(importlib.import_module(_API[name]), name)
         globals()[name] = value

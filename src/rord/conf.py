@@ -1,4 +1,5 @@
-"""Small shared helpers: the one strict merge of defaults and user options, atomic writes, hashing."""
+"""Small shared helpers: the one strict merge of defaults and user options, atomic writes, hashing,
+the package version."""
 
 from __future__ import annotations
 
@@ -7,6 +8,8 @@ import hashlib
 import json
 import os
 import tempfile
+import tomllib
+from importlib import metadata
 from pathlib import Path
 from typing import Any
 
@@ -58,3 +61,20 @@ def file_digest(path: str | Path, extra: str = "") -> str:
             h.update(chunk)
     h.update(extra.encode())
     return h.hexdigest()
+
+
+def package_version() -> str:
+    """rord's version, from one place: ``pyproject.toml`` of a source checkout (editable installs
+    keep stale metadata until reinstalled), else the installed package's metadata."""
+    pyproject = Path(__file__).resolve().parents[2] / "pyproject.toml"
+    if pyproject.is_file():
+        try:
+            project = tomllib.loads(pyproject.read_text()).get("project", {})
+        except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+            project = {}
+        if project.get("name") == "rord" and "version" in project:
+            return str(project["version"])
+    try:
+        return metadata.version("rord")
+    except metadata.PackageNotFoundError:
+        return "unknown"

@@ -8,6 +8,8 @@ import argparse
 import sys
 
 from rord.cli import colmap, evaluate, extract, match, models, ortho, pairs, train
+from rord.cli.common import Parser
+from rord.conf import package_version
 from rord.errors import RordError
 
 # the command families, in the order `rord --help` lists them
@@ -15,10 +17,9 @@ FAMILIES = [extract, match, models, train, ortho, evaluate, pairs, colmap]
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="rord", description="Rotation-robust local feature matching (RoRD)."
-    )
-    sub = p.add_subparsers(dest="command", required=True)
+    p = Parser(prog="rord", description="Rotation-robust local feature matching (RoRD).")
+    p.add_argument("--version", action="version", version=f"rord {package_version()}")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for family in FAMILIES:
         family.register_cli(sub)
     return p

@@ -1,5 +1,6 @@
 """Flags every command family shares, defined once: the model and its extraction options, the
-correspondence ensemble, and the report of a two-image match (stdout, ``--json``, ``--viz``)."""
+correspondence ensemble, and the report of a two-image match (stdout, ``--json``, ``--viz``); the
+help formatter of every command (each option's default shown)."""
 
 from __future__ import annotations
 
@@ -12,6 +13,33 @@ from rord.io.images import write_image
 from rord.matching.ensemble import ENSEMBLE_CONF, RULES, ensemble_conf
 from rord.pipelines.pair import result_to_json
 from rord.viz import draw_matches
+
+
+class HelpFormatter(argparse.HelpFormatter):
+    """Appends ``(default: …)`` to an option's help, unless the help already speaks of its
+    default or there is none to show (None, False, an empty list)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        d = action.default
+        if (
+            "default" in text.lower()
+            or d is None
+            or d is False
+            or d is argparse.SUPPRESS
+            or (isinstance(d, list | tuple) and not d)
+            or (not action.option_strings and action.nargs not in ("?", "*"))
+        ):
+            return text
+        return f"{text} (default: %(default)s)" if text else "default: %(default)s"
+
+
+class Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose help shows the defaults (``HelpFormatter``); its sub-commands too."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("formatter_class", HelpFormatter)
+        super().__init__(*args, **kwargs)
 
 
 def add_extraction_args(p: argparse.ArgumentParser | Any, max_edge: int = 1600) -> None:

@@ -216,17 +216,23 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
         action="store_true",
         help="also RANSAC homography accuracy (mean corner error <= t)",
     )
-    h.add_argument("--ransac-threshold", type=float, default=3.0)
+    h.add_argument(
+        "--ransac-threshold", type=float, default=3.0, help="RANSAC inlier threshold (px)"
+    )
     h.add_argument("--out", default="rord_eval_hpatches", help="output folder")
     _method_args(h)
     h.set_defaults(func=cmd_hpatches)
 
     r = sub.add_parser("rotate-hpatches", help="write Rotated HPatches (random in-plane rotations)")
-    r.add_argument("src")
-    r.add_argument("dst")
-    r.add_argument("--seed", type=int, default=0)
-    r.add_argument("--sequences", action="append", default=None)
-    r.add_argument("--all-sequences", action="store_true")
+    r.add_argument("src", help="hpatches-sequences-release folder (or one sequence)")
+    r.add_argument("dst", help="folder to write the rotated sequences to (not inside SRC)")
+    r.add_argument("--seed", type=int, default=0, help="seed of the random rotations")
+    r.add_argument(
+        "--sequences", action="append", default=None, help="only these sequences (A,B or repeat)"
+    )
+    r.add_argument(
+        "--all-sequences", action="store_true", help="keep the 8 sequences D2-Net leaves out"
+    )
     r.set_defaults(func=cmd_rotate_hpatches)
 
     p = sub.add_parser(
@@ -236,7 +242,10 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
         "sequences", nargs="+", help="sequence folders (TUM, KITTI, slambook2, DiverseView)"
     )
     p.add_argument(
-        "--format", choices=["auto", "tum", "kitti", "slambook", "diverseview"], default="auto"
+        "--format",
+        choices=["auto", "tum", "kitti", "slambook", "diverseview"],
+        default="auto",
+        help="layout of the sequence folders (auto: detected from the files)",
     )
     p.add_argument(
         "--mode",
@@ -254,9 +263,7 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--prefilter-threshold", type=float, default=3.0, help="px")
     p.add_argument("--num-ref", type=int, default=10, help="reference images N (paper: 10)")
-    p.add_argument(
-        "--num-db", type=int, default=100, help="images matched with each reference M (100)"
-    )
+    p.add_argument("--num-db", type=int, default=100, help="images matched with each reference M")
     p.add_argument(
         "--rotate180",
         choices=["no", "yes", "both"],
@@ -269,15 +276,17 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
         default=None,
         help="RANSAC threshold (px for essential/pnp, m for rgbd; default: the library's / 3 px)",
     )
-    p.add_argument("--out", default="rord_eval_pose")
+    p.add_argument("--out", default="rord_eval_pose", help="output folder")
     _method_args(p)
     p.set_defaults(func=cmd_pose)
 
     v = sub.add_parser("vpr", help="front-vs-rear place recognition (RobotCar layout)")
     v.add_argument("root", help="RobotCar folder (stereo/centre, mono_rear, gps/ins.csv)")
     v.add_argument("--database-root", default=None, help="another traversal for the database")
-    v.add_argument("--query-camera", default="mono_rear")
-    v.add_argument("--database-camera", default="stereo/centre")
+    v.add_argument("--query-camera", default="mono_rear", help="camera folder of the queries")
+    v.add_argument(
+        "--database-camera", default="stereo/centre", help="camera folder of the database"
+    )
     v.add_argument("--query-ipm", default=None, help="3×3 .npy homography to the query top view")
     v.add_argument(
         "--database-ipm", default=None, help="3×3 .npy homography to the database top view"
@@ -287,7 +296,12 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
         "--radius", type=float, default=52.0, help="candidate radius around the prior [m]"
     )
     v.add_argument("--tolerance", type=float, default=7.0, help="correct within this distance [m]")
-    v.add_argument("--geometry", choices=["homography", "fundamental"], default="homography")
+    v.add_argument(
+        "--geometry",
+        choices=["homography", "fundamental"],
+        default="homography",
+        help="RANSAC model that counts the inliers",
+    )
     v.add_argument("--threshold", type=float, default=3.0, help="RANSAC threshold [px]")
     v.add_argument(
         "--min-inliers",
@@ -297,13 +311,15 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
     )
     v.add_argument("--query-step", type=int, default=1, help="use every k-th query image")
     v.add_argument("--database-step", type=int, default=1, help="use every k-th database image")
-    v.add_argument("--max-queries", type=int, default=None)
+    v.add_argument(
+        "--max-queries", type=int, default=None, help="only the first N queries (default: all)"
+    )
     v.add_argument(
         "--debayer",
         choices=["auto", "none", "gbrg", "rggb", "bggr", "grbg"],
         default="auto",
         help="demosaic raw Bayer images (auto: RobotCar's patterns)",
     )
-    v.add_argument("--out", default="rord_eval_vpr")
+    v.add_argument("--out", default="rord_eval_vpr", help="output folder")
     _method_args(v)
     v.set_defaults(func=cmd_vpr)

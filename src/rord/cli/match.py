@@ -157,8 +157,8 @@ def match_store(args: argparse.Namespace) -> int:
 
 def register_cli(sub: argparse._SubParsersAction) -> None:
     m = sub.add_parser("match", help="match two images (or pairs from a feature store)")
-    m.add_argument("image0", nargs="?")
-    m.add_argument("image1", nargs="?")
+    m.add_argument("image0", nargs="?", help="first image (two-image mode)")
+    m.add_argument("image1", nargs="?", help="second image (two-image mode)")
     add_model_args(m)
     m.add_argument(
         "--geometry",
@@ -175,8 +175,12 @@ def register_cli(sub: argparse._SubParsersAction) -> None:
     m.add_argument(
         "--ortho", default=None, choices=["auto"], help="rectify from depth (needs --depth-a/b)"
     )
-    m.add_argument("--depth-a", default=None)
-    m.add_argument("--depth-b", default=None)
+    m.add_argument(
+        "--depth-a", default=None, help="16-bit depth registered to image0 (with --ortho auto)"
+    )
+    m.add_argument(
+        "--depth-b", default=None, help="16-bit depth registered to image1 (with --ortho auto)"
+    )
     m.add_argument("--camera", default=None, help="camera file: fx fy cx cy [depth_scale]")
     m.add_argument(
         "--ortho-size", type=int, default=400, help="size of the orthographic views (px)"
@@ -187,5 +191,10 @@ def register_cli(sub: argparse._SubParsersAction) -> None:
     m.add_argument(
         "--scheduler", default=None, help="Dask scheduler address, or 'local' (store mode)"
     )
-    m.add_argument("--workers", type=int, default=None)
+    m.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="Dask workers of a local cluster (store mode; default: match in this process)",
+    )
     m.set_defaults(func=cmd_match)

@@ -55,13 +55,24 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 def register_cli(sub: argparse._SubParsersAction) -> None:
     s = sub.add_parser("models", help="list the available models and where their weights are")
-    s.add_argument("--json", action="store_true")
+    s.add_argument("--json", action="store_true", help="print the list as JSON")
     s.set_defaults(func=cmd_models)
 
     d = sub.add_parser("demo", help="match a built-in photo against a rotated copy of itself")
     add_model_args(d)
-    d.add_argument("--angle", type=float, default=135.0)
-    d.add_argument("--threshold", type=float, default=3.0)
+    d.add_argument(
+        "--angle",
+        type=float,
+        default=135.0,
+        help="rotation of the copy (degrees, counter-clockwise)",
+    )
+    d.add_argument(
+        "--threshold", type=float, default=3.0, help="RANSAC homography inlier threshold (px)"
+    )
     add_ensemble_args(d)
-    d.add_argument("--out", default="rord_demo")
+    d.add_argument(
+        "--out",
+        default="rord_demo",
+        help="output folder (demo_matches.png, demo_matches.json)",
+    )
     d.set_defaults(func=cmd_demo)

@@ -83,7 +83,7 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
     """``rord ortho`` (rectify one RGB-D image), ``rord ipm`` (road bird's-eye views) and
     ``rord register`` (the rigid motion between two RGB-D frames)."""
     o = subparsers.add_parser("ortho", help="orthographic view of a plane from RGB-D (.npy + .png)")
-    o.add_argument("image")
+    o.add_argument("image", help="RGB image")
     o.add_argument("--depth", required=True, help="16-bit depth registered to the image")
     o.add_argument("--camera", required=True, help="camera file: fx fy cx cy [depth_scale]")
     o.add_argument(
@@ -91,8 +91,12 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
         default="auto",
         help="auto | regions.json | mask.png | 'x0,y0,x1,y1' | 'x,y x,y x,y …'",
     )
-    o.add_argument("--size", type=int, default=DEFAULT_SIZE)
-    o.add_argument("--max-depth", type=float, default=DEFAULT_MAX_DEPTH)
+    o.add_argument(
+        "--size", type=int, default=DEFAULT_SIZE, help="side of the square orthographic view (px)"
+    )
+    o.add_argument(
+        "--max-depth", type=float, default=DEFAULT_MAX_DEPTH, help="ignore depth beyond (m)"
+    )
     o.add_argument("--plane-threshold", type=float, default=None, help="RANSAC distance (m)")
     o.add_argument("--out", required=True, help="output prefix: writes PREFIX.npy and PREFIX.png")
     o.set_defaults(func=cmd_ortho)
@@ -109,13 +113,25 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--camera", default=None, help="camera file (with --cam-height, --pitch)")
     p.add_argument("--cam-height", type=float, default=None, help="camera height above ground (m)")
     p.add_argument("--pitch", type=float, default=None, help="downward pitch (degrees)")
-    p.add_argument("--roll", type=float, default=0.0)
+    p.add_argument("--roll", type=float, default=0.0, help="camera roll (degrees)")
     p.add_argument(
-        "--x-range", type=float, nargs=2, default=[-10.0, 10.0], metavar=("LEFT", "RIGHT")
+        "--x-range",
+        type=float,
+        nargs=2,
+        default=[-10.0, 10.0],
+        metavar=("LEFT", "RIGHT"),
+        help="ground covered sideways (m, left to right)",
     )
-    p.add_argument("--z-range", type=float, nargs=2, default=[3.0, 40.0], metavar=("NEAR", "FAR"))
-    p.add_argument("--width", type=int, default=DEFAULT_SIZE)
-    p.add_argument("--height-px", type=int, default=DEFAULT_SIZE)
+    p.add_argument(
+        "--z-range",
+        type=float,
+        nargs=2,
+        default=[3.0, 40.0],
+        metavar=("NEAR", "FAR"),
+        help="ground covered ahead (m)",
+    )
+    p.add_argument("--width", type=int, default=DEFAULT_SIZE, help="width of the view (px)")
+    p.add_argument("--height-px", type=int, default=DEFAULT_SIZE, help="height of the view (px)")
     p.add_argument("--save", default=None, help="save the homography (.npy) for the sequence")
     p.add_argument("--load", default=None, help="reuse a saved homography")
     p.add_argument("--out", default=None, help="folder for the warped frames")
@@ -123,10 +139,10 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
     r = subparsers.add_parser(
         "register", help="register two RGB-D frames (3D transform from matches)"
     )
-    r.add_argument("--rgb1", required=True)
+    r.add_argument("--rgb1", required=True, help="first RGB image")
     r.add_argument("--depth1", required=True, help="16-bit depth registered to --rgb1")
-    r.add_argument("--rgb2", required=True)
-    r.add_argument("--depth2", required=True)
+    r.add_argument("--rgb2", required=True, help="second RGB image")
+    r.add_argument("--depth2", required=True, help="16-bit depth registered to --rgb2")
     r.add_argument("--camera", required=True, help="camera file: fx fy cx cy [depth_scale]")
     add_model_args(r)
     add_ensemble_args(r)
@@ -148,7 +164,9 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
         "--ortho-a", default=None, help="match in orthographic views: homography of rgb1"
     )
     r.add_argument("--ortho-b", default=None, help="homography of rgb2 (.npy)")
-    r.add_argument("--ortho-size", type=int, default=400)
+    r.add_argument(
+        "--ortho-size", type=int, default=400, help="size of the orthographic views (px)"
+    )
     r.set_defaults(func=cmd_register)
 
 

@@ -38,7 +38,12 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--images", default=None, help="image folder or text list")
     p.add_argument("--features", default=None, help="or take the names from a features.h5")
     p.add_argument("--out", required=True, help="pairs.txt to write")
-    p.add_argument("--mode", choices=["exhaustive", "sequential", "radius"], default="exhaustive")
+    p.add_argument(
+        "--mode",
+        choices=["exhaustive", "sequential", "radius"],
+        default="exhaustive",
+        help="every pair; each image with the next --window; or neighbours within --radius",
+    )
     p.add_argument("--window", type=int, default=5, help="sequential: images after each one")
     p.add_argument("--positions", default=None, help="radius: file of 'name x y z' or poses")
     p.add_argument("--gps", action="store_true", help="positions are 'name lat lon [alt]'")
