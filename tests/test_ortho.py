@@ -31,6 +31,7 @@ from rord.ortho import (
 )
 from rord.pipelines.pair import match_ortho
 from rord.testing.scenes import TexturedPlane, noise_texture, render_planes
+from rord.viz import title_bar_height
 
 from .conftest import SHARED
 
@@ -421,7 +422,8 @@ def test_cli_match_with_ortho_homographies(tmp_path, capsys):
     assert data["num_inliers"] >= 10 and data["image0"]["size"] == [640, 480]
     np.testing.assert_allclose(o["homography0"], np.load(DATA / "rgb" / "rgb1_1.npy"))
     pic = cv2.imread(str(v))
-    assert pic.shape[0] == 400 + 480  # orthographic panel above the original one
+    bar = title_bar_height(2)  # each panel has its title bar
+    assert pic.shape[0] == bar + 400 + bar + 480  # orthographic panel above the original one
 
 
 @needs_data

@@ -19,8 +19,9 @@ from rord.geometry.pose import (
     translation_error,
 )
 from rord.geometry.rigid import icp_point_to_plane, kabsch, ransac_rigid, to_matrix
-from rord.pipelines.rgbd import register_rgbd, rigid_from_matches
+from rord.pipelines.rgbd import REGISTER_CONF, register_rgbd, rigid_from_matches, support
 from rord.testing.scenes import TexturedPlane, noise_texture, render_planes
+from rord.viz import title_bar_height
 
 from .conftest import SHARED
 
@@ -109,6 +110,8 @@ def test_rigid_from_exact_projected_matches(rgbd_pair):
     bad = rng.random(400) < 0.3
     pts1[bad] = rng.uniform([0, 0], [w, h], (bad.sum(), 2))
     out = rigid_from_matches(pts0, pts1, d0, d1, K, 1000.0, inlier_threshold=0.03)
+    assert out["warning"] is None and out["support"]["inlier_ratio"] > 0.6
+    assert out["support"]["thresholds"]["max_residual_m"] == pytest.approx(0.6 * 0.03)
     assert rotation_error_deg(out["T"], T) < 0.1
     assert translation_error(out["T"][:3, 3], T[:3, 3]) < 0.003
     assert out["residual_rmse"] < 0.01
@@ -135,7 +138,8 @@ def test_register_synthetic_rgbd_pair_within_1deg_1cm(rgbd_pair, tmp_path):
     head = (tmp_path / "reg.ply").read_bytes()[:200].split(b"end_header")[0].decode()
     n = int(head.split("element vertex ")[1].split()[0])
     assert n > 50000 and "property uchar red" in head
-    assert cv2.imread(str(tmp_path / "reg.png")).shape == (480, 1280, 3)
+    assert cv2.imread(str(tmp_path / "reg.png")).shape == (title_bar_height(2) + 480, 1280, 3)
+    assert out["warning"] is None and out["support"]["num_inliers"] == out["num_inliers"]
 
 
 def test_icp_refines_a_perturbed_pose(rgbd_pair):
@@ -287,3 +291,85 @@ def test_register_uses_the_ensemble_options(rgbd_pair, tmp_path, capsys):
     assert main([*argv, "--keep-fraction", "2"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("rord: error:") and "\n" not in err and "keep-fraction" in err
+
+
+# -- support: inliers, inlier ratio, residual; a warning below the thresholds -----------------
+def test_support_thresholds():
+    assert (REGISTER_CONF["min_inliers"], REGISTER_CONF["min_inlier_ratio"]) == (20, 0.3)
+    ok = support(57, 70, 0.015)
+    assert ok["warning"] is None and ok["inlier_ratio"] == pytest.approx(57 / 70, abs=1e-4)
+    assert ok["thresholds"] == {"min_inliers": 20, "min_inlier_ratio": 0.3, "max_residual_m": 0.03}
+    assert support(20, 66, 0.03)["warning"] is None  # the thresholds themselves pass
+    w = support(10, 37, 0.0224)["warning"]  # issue 14: a 19.8° rotation from 10 of 37 inliers
+    assert "10 3D inliers < 20" in w and "inlier ratio 0.27 < 0.3" in w and "RMS" not in w
+    w = support(40, 50, 0.035)["warning"]
+    assert w.startswith("weak support (RMS residual 3.5 cm > 3.0 cm)")
+    assert "RMS residual" in support(40, 50, float("nan"))["warning"]
+    assert support(40, 50, 0.035, {"inlier_threshold": 0.1})["warning"] is None  # 0.6 × 10 cm
+    assert support(40, 50, 0.035, {"max_residual": 0.04})["warning"] is None
+    assert support(5, 6, 0.01, {"min_inliers": 5})["warning"] is None
+
+
+def test_mostly_wrong_matches_give_a_warning(rgbd_pair):
+    """15 true correspondences among 60 random ones: the fit holds, the support is called weak."""
+    rgb0, d0, _, d1, T = rgbd_pair
+    rng = np.random.default_rng(3)
+    h, w = d0.shape
+    pts0 = np.c_[rng.integers(20, w - 20, 75), rng.integers(20, h - 20, 75)].astype(float)
+    z = d0[pts0[:, 1].astype(int), pts0[:, 0].astype(int)] / 1000.0
+    X0 = np.c_[(pts0[:, 0] - K[0, 2]) * z / K[0, 0], (pts0[:, 1] - K[1, 2]) * z / K[1, 1], z]
+    X1 = X0 @ T[:3, :3].T + T[:3, 3]
+    pts1 = (X1 @ K.T)[:, :2] / X1[:, 2:]
+    pts1[15:] = rng.uniform([0, 0], [w, h], (60, 2))
+    out = rigid_from_matches(pts0, pts1, d0, d1, K, 1000.0)
+    sup = out["support"]
+    assert 10 <= sup["num_inliers"] < 20 and sup["inlier_ratio"] < 0.3, sup
+    assert rotation_error_deg(out["T"], T) < 1.0
+    assert "3D inliers < 20" in out["warning"] and "inlier ratio" in out["warning"]
+
+
+def test_cli_register_reports_support_and_warns(rgbd_pair, tmp_path, capsys):
+    from rord.cli import main
+
+    base, depth1 = _rendered_register_args(rgbd_pair, tmp_path)
+    j = tmp_path / "r.json"
+    argv = [*base, "--depth1", depth1, "--json", str(j)]
+    assert main(argv) == 0
+    cap = capsys.readouterr()
+    data = json.loads(j.read_text())
+    sup = data["support"]
+    assert sup["num_inliers"] == data["num_inliers"] > 100 and sup["inlier_ratio"] > 0.5
+    assert sup["residual_rmse_m"] == data["residual_rmse_m"] < 0.01
+    assert data["warning"] is None and "warning" not in cap.err
+    assert f"support: {sup['num_inliers']} 3D inliers, inlier ratio" in cap.out
+    # 30 keypoints: a right transform, but from 11 inliers: said on stderr and in the JSON
+    assert main([*argv, "--max-keypoints", "30"]) == 0
+    cap = capsys.readouterr()
+    data = json.loads(j.read_text())
+    assert data["support"]["num_inliers"] < 20
+    assert data["warning"].startswith("weak support (") and "3D inliers < 20" in data["warning"]
+    assert cap.err.strip() == f"rord: warning: {data['warning']}"
+    assert main([*argv, "--max-keypoints", "30", "--min-inliers", "5"]) == 0
+    assert json.loads(j.read_text())["warning"] is None and not capsys.readouterr().err
+
+
+@needs_data
+def test_cli_register_warns_on_the_issue_pair(tmp_path, capsys):
+    """DiverseView scene 2 without orthographic views: a wrong rotation from 10 of 37 inliers
+    (issue 14) → a warning; in orthographic views 57 of 70 inliers → none."""
+    from rord.cli import main
+
+    rgb, dep = DATA / "rgb", DATA / "depth"
+    j = tmp_path / "r.json"
+    argv = ["register", "--rgb1", str(rgb / "rgb2_1.jpg"), "--rgb2", str(rgb / "rgb2_2.jpg")]
+    argv += ["--depth1", str(dep / "depth2_1.png"), "--depth2", str(dep / "depth2_2.png")]
+    argv += ["--camera", str(DATA / "camera.txt"), "--model", "rord-ce", "--json", str(j)]
+    assert main(argv) == 0
+    weak = json.loads(j.read_text())
+    assert weak["warning"] and "rord: warning: weak support" in capsys.readouterr().err
+    assert weak["support"]["num_inliers"] < 20 and weak["support"]["inlier_ratio"] < 0.3
+    ortho = ["--ortho-a", str(rgb / "rgb2_1.npy"), "--ortho-b", str(rgb / "rgb2_2.npy")]
+    assert main([*argv, *ortho]) == 0
+    good = json.loads(j.read_text())
+    assert good["warning"] is None and "warning" not in capsys.readouterr().err
+    assert good["support"]["num_inliers"] >= 40 and good["support"]["inlier_ratio"] > 0.6

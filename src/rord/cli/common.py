@@ -8,11 +8,12 @@ import argparse
 from typing import Any
 
 from rord.conf import atomic_write_json
+from rord.errors import RordError
 from rord.extractors.registry import DEFAULT_MODEL, SPEC_KEYS, build_extractor
 from rord.io.images import write_image
 from rord.matching.ensemble import ENSEMBLE_CONF, RULES, ensemble_conf
 from rord.pipelines.pair import result_to_json
-from rord.viz import draw_matches
+from rord.viz import VIZ_CONF, draw_matches
 
 
 class HelpFormatter(argparse.HelpFormatter):
@@ -113,6 +114,43 @@ def get_ensemble_conf(args: argparse.Namespace) -> dict:
     return conf
 
 
+def add_viz_args(p: argparse.ArgumentParser | Any, flag: str | None = "--viz") -> None:
+    """``--viz PATH`` (unless ``flag`` is None) and how the picture is drawn."""
+    if flag:
+        p.add_argument(flag, default=None, metavar="PNG", help="write a picture of the matches")
+    p.add_argument(
+        "--viz-max-lines",
+        type=int,
+        default=VIZ_CONF["max_lines"],
+        metavar="N",
+        help="draw at most N match lines (a seeded random subset; the title says how many)",
+    )
+    p.add_argument(
+        "--viz-outliers", action="store_true", help="draw the outliers too (red; default: inliers)"
+    )
+    p.add_argument(
+        "--viz-max-size",
+        type=int,
+        default=VIZ_CONF["max_size"],
+        metavar="PX",
+        help="scale the picture down to this longer side (0: full size)",
+    )
+
+
+def viz_conf(args: argparse.Namespace) -> dict:
+    """The picture options of the command line (``rord.viz.VIZ_CONF`` keys)."""
+    conf = {
+        "max_lines": getattr(args, "viz_max_lines", VIZ_CONF["max_lines"]),
+        "outliers": getattr(args, "viz_outliers", VIZ_CONF["outliers"]),
+        "max_size": getattr(args, "viz_max_size", VIZ_CONF["max_size"]),
+    }
+    if conf["max_lines"] < 0:
+        raise RordError(f"--viz-max-lines must be >= 0, got {conf['max_lines']}")
+    if conf["max_size"] and conf["max_size"] < 200:
+        raise RordError(f"--viz-max-size must be 0 or at least 200 px, got {conf['max_size']}")
+    return conf
+
+
 def report(
     res: dict, args: argparse.Namespace, img0: Any, img1: Any, extra: dict | None = None
 ) -> dict:
@@ -135,9 +173,18 @@ def report(
             img1,
             m.pts0,
             m.pts1,
-            m.inliers,
-            title=f"{args.model}: {m.num_inliers}/{len(m)} inliers",
+            m.inliers if m.geometry != "none" else None,
+            title=f"{args.model}: {_summary(m)}"
+            + (f" - {m.info['verify']}" if "verify" in m.info else ""),
+            **viz_conf(args),
         )
         write_image(args.viz, pic)
         print(f"wrote {args.viz}")
     return data
+
+
+def _summary(m: Any) -> str:
+    """'547 homography inliers of 569 matches' (or '569 matches, not verified')."""
+    if m.geometry == "none":
+        return f"{len(m)} matches, not verified"
+    return f"{m.num_inliers} {m.geometry} inliers of {len(m)} matches"

@@ -12,9 +12,11 @@ import numpy as np
 from rord.cli.common import (
     add_ensemble_args,
     add_model_args,
+    add_viz_args,
     get_ensemble_conf,
     get_extractor,
     report,
+    viz_conf,
 )
 from rord.cli.extract import check_h5
 from rord.errors import RordError
@@ -26,7 +28,7 @@ from rord.ortho.rectify import rectify_rgbd
 from rord.pipelines.distributed import match_distributed
 from rord.pipelines.pair import match_images, match_ortho
 from rord.pipelines.store import match_conf, match_to_store, set_threads
-from rord.viz import draw_matches, stack_panels
+from rord.viz import draw_matches, fit_size, stack_panels
 
 
 def cmd_match(args: argparse.Namespace) -> int:
@@ -37,6 +39,7 @@ def cmd_match(args: argparse.Namespace) -> int:
     if args.image0 is None or args.image1 is None:
         raise RordError("give two images: rord match A.jpg B.jpg")
     ensemble = get_ensemble_conf(args)
+    viz_conf(args)  # bad picture options fail before any work
     if args.ortho_a or args.ortho_b or args.ortho:
         return match_orthographic(args, ensemble)
     img0, img1 = read_image(args.image0), read_image(args.image1)
@@ -81,6 +84,7 @@ def ortho_homographies(
 def match_orthographic(args: argparse.Namespace, ensemble: dict) -> int:
     """``rord match A B --ortho-a HA.npy --ortho-b HB.npy`` (or ``--ortho auto`` from depth)."""
     img0, img1 = read_image(args.image0), read_image(args.image1)
+    vconf = viz_conf(args)
     Hs, info = ortho_homographies(args, img0, img1)
     ex = get_extractor(args)
     out = match_ortho(
@@ -110,18 +114,22 @@ def match_orthographic(args: argparse.Namespace, ensemble: dict) -> int:
             out["views"][1],
             mo.pts0,
             mo.pts1,
-            mo.inliers,
-            title=f"{args.model} orthographic: {mo.num_inliers}/{len(mo)} inliers",
+            mo.inliers if mo.geometry != "none" else None,
+            title=f"{args.model}, orthographic views: {mo.num_inliers} {mo.geometry} inliers "
+            f"of {len(mo)} matches",
+            **vconf,
         )
         bottom = draw_matches(
             img0,
             img1,
             m.pts0,
             m.pts1,
-            m.inliers,
-            title=f"original views: {m.num_inliers}/{len(m)} inliers",
+            m.inliers if m.geometry != "none" else None,
+            title=f"mapped back, original views: {m.num_inliers} {m.geometry} inliers "
+            f"of {len(m)} matches",
+            **vconf,
         )
-        write_image(args.viz, stack_panels(top, bottom))
+        write_image(args.viz, fit_size(stack_panels(top, bottom), vconf["max_size"]))
         print(f"wrote {args.viz}")
     return 0
 
@@ -168,7 +176,7 @@ def register_cli(sub: argparse._SubParsersAction) -> None:
     )
     m.add_argument("--threshold", type=float, default=3.0, help="RANSAC inlier threshold (px)")
     add_ensemble_args(m)
-    m.add_argument("--viz", default=None, help="write a picture of the matches (PNG)")
+    add_viz_args(m)
     m.add_argument("--json", default=None, help="write the result as JSON")
     m.add_argument("--ortho-a", default=None, help="rectifying homography (.npy) of image A")
     m.add_argument("--ortho-b", default=None, help="rectifying homography (.npy) of image B")

@@ -10,9 +10,11 @@ from pathlib import Path
 from rord.cli.common import (
     add_ensemble_args,
     add_model_args,
+    add_viz_args,
     get_ensemble_conf,
     get_extractor,
     report,
+    viz_conf,
 )
 from rord.extractors.registry import DEFAULT_MODEL, list_models
 from rord.geometry.homography import corner_error
@@ -36,6 +38,7 @@ def cmd_models(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     out = Path(args.out)
     ensemble = get_ensemble_conf(args)
+    viz_conf(args)
     out.mkdir(parents=True, exist_ok=True)
     img0, img1, H = demo_pair(args.angle)
     ex = get_extractor(args)
@@ -70,6 +73,7 @@ def register_cli(sub: argparse._SubParsersAction) -> None:
         "--threshold", type=float, default=3.0, help="RANSAC homography inlier threshold (px)"
     )
     add_ensemble_args(d)
+    add_viz_args(d, flag=None)
     d.add_argument(
         "--out",
         default="rord_demo",

@@ -4,10 +4,18 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
 import numpy as np
 
-from rord.cli.common import add_ensemble_args, add_model_args, get_ensemble_conf, get_extractor
+from rord.cli.common import (
+    add_ensemble_args,
+    add_model_args,
+    add_viz_args,
+    get_ensemble_conf,
+    get_extractor,
+    viz_conf,
+)
 from rord.conf import atomic_write_json
 from rord.errors import RordError
 from rord.io.camera import DEFAULT_MAX_DEPTH, check_depth_shape, read_camera, read_depth
@@ -16,7 +24,7 @@ from rord.io.images import read_image
 from rord.ortho.ipm import ipm_from_camera, ipm_from_points, ipm_sequence
 from rord.ortho.rectify import DEFAULT_SIZE, rectify_rgbd
 from rord.ortho.regions import parse_region, pick_region
-from rord.pipelines.rgbd import register_rgbd
+from rord.pipelines.rgbd import REGISTER_CONF, RESIDUAL_FACTOR, register_rgbd
 
 
 def cmd_ortho(args: argparse.Namespace) -> int:
@@ -137,7 +145,14 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default=None, help="folder for the warped frames")
     p.set_defaults(func=cmd_ipm)
     r = subparsers.add_parser(
-        "register", help="register two RGB-D frames (3D transform from matches)"
+        "register",
+        help="register two RGB-D frames (3D transform from matches)",
+        description="The rigid transform between two RGB-D frames from feature matches lifted "
+        "to 3D (RANSAC + Kabsch, optional ICP). The output reports its support: 3D inliers, the "
+        "inlier ratio (3D inliers / matches with valid depth) and the RMS residual of the "
+        "inliers. Below --min-inliers or --min-inlier-ratio, or above --max-residual, a warning "
+        "goes to stderr and into the JSON ('warning'): a transform fitted to a handful of "
+        "matches is often wrong. The exit code stays 0.",
     )
     r.add_argument("--rgb1", required=True, help="first RGB image")
     r.add_argument("--depth1", required=True, help="16-bit depth registered to --rgb1")
@@ -148,11 +163,32 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
     add_ensemble_args(r)
     r.add_argument("--icp", action="store_true", help="refine with point-to-plane ICP")
     r.add_argument("--ply", default=None, help="write both clouds, registered, as PLY")
-    r.add_argument("--viz", default=None, help="write a picture of the matches (PNG)")
+    add_viz_args(r)
     r.add_argument("--json", default=None, help="write the result as JSON")
     r.add_argument("--inlier-threshold", type=float, default=0.05, help="3D RANSAC threshold (m)")
     r.add_argument(
         "--max-depth", type=float, default=DEFAULT_MAX_DEPTH, help="ignore depth beyond (m)"
+    )
+    r.add_argument(
+        "--min-inliers",
+        type=int,
+        default=REGISTER_CONF["min_inliers"],
+        help="warn below this many 3D inliers",
+    )
+    r.add_argument(
+        "--min-inlier-ratio",
+        type=float,
+        default=REGISTER_CONF["min_inlier_ratio"],
+        help="warn below this ratio of 3D inliers to matches with valid depth",
+    )
+    r.add_argument(
+        "--max-residual",
+        type=float,
+        default=None,
+        metavar="M",
+        help="warn above this RMS residual of the 3D inliers (m; default: "
+        f"{RESIDUAL_FACTOR:g} × --inlier-threshold, "
+        f"{RESIDUAL_FACTOR * REGISTER_CONF['inlier_threshold'] * 100:g} cm at its default)",
     )
     r.add_argument(
         "--geometry",
@@ -172,6 +208,7 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
 
 def cmd_register(args: argparse.Namespace) -> int:
     ensemble = get_ensemble_conf(args)
+    vconf = viz_conf(args)
     cam = read_camera(args.camera)
     rgb0, rgb1 = read_image(args.rgb1), read_image(args.rgb2)
     d0, d1 = read_depth(args.depth1), read_depth(args.depth2)
@@ -186,6 +223,10 @@ def cmd_register(args: argparse.Namespace) -> int:
         "geometry": args.geometry,
         "ortho_size": args.ortho_size,
         "ensemble": ensemble,
+        "viz_options": vconf,
+        "min_inliers": args.min_inliers,
+        "min_inlier_ratio": args.min_inlier_ratio,
+        "max_residual": args.max_residual,
     }
     if args.ortho_a or args.ortho_b:
         conf["homographies"] = (
@@ -196,10 +237,18 @@ def cmd_register(args: argparse.Namespace) -> int:
     np.set_printoptions(precision=5, suppress=True)
     print("transform (maps camera-1 points into camera 2):")
     print(out["T"])
+    sup = out["support"]
     print(
         f"{len(out['matches'])} matches, {out['num_valid']} with valid depth, "
         f"{out['num_inliers']} 3D inliers; 3D inlier residual RMSE {out['residual_rmse']:.4f} m"
     )
+    print(
+        f"support: {sup['num_inliers']} 3D inliers, inlier ratio {sup['inlier_ratio']:.2f} "
+        f"(of {sup['num_valid_depth']} with valid depth), RMS residual "
+        f"{sup['residual_rmse_m'] * 100:.1f} cm"
+    )
+    if sup["warning"]:
+        print(f"rord: warning: {sup['warning']}", file=sys.stderr)
     if "icp" in out:
         print(
             f"ICP: fitness {out['icp']['fitness']:.3f}, point-to-plane RMSE {out['icp']['rmse']:.4f} m, "
@@ -217,6 +266,8 @@ def cmd_register(args: argparse.Namespace) -> int:
             "num_inliers": out["num_inliers"],
             "residual_rmse_m": out["residual_rmse"],
             "inlier_threshold_m": args.inlier_threshold,
+            "support": {k: v for k, v in sup.items() if k != "warning"},
+            "warning": sup["warning"],
             "inliers": out["match_inliers"].tolist(),
             "pts0": out["matches"].pts0.round(2).tolist(),
             "pts1": out["matches"].pts1.round(2).tolist(),

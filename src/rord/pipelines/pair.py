@@ -196,12 +196,3 @@ def match_ortho(
         "H1": Hs[1],
         "sizes": sizes,
     }
-
-
-def stack_panels(top: np.ndarray, bottom: np.ndarray) -> np.ndarray:
-    """Two pictures one above the other (left-aligned, black padding)."""
-    w = max(top.shape[1], bottom.shape[1])
-    out = np.zeros((top.shape[0] + bottom.shape[0], w, 3), np.uint8)
-    out[: top.shape[0], : top.shape[1]] = top
-    out[top.shape[0] :, : bottom.shape[1]] = bottom
-    return out

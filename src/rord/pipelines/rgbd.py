@@ -5,6 +5,11 @@ views) lifted to 3D with the depth maps; the 3D–3D correspondences go through 
 closed-form Kabsch fit, then optional point-to-plane ICP on the full clouds (``rord.geometry``).
 Conventions: T (4×4) maps points of camera 0 into camera 1 (X1 = R X0 + t); pixels x right,
 y down; depth raw / depth_scale = metres.
+
+Every result carries its support (3D inliers, inlier ratio among the matches with valid depth,
+RMS residual of the inliers) and a warning when the support is below ``REGISTER_CONF``'s
+``min_inliers`` / ``min_inlier_ratio`` / ``max_residual`` (``support``): a transform from a
+handful of inliers is often a wrong one that happens to fit them.
 """
 
 from __future__ import annotations
@@ -29,7 +34,7 @@ from rord.io.images import write_image
 from rord.io.ply import write_ply
 from rord.matching.ensemble import ENSEMBLE_CONF
 from rord.pipelines.pair import match_images, match_ortho
-from rord.viz import draw_matches
+from rord.viz import VIZ_CONF, draw_matches
 
 REGISTER_CONF: dict[str, Any] = {
     "max_depth": DEFAULT_MAX_DEPTH,  # metres; farther depth is ignored
@@ -50,7 +55,53 @@ REGISTER_CONF: dict[str, Any] = {
     "ortho_size": 400,
     "ply": None,
     "viz": None,
+    "viz_options": dict(VIZ_CONF),  # rord.viz.draw_matches options
+    # weak support → a warning (the transform may be wrong), see ``support``
+    "min_inliers": 20,  # 3D inliers at least
+    "min_inlier_ratio": 0.3,  # 3D inliers / matches with valid depth, at least
+    "max_residual": None,  # RMS residual of the inliers at most (m); None = 0.6 × inlier_threshold
 }
+RESIDUAL_FACTOR = 0.6  # inliers spread evenly in the threshold ball have RMS ≈ 0.77 × threshold
+
+
+def support(
+    num_inliers: int, num_valid: int, residual_rmse: float, conf: dict | None = None
+) -> dict:
+    """How well the matches support a rigid transform, and a warning when it is weak.
+
+    Returns {"num_inliers", "num_valid_depth", "inlier_ratio", "residual_rmse_m", "thresholds",
+    "warning"}; warning is None, or one sentence naming each failed threshold.
+    """
+    conf = merge_conf(REGISTER_CONF, conf)
+    max_res = conf["max_residual"]
+    if max_res is None:
+        max_res = RESIDUAL_FACTOR * conf["inlier_threshold"]
+    ratio = num_inliers / num_valid if num_valid else 0.0
+    weak = []
+    if num_inliers < conf["min_inliers"]:
+        weak.append(f"{num_inliers} 3D inliers < {conf['min_inliers']}")
+    if ratio < conf["min_inlier_ratio"]:
+        weak.append(f"inlier ratio {ratio:.2f} < {conf['min_inlier_ratio']:g}")
+    if not residual_rmse <= max_res:  # NaN counts as weak
+        weak.append(f"RMS residual {residual_rmse * 100:.1f} cm > {max_res * 100:.1f} cm")
+    warning = None
+    if weak:
+        warning = (
+            f"weak support ({', '.join(weak)}): the transform may be wrong; try orthographic "
+            "views (--ortho-a/--ortho-b), another --model, or check the depth maps"
+        )
+    return {
+        "num_inliers": int(num_inliers),
+        "num_valid_depth": int(num_valid),
+        "inlier_ratio": round(float(ratio), 4),
+        "residual_rmse_m": float(residual_rmse),
+        "thresholds": {
+            "min_inliers": int(conf["min_inliers"]),
+            "min_inlier_ratio": float(conf["min_inlier_ratio"]),
+            "max_residual_m": float(max_res),
+        },
+        "warning": warning,
+    }
 
 
 def _prepare_depth(
@@ -78,8 +129,9 @@ def rigid_from_matches(
     """Rigid transform (camera 0 → camera 1) from 2D matches and the two depth maps.
 
     Returns T, R, t, inliers (mask over the input matches), num_inliers, residual_rmse (m, over the
-    3D inliers), valid (matches with usable depth), points0/points1 (3D, NaN where invalid).
-    Options are REGISTER_CONF's keys, as ``conf`` or keyword arguments.
+    3D inliers), valid (matches with usable depth), points0/points1 (3D, NaN where invalid),
+    support (``support``: inliers, inlier ratio, residual, thresholds) and warning (None, or why
+    the support is weak). Options are REGISTER_CONF's keys, as ``conf`` or keyword arguments.
     """
     conf = merge_conf(REGISTER_CONF, {**(conf or {}), **kwargs})
     K = as_intrinsics(K)
@@ -110,6 +162,8 @@ def rigid_from_matches(
     inliers = np.zeros(len(pts0), bool)
     inliers[np.flatnonzero(valid)[inl_v]] = True
     res = np.linalg.norm(X0[inliers] @ R.T + t - X1[inliers], axis=1)
+    rmse = float(np.sqrt(np.mean(res**2))) if len(res) else float("nan")
+    sup = support(int(inliers.sum()), nv, rmse, conf)
     return {
         "T": to_matrix(R, t),
         "R": R,
@@ -118,9 +172,11 @@ def rigid_from_matches(
         "num_inliers": int(inliers.sum()),
         "num_valid": nv,
         "valid": valid,
-        "residual_rmse": float(np.sqrt(np.mean(res**2))),
+        "residual_rmse": rmse,
         "points0": X0,
         "points1": X1,
+        "support": sup,
+        "warning": sup["warning"],
     }
 
 
@@ -218,15 +274,19 @@ def register_rgbd(
         write_ply(conf["ply"], np.r_[p0, p1], np.r_[c0, c1])
         out["ply"] = str(conf["ply"])
     if conf["viz"]:
-        sel = keep
+        sup = out["support"]
+        title = (
+            f"{sup['num_inliers']} 3D inliers of {sup['num_valid_depth']} matches with depth "
+            f"({sup['inlier_ratio']:.0%}), RMS residual {sup['residual_rmse_m'] * 100:.1f} cm"
+        )
         pic = draw_matches(
             rgb0,
             rgb1,
-            m.pts0[sel],
-            m.pts1[sel],
+            m.pts0[keep],
+            m.pts1[keep],
             out["inliers"],
-            title=f"{out['num_inliers']}/{int(sel.sum())} 3D inliers, "
-            f"RMSE {out['residual_rmse'] * 100:.1f} cm",
+            title=title + (" - WEAK SUPPORT" if sup["warning"] else ""),
+            **conf["viz_options"],
         )
         write_image(conf["viz"], pic)
         out["viz"] = str(conf["viz"])
