@@ -16,7 +16,12 @@ from rord.pipelines.store import extract_to_store, extractor_meta, match_to_stor
 
 pycolmap = pytest.importorskip("pycolmap")
 from rord.cli.colmap import cmd_colmap  # noqa: E402
-from rord.pipelines.colmap import export_colmap, parse_camera, reconstruct  # noqa: E402
+from rord.pipelines.colmap import (  # noqa: E402
+    export_colmap,
+    given_intrinsics,
+    parse_camera,
+    reconstruct,
+)
 
 from .conftest import FREIBURG, SHARED  # noqa: E402
 
@@ -76,6 +81,7 @@ def test_reconstruction_of_ten_freiburg_frames(tmp_path, capsys):
         camera=None,
         single_camera=True,
         no_verify=False,
+        refine_intrinsics=False,
         reconstruct=str(tmp_path / "cli"),
         images=str(root),
     )
@@ -83,3 +89,53 @@ def test_reconstruction_of_ten_freiburg_frames(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "10 images, 24 matched pairs" in out and "model 0:" in out
     assert (tmp_path / "cli" / "0").is_dir()
+
+
+def test_given_intrinsics_stay_fixed_unless_refinement_is_asked_for(tmp_path, capsys):
+    """The 4 fixture frames (TUM fr3, known intrinsics) → SIFT store → COLMAP: bundle adjustment
+    leaves the given fx fy cx cy alone; with --refine-intrinsics it moves them (issue 14: fx
+    521 → 2974 on TUM fr2)."""
+    from rord.cli import main
+
+    root, names = list_images(FREIBURG)
+    ex = load_model("sift", conf={"max_keypoints": 2048})
+    feats, matches = tmp_path / "features.h5", tmp_path / "matches.h5"
+    extract_to_store(
+        ex, root, names, feats, extractor_meta(ex, "sift", None, False), show_progress=False
+    )
+    pairs = [(a, b) for i, a in enumerate(names) for b in names[i + 1 :]]
+    match_to_store(feats, pairs, matches, {"geometry": "fundamental"}, show_progress=False)
+    given = [535.4, 539.2, 320.1, 247.6]
+    db = tmp_path / "database.db"
+    export_colmap(feats, matches, db, camera=parse_camera(str(root / "camera.txt")))
+    assert given_intrinsics(db)
+    fixed = reconstruct(db, root, tmp_path / "fixed")
+    assert fixed and fixed[0]["registered_images"] == 4 and not fixed[0]["refined_intrinsics"]
+    rec = pycolmap.Reconstruction(str(tmp_path / "fixed" / "0"))
+    (cam,) = rec.cameras.values()
+    np.testing.assert_allclose(cam.params, given, rtol=0, atol=1e-9)
+    assert fixed[0]["mean_reprojection_error"] < 1.0
+    refined = reconstruct(db, root, tmp_path / "refined", refine_intrinsics=True)
+    assert refined[0]["refined_intrinsics"]
+    (cam,) = pycolmap.Reconstruction(str(tmp_path / "refined" / "0")).cameras.values()
+    assert np.abs(np.asarray(cam.params[:2]) - given[:2]).max() > 1.0  # BA did move them
+    # the mapper options still win over the default
+    opts = {"ba_refine_focal_length": True}
+    moved = reconstruct(db, root, tmp_path / "opts", options=opts)
+    (cam,) = pycolmap.Reconstruction(str(tmp_path / "opts" / "0")).cameras.values()
+    assert abs(cam.params[0] - given[0]) > 1e-6 and cam.params[2] == given[2]
+    assert moved[0]["registered_images"] == 4
+    # COLMAP's own guess (no --camera) is refined
+    db2 = tmp_path / "guess.db"
+    export_colmap(feats, matches, db2, single_camera=True)
+    assert not given_intrinsics(db2)
+    # the command line: fixed by default, said in the output; refined on request
+    argv = ["colmap", "--features", str(feats), "--matches", str(matches), "--database", str(db)]
+    argv += ["--camera", str(root / "camera.txt"), "--images", str(root)]
+    assert main([*argv, "--reconstruct", str(tmp_path / "cli")]) == 0
+    out = capsys.readouterr().out
+    assert "camera 1: PINHOLE 535.4 539.2 320.1 247.6 (fixed, as given)" in out
+    (cam,) = pycolmap.Reconstruction(str(tmp_path / "cli" / "0")).cameras.values()
+    np.testing.assert_allclose(cam.params, given, rtol=0, atol=1e-9)
+    assert main([*argv, "--reconstruct", str(tmp_path / "cli2"), "--refine-intrinsics"]) == 0
+    assert "(refined)" in capsys.readouterr().out

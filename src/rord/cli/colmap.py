@@ -25,7 +25,8 @@ def cmd_colmap(args: argparse.Namespace) -> int:
     if args.reconstruct:
         if not args.images:
             raise RordError("--reconstruct needs --images DIR (for the points' colours)")
-        rows = reconstruct(args.database, args.images, args.reconstruct)
+        refine = True if args.refine_intrinsics else None  # None: fixed when given (--camera)
+        rows = reconstruct(args.database, args.images, args.reconstruct, refine_intrinsics=refine)
         if not rows:
             raise RordError("the mapper found no model (too few verified matches?)")
         for r in rows:
@@ -34,6 +35,10 @@ def cmd_colmap(args: argparse.Namespace) -> int:
                 f"{r['points3D']} points, reprojection error "
                 f"{r['mean_reprojection_error']:.2f} px -> {r['path']}"
             )
+            for cid, cam in r["cameras"].items():
+                params = " ".join(f"{v:.6g}" for v in cam["params"])
+                how = "refined" if r["refined_intrinsics"] else "fixed, as given"
+                print(f"  camera {cid}: {cam['model']} {params} ({how})")
     return 0
 
 
@@ -50,6 +55,12 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
         "--no-verify",
         action="store_true",
         help="take the matches as verified (skip COLMAP's two-view geometry)",
+    )
+    p.add_argument(
+        "--refine-intrinsics",
+        action="store_true",
+        help="let bundle adjustment refine the --camera intrinsics (default: they stay as "
+        "given; without --camera COLMAP's guess is always refined)",
     )
     p.add_argument("--reconstruct", default=None, metavar="DIR", help="run the incremental mapper")
     p.add_argument("--images", default=None, help="image folder (with --reconstruct)")

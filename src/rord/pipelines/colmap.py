@@ -5,6 +5,10 @@ pixel at (0, 0), COLMAP at (0.5, 0.5). The database follows COLMAP ≥ 3.12 (one
 one frame per image). Geometric verification is COLMAP's own (``pycolmap.verify_matches``: E, F
 or H with the right two-view configuration), which is what the incremental mapper needs, even
 when the matches were already filtered by rord's ``--geometry``.
+
+Intrinsics given to ``export_colmap`` (``camera``) stay fixed in ``reconstruct`` unless asked
+to be refined: bundle adjustment on a short or narrow sequence otherwise trades focal length
+for structure (TUM fr2 desk, 20 frames: fx 521 → 554, fy 521 → 412) and can split the model.
 """
 
 from __future__ import annotations
@@ -19,11 +23,19 @@ from typing import Any
 import h5py
 import numpy as np
 
+from rord.conf import merge_conf
 from rord.errors import RordError
 from rord.io.camera import read_camera
 from rord.io.h5store import FeatureStore, list_items
 
 DEFAULT_FOCAL_FACTOR = 1.2  # COLMAP's prior for images without EXIF: f = 1.2 · max(w, h)
+# mapper options that hold the cameras' intrinsics fixed (bundle adjustment and image registration)
+FIXED_INTRINSICS: dict[str, Any] = {
+    "ba_refine_focal_length": False,
+    "ba_refine_principal_point": False,
+    "ba_refine_extra_params": False,
+    "mapper": {"abs_pose_refine_focal_length": False, "abs_pose_refine_extra_params": False},
+}
 
 
 def _pycolmap() -> Any:
@@ -189,20 +201,45 @@ def export_colmap(
     return stats
 
 
+def given_intrinsics(database: str | Path) -> bool:
+    """True when every camera of ``database`` holds given intrinsics (``export_colmap``'s
+    ``camera``, stored with COLMAP's prior-focal-length flag), not COLMAP's guess."""
+    pycolmap = _pycolmap()
+    db = pycolmap.Database.open(str(database))
+    try:
+        cams = db.read_all_cameras()
+    finally:
+        db.close()
+    return bool(cams) and all(c.has_prior_focal_length for c in cams)
+
+
 def reconstruct(
-    database: str | Path, image_dir: str | Path, output: str | Path, options: dict | None = None
+    database: str | Path,
+    image_dir: str | Path,
+    output: str | Path,
+    options: dict | None = None,
+    refine_intrinsics: bool | None = None,
 ) -> list[dict]:
     """COLMAP's incremental mapper on ``database``; models land in ``output/0``, ``output/1`` …
 
+    ``refine_intrinsics``: let bundle adjustment change focal length and distortion; None (the
+    default) = only when the intrinsics were not given (``given_intrinsics``). ``options``
+    (pycolmap.IncrementalPipelineOptions fields, nested dicts for ``mapper`` …) go over that.
     Built in a temporary folder and moved into place, so ``output`` is never half written.
-    Returns a summary per model, largest first.
+    Returns a summary per model, largest first (with each model's cameras).
     """
     pycolmap = _pycolmap()
+    if refine_intrinsics is None:
+        refine_intrinsics = not given_intrinsics(database)
+    conf = merge_conf({} if refine_intrinsics else FIXED_INTRINSICS, options, strict=False)
     output = Path(output)
     tmp = output.with_name(f".{output.name}.{uuid.uuid4().hex[:8]}.tmp")
     tmp.mkdir(parents=True)
     try:
-        opts = pycolmap.IncrementalPipelineOptions(options or {})
+        try:
+            opts = pycolmap.IncrementalPipelineOptions(conf)
+        except (TypeError, ValueError, KeyError) as e:
+            raise RordError(f"bad COLMAP mapper options: {e}") from None
         with quiet(pycolmap):
             models = pycolmap.incremental_mapping(str(database), str(image_dir), str(tmp), opts)
         if output.exists():
@@ -220,6 +257,11 @@ def reconstruct(
                 "mean_track_length": float(rec.compute_mean_track_length()),
                 "mean_reprojection_error": float(rec.compute_mean_reprojection_error()),
                 "registered": sorted(rec.images[i].name for i in rec.reg_image_ids()),
+                "cameras": {
+                    int(cid): {"model": cam.model.name, "params": [float(v) for v in cam.params]}
+                    for cid, cam in rec.cameras.items()
+                },
+                "refined_intrinsics": bool(refine_intrinsics),
                 "path": str(output / str(idx)),
             }
         )
