@@ -12,10 +12,11 @@ from typing import Any
 import numpy as np
 
 from rord.errors import RordError
-from rord.extractors.registry import DEFAULT_MODEL, load_model
+from rord.extractors.registry import DEFAULT_MODEL
 from rord.geometry.homography import check_homography, warp_points
 from rord.matching import match_heads, verify
 from rord.ortho.rectify import DEFAULT_SIZE, view_coverage, view_size, warp_to_ortho
+from rord.pipelines.api import cached_model
 from rord.types import Features, Matches, concat_heads
 
 
@@ -31,9 +32,11 @@ def match_images(
 ) -> dict:
     """Match two RGB/gray images; returns a dict with features, matches and timings.
 
-    ``model`` is a registry name or an extractor from ``load_model``.
+    ``model`` is an extractor (``load_model``, ``Extractor(...).model``) or a registry name; a
+    name is loaded once per (name, weights, options) and then taken from ``cached_model``'s
+    cache, so repeated calls do not reload it.
     """
-    extractor = load_model(model, weights, extract_conf) if isinstance(model, str) else model
+    extractor = cached_model(model, weights, extract_conf) if isinstance(model, str) else model
     t0 = time.perf_counter()
     f0 = extractor.extract(img0)
     t1 = time.perf_counter()

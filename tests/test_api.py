@@ -1,0 +1,160 @@
+"""The Python API: cached models, ``rord.Extractor`` / ``rord.Matcher`` (numpy or tensors)."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+import torch
+
+import rord
+from rord.errors import RordError
+from rord.pipelines import api
+from rord.testing.pairs import rotated_pair
+
+
+@pytest.fixture()
+def fresh_cache():
+    api.clear_model_cache()
+    yield
+    api.clear_model_cache()
+
+
+@pytest.fixture(scope="module")
+def pair(real_photo):
+    rotated, _ = rotated_pair(real_photo, 120.0)
+    return real_photo, rotated
+
+
+def test_cache_returns_the_same_model_and_match_images_loads_once(fresh_cache, monkeypatch, pair):
+    loads = []
+    real = api.load_model
+    monkeypatch.setattr(api, "load_model", lambda *a: loads.append(a) or real(*a))
+    a = api.cached_model("sift", None, {"max_keypoints": 500})
+    assert api.cached_model("sift", None, {"max_keypoints": 500}) is a
+    assert api.cached_model("sift", [], {"max_keypoints": 500}) is a  # no weights = []
+    b = api.cached_model("sift", None, {"max_keypoints": 400})
+    assert b is not a and len(loads) == 2
+    # the Extractor and match_images take their named models from the cache
+    assert rord.Extractor("sift", max_keypoints=500).model is a
+    img0, img1 = pair
+    r1 = rord.match_images(img0, img1, model="sift", extract_conf={"max_keypoints": 500})
+    r2 = rord.match_images(img0, img1, model="sift", extract_conf={"max_keypoints": 500})
+    assert len(loads) == 2  # no reload
+    assert np.array_equal(r1["matches"].pts0, r2["matches"].pts0)
+    rord.match_images(img0, img1, model="sift")
+    assert len(loads) == 3 and loads[-1][0] == "sift"
+    assert rord.Extractor("sift", max_keypoints=500, cache=False).model is not a
+    assert len(loads) == 4
+
+
+def test_cache_is_least_recently_used(fresh_cache, monkeypatch):
+    monkeypatch.setattr(api, "MODEL_CACHE_SIZE", 2)
+    a = api.cached_model("sift", None, {"max_keypoints": 100})
+    b = api.cached_model("sift", None, {"max_keypoints": 200})
+    assert api.cached_model("sift", None, {"max_keypoints": 100}) is a  # a is now the newest
+    api.cached_model("sift", None, {"max_keypoints": 300})  # evicts b
+    assert api.cached_model("sift", None, {"max_keypoints": 100}) is a
+    assert api.cached_model("sift", None, {"max_keypoints": 200}) is not b
+
+
+def test_weights_file_changes_reload(fresh_cache, tmp_path):
+    from rord.extractors.registry import get_spec
+
+    w = tmp_path / "w.safetensors"
+    w.write_bytes(get_spec("rord").file.read_bytes())
+    a = api.cached_model("rord", [str(w)])
+    assert api.cached_model("rord", [str(w)]) is a
+    st = w.stat()  # rewritten: a new modification time
+    os.utime(w, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    assert api.cached_model("rord", [str(w)]) is not a
+
+
+def test_object_api_gives_the_matches_of_match_images(fresh_cache, pair):
+    img0, img1 = pair
+    extractor = rord.Extractor("rord-ce")
+    matcher = rord.Matcher(geometry="homography")
+    f0, f1 = extractor(img0), extractor(img1)
+    # one keypoint set per image: the four heads describe the same (or a subset of the) points
+    assert set(f0["heads"]) == {"vanilla", "rord", "vanilla@45", "rord@45"}
+    n = len(f0["keypoints"])
+    assert f0["descriptors"].shape[0] == n == len(f0["scores"]) and n > 300
+    for h in f0["heads"].values():
+        np.testing.assert_array_equal(f0["keypoints"][h["index"]], h["keypoints"])
+    assert list(f0["image_size"]) == [img0.shape[1], img0.shape[0]]
+    out = matcher(f0, f1)
+    res = rord.match_images(img0, img1, model=extractor.model, geometry="homography")
+    m = res["matches"]
+    assert out["num_matches"] == len(m) and out["num_inliers"] == m.num_inliers > 100
+    np.testing.assert_array_equal(out["pts0"], m.pts0[m.inliers])
+    np.testing.assert_array_equal(out["pts1"], m.pts1[m.inliers])
+    np.testing.assert_allclose(out["model"], m.model)
+    # index form: matches (K×2) and matches0 point into the keypoints
+    np.testing.assert_array_equal(f0["keypoints"][out["matches"][:, 0]], out["pts0"])
+    np.testing.assert_array_equal(f1["keypoints"][out["matches"][:, 1]], out["pts1"])
+    m0 = out["matches0"]
+    assert m0.shape == (n,) and (m0 >= 0).sum() == len(np.unique(out["matches"][:, 0]))
+    i = np.flatnonzero(m0 >= 0)
+    assert np.isin(np.stack([i, m0[i]], 1).view("i8,i8"), out["matches"].view("i8,i8")).all()
+    assert ((out["matching_scores0"] > 0) == (m0 >= 0)).all()
+    # unverified: every match of the ensemble
+    raw = rord.Matcher(geometry="none")(f0, f1)
+    assert len(raw["matches"]) == raw["num_matches"] == len(m) and raw["model"] is None
+
+
+def test_tensors_in_tensors_out(fresh_cache, pair):
+    img0, img1 = pair
+    extractor = rord.Extractor("rord-ce")
+    ref0 = extractor(img0)
+    t0 = torch.from_numpy(img0).permute(2, 0, 1).float() / 255  # C×H×W in [0, 1], kornia style
+    f0 = extractor(t0)
+    assert isinstance(f0["keypoints"], torch.Tensor) and f0["keypoints"].dtype == torch.float32
+    assert isinstance(f0["heads"]["rord"]["descriptors"], torch.Tensor)
+    np.testing.assert_array_equal(f0["keypoints"].numpy(), ref0["keypoints"])
+    np.testing.assert_array_equal(f0["descriptors"].numpy(), ref0["descriptors"])
+    batch = torch.stack([t0, t0])  # B×C×H×W: one dict per image
+    fb = extractor(batch)
+    assert isinstance(fb, list) and len(fb) == 2
+    np.testing.assert_array_equal(fb[1]["keypoints"].numpy(), ref0["keypoints"])
+    gray = extractor(torch.from_numpy(img0.mean(2).astype(np.float32) / 255))  # H×W
+    assert isinstance(gray["keypoints"], torch.Tensor) and len(gray["keypoints"]) > 100
+    f1 = extractor(torch.from_numpy(img1).permute(2, 0, 1)[None].float() / 255)[0]
+    out = rord.Matcher()(f0, f1)
+    ref = rord.Matcher()(ref0, extractor(img1))
+    assert isinstance(out["matches0"], torch.Tensor) and isinstance(out["pts0"], torch.Tensor)
+    np.testing.assert_array_equal(out["matches"].numpy(), ref["matches"])
+    np.testing.assert_array_equal(out["matches0"].numpy(), ref["matches0"])
+
+
+def test_matcher_takes_lightglue_style_dicts(fresh_cache, pair):
+    """Batched keypoints / descriptors of one head, as LightGlue's extractors return them."""
+    img0, img1 = pair
+    extractor = rord.Extractor("sift", max_keypoints=1000)
+    f0, f1 = extractor(img0), extractor(img1)
+    lg = [
+        {"keypoints": torch.from_numpy(f["keypoints"])[None], "descriptors": torch.from_numpy(f["descriptors"])[None]}
+        for f in (f0, f1)
+    ]  # fmt: skip
+    out = rord.Matcher()(*lg)
+    ref = rord.Matcher()(f0, f1)
+    np.testing.assert_array_equal(out["matches"].numpy(), ref["matches"])
+    assert ref["num_inliers"] > 50
+    # rord's own {head: Features} works too
+    feats = [extractor.features(img) for img in (img0, img1)]
+    np.testing.assert_array_equal(rord.Matcher()(*feats)["matches"], ref["matches"])
+
+
+def test_bad_inputs_are_one_line_errors(fresh_cache):
+    extractor = rord.Extractor("sift")
+    for bad in ([[1, 2]], torch.zeros(1, 1, 3, 64, 64), torch.zeros(2, 5, 64, 64)):
+        with pytest.raises(RordError):
+            extractor(bad)
+    with pytest.raises(RordError, match="geometry"):
+        rord.Matcher(geometry="affine")
+    with pytest.raises(RordError, match="keep-fraction"):
+        rord.Matcher(ensemble={"keep_fraction": 0})
+    with pytest.raises(RordError, match="keypoints"):
+        rord.Matcher()({"descriptors": np.zeros((3, 8))}, {"descriptors": np.zeros((3, 8))})
+    with pytest.raises(RordError):
+        rord.Extractor(extractor.model, max_keypoints=10)
