@@ -351,6 +351,10 @@ def test_cli_register_reports_support_and_warns(rgbd_pair, tmp_path, capsys):
     assert cap.err.strip() == f"rord: warning: {data['warning']}"
     assert main([*argv, "--max-keypoints", "30", "--min-inliers", "5"]) == 0
     assert json.loads(j.read_text())["warning"] is None and not capsys.readouterr().err
+    for bad in (["--min-inlier-ratio", "1.5"], ["--max-residual", "0"]):
+        assert main([*argv, *bad]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("rord: error:") and "\n" not in err and bad[0] in err
 
 
 @needs_data

@@ -52,6 +52,10 @@ def test_title_bar_sits_above_the_images_with_its_text_drawn_once():
     assert np.array_equal(one[: PAD + LINE_HEIGHT], pic[: PAD + LINE_HEIGHT])
 
 
+def test_non_ascii_titles_are_spelled_out():
+    assert np.array_equal(title_bar(["45° view, 2×2"], 300), title_bar(["45 deg view, 2x2"], 300))
+
+
 def test_a_long_title_is_shortened_to_fit():
     bar = title_bar(["x" * 400], 200)
     assert bar.shape == (title_bar_height(1), 200, 3)

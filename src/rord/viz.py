@@ -30,6 +30,7 @@ FONT = cv2.FONT_HERSHEY_SIMPLEX
 FONT_SCALE = 0.55
 LINE_HEIGHT = 22  # px per text line in the title bar
 PAD = 6  # px above the first and below the last text line
+ASCII = {"×": "x", "°": " deg", "–": "-", "—": "-", "→": "->", "±": "+/-", "µ": "u"}  # Hershey
 
 
 def _fit_text(text: str, width: int) -> str:
@@ -51,7 +52,7 @@ def title_bar(lines: list[str], width: int) -> np.ndarray:
     bar = np.empty((title_bar_height(len(lines)), width, 3), np.uint8)
     bar[:] = BAR
     for i, text in enumerate(lines):
-        text = "".join(c if 32 <= ord(c) < 127 else "?" for c in text)  # Hershey: ASCII only
+        text = "".join(c if 32 <= ord(c) < 127 else ASCII.get(c, "?") for c in text)
         base = PAD + LINE_HEIGHT * (i + 1) - 6  # baseline; descenders stay inside the line
         cv2.putText(
             bar, _fit_text(text, width - 16), (8, base), FONT, FONT_SCALE, TEXT, 1, cv2.LINE_AA

@@ -209,6 +209,10 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
 def cmd_register(args: argparse.Namespace) -> int:
     ensemble = get_ensemble_conf(args)
     vconf = viz_conf(args)
+    if not 0 <= args.min_inlier_ratio <= 1:
+        raise RordError(f"--min-inlier-ratio must be in [0, 1], got {args.min_inlier_ratio:g}")
+    if args.max_residual is not None and not args.max_residual > 0:
+        raise RordError(f"--max-residual must be > 0 (m), got {args.max_residual:g}")
     cam = read_camera(args.camera)
     rgb0, rgb1 = read_image(args.rgb1), read_image(args.rgb2)
     d0, d1 = read_depth(args.depth1), read_depth(args.depth2)
