@@ -11,7 +11,7 @@ comparable with the perspective one. Prints a markdown table.
     python benchmarks/ortho_inliers.py --models sift rord-ce=path/to/model.safetensors
     python benchmarks/ortho_inliers.py --homographies ours --json out.json
 
-``rord-ce`` falls back to SIFT (marked in the table) until the compact model's weights exist.
+A bundled model whose weights are missing from the install is an error (reinstall rord).
 """
 
 from __future__ import annotations
@@ -83,8 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(1)
-    from rord.extractors.opencv import OpenCVExtractor
-    from rord.extractors.registry import REGISTRY, load_model
+    from rord.extractors.registry import load_model
     from rord.io.images import read_image
     from rord.pipelines.pair import match_images, match_ortho
 
@@ -99,9 +98,7 @@ def main(argv: list[str] | None = None) -> int:
             conf["max_keypoints"] = args.max_keypoints
         ex = load_model(name, [weights] if weights else None, conf)
         label = name
-        if isinstance(ex, OpenCVExtractor) and REGISTRY[name].source != "opencv":
-            label += " (sift fallback: no weights)"
-        elif weights:
+        if weights:
             label += f" ({Path(weights).name})"
         extractors.append((label, ex))
 

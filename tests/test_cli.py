@@ -74,7 +74,7 @@ def test_bad_inputs_give_one_line_and_exit_2(tmp_path, real_photo):
         ),
         (
             ["match", str(good), str(good), "--model", "d2net-vgg16", "--weights", str(notckpt)],
-            "not a readable",
+            "not a safetensors or PyTorch checkpoint file",
         ),
     ]
     for args, msg in cases:

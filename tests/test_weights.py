@@ -100,11 +100,11 @@ def test_arbitrary_pickle_is_refused(tmp_path, capsys):
 def test_not_a_checkpoint(tmp_path):
     p = tmp_path / "junk.pth"
     p.write_bytes(b"not a checkpoint at all")
-    with pytest.raises(RordError, match="not a readable"):
+    with pytest.raises(RordError, match="not a safetensors or PyTorch checkpoint file"):
         read_original_state_dict(p)
     p2 = tmp_path / "pickled_list.pth"
     p2.write_bytes(pickle.dumps([1, 2, 3]))
-    with pytest.raises(RordError):
+    with pytest.raises(RordError, match="not a torch.save file"):
         read_original_state_dict(p2)
 
 
@@ -120,7 +120,7 @@ def test_dual_head_shares_backbone_when_only_last_layer_differs(tmp_path, capsys
     write_original(c, seed=3)
     net, second = load_d2net_vgg([a, c], ["vanilla", "rord"])
     assert second is not None
-    assert "two full networks" in capsys.readouterr().out
+    assert "two full networks" in capsys.readouterr().err
 
 
 def test_registry_needs_weights_for_vgg_models():

@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import argparse
 
+from rord.cli.common import check_outputs
 from rord.errors import RordError
 from rord.pipelines.colmap import export_colmap, parse_camera, reconstruct
 
 
 def cmd_colmap(args: argparse.Namespace) -> int:
+    check_outputs(args, inputs=(args.features, args.matches), database="file", reconstruct="dir")
     camera = parse_camera(args.camera) if args.camera else None
     stats = export_colmap(
         args.features,

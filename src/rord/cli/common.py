@@ -1,12 +1,21 @@
 """Flags every command family shares, defined once: the model and its extraction options, the
-correspondence ensemble, and the report of a two-image match (stdout, ``--json``, ``--viz``)."""
+correspondence ensemble, the report of a two-image match (stdout, ``--json``, ``--viz``), and the
+check of every output path that each command runs before any work (``check_outputs``)."""
 
 from __future__ import annotations
 
 import argparse
-from typing import Any
+import json
+import os
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any, TextIO
+
+import cv2
 
 from rord.conf import atomic_write_json
+from rord.errors import RordError
 from rord.extractors.registry import DEFAULT_MODEL, SPEC_KEYS, build_extractor
 from rord.io.images import write_image
 from rord.matching.ensemble import ENSEMBLE_CONF, RULES, ensemble_conf
@@ -85,6 +94,111 @@ def get_ensemble_conf(args: argparse.Namespace) -> dict:
     return conf
 
 
+# -- output paths: checked before any work, so that a run never fails at its end ----------------
+STDOUT = "-"  # `--json -` writes the JSON to stdout (the human summary then goes to stderr)
+OUTPUT_KINDS = ("file", "json", "image", "dir", "prefix")
+
+
+def check_outputs(
+    args: argparse.Namespace,
+    inputs: tuple[Any, ...] = (),
+    labels: dict[str, str] | None = None,
+    **kinds: str,
+) -> None:
+    """One-line error, before any work, for every output path of a command that cannot be written.
+
+    ``kinds`` maps an option's attribute name to what it names: 'file' (a file), 'json' (a file,
+    or '-' for stdout), 'image' (a file OpenCV can encode: .png, .jpg, …), 'dir' (a folder,
+    created when missing) or 'prefix' (PREFIX.npy and PREFIX.png). Unset options are skipped.
+    Refused: a folder where a file is expected, a file where a folder is, a path under a file,
+    a device or other non-regular file, a folder rord cannot create files in, an unknown image
+    extension, two options naming one file, and an output that is one of ``inputs``. ``labels``
+    names positional arguments in the messages (default: ``--option-name``).
+    """
+    labels = labels or {}
+    seen: dict[Path, str] = {}
+    given = {str(Path(x).resolve()) for x in inputs if x}
+    for name, kind in kinds.items():
+        if kind not in OUTPUT_KINDS:
+            raise ValueError(f"unknown output kind {kind!r}")
+        value = getattr(args, name, None)
+        if value is None or value == "":
+            continue
+        flag = labels.get(name, "--" + name.replace("_", "-"))
+        if value == STDOUT:
+            if kind != "json":
+                raise RordError(f"{flag} - (stdout) is only possible for --json")
+            continue
+        path = Path(value)
+        if kind == "dir":
+            _check_dir(path, flag)
+            continue
+        if kind == "prefix" and path.name in ("", ".", ".."):
+            raise RordError(f"{flag} {value!r}: give a file prefix, e.g. out/view")
+        files = [path.with_suffix(".npy"), path.with_suffix(".png")] if kind == "prefix" else [path]
+        for f in files:
+            _check_file(f, flag, image=kind in ("image", "prefix"))
+            key = f.resolve()
+            if key in seen and seen[key] != flag:
+                raise RordError(f"{seen[key]} and {flag} name the same file {f}")
+            seen[key] = flag
+            if str(key) in given:
+                raise RordError(f"{flag} {f} would overwrite an input file")
+
+
+def _check_file(path: Path, flag: str, image: bool = False) -> None:
+    if path.is_dir():
+        raise RordError(f"{flag} {path} is a folder; give a file name")
+    if path.exists() and not path.is_file():
+        raise RordError(f"{flag} {path} is not a regular file")
+    if image and path.suffix and not cv2.haveImageWriter(str(path)):
+        raise RordError(
+            f"{flag} {path}: unknown image type {path.suffix or '(no extension)'!r} "
+            "(use .png or .jpg)"
+        )
+    _check_folder_writable(path.parent, flag, path)
+
+
+def _check_dir(path: Path, flag: str) -> None:
+    if path.exists() and not path.is_dir():
+        raise RordError(f"{flag} {path} is a file, not a folder")
+    _check_folder_writable(path, flag, path)
+
+
+def _check_folder_writable(folder: Path, flag: str, target: Path) -> None:
+    """The nearest existing folder at or above ``folder`` must be a folder rord can write in
+    (missing folders below it are created later)."""
+    here = folder if str(folder) else Path(".")
+    while not here.exists():
+        if here.is_symlink():
+            raise RordError(f"{flag} {target}: {here} is a broken symbolic link")
+        here = here.parent
+    if not here.is_dir():
+        raise RordError(f"{flag} {target}: {here} is a file, not a folder")
+    try:  # a real write, not os.access: read-only file systems and ACLs count too
+        fd, probe = tempfile.mkstemp(dir=here, prefix=".rord-write-test-")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        why = e.strerror or type(e).__name__
+        raise RordError(f"{flag} {target}: cannot write in {here} ({why.lower()})") from None
+
+
+def human_out(args: argparse.Namespace) -> TextIO:
+    """Where a command's human-readable lines go: stderr when ``--json -`` owns stdout."""
+    return sys.stderr if getattr(args, "json", None) == STDOUT else sys.stdout
+
+
+def write_json_output(path: str, data: Any, args: argparse.Namespace) -> None:
+    """``--json PATH`` (atomic write, then 'wrote PATH') or ``--json -`` (the JSON on stdout)."""
+    if path == STDOUT:
+        sys.stdout.write(json.dumps(data, indent=2) + "\n")
+        sys.stdout.flush()
+        return
+    atomic_write_json(path, data)
+    print(f"wrote {path}", file=human_out(args))
+
+
 def report(
     res: dict, args: argparse.Namespace, img0: Any, img1: Any, extra: dict | None = None
 ) -> dict:
@@ -97,10 +211,10 @@ def report(
         line += f", {m.num_inliers} {m.geometry} inliers"
     if "verify" in m.info:
         line += f" ({m.info['verify']})"
-    print(line)
+    out = human_out(args)
+    print(line, file=out)
     if args.json:
-        atomic_write_json(args.json, data)
-        print(f"wrote {args.json}")
+        write_json_output(args.json, data, args)
     if args.viz:
         pic = draw_matches(
             img0,
@@ -111,5 +225,5 @@ def report(
             title=f"{args.model}: {m.num_inliers}/{len(m)} inliers",
         )
         write_image(args.viz, pic)
-        print(f"wrote {args.viz}")
+        print(f"wrote {args.viz}", file=out)
     return data

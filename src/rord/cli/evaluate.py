@@ -7,7 +7,12 @@ from pathlib import Path
 
 import torch
 
-from rord.cli.common import add_ensemble_args, add_extraction_args, get_ensemble_conf
+from rord.cli.common import (
+    add_ensemble_args,
+    add_extraction_args,
+    check_outputs,
+    get_ensemble_conf,
+)
 from rord.errors import RordError
 from rord.eval import hpatches as hp
 from rord.eval import pose, vpr
@@ -84,6 +89,7 @@ def _sources(args: argparse.Namespace) -> list[FeatureSource]:
 # -- hpatches ----------------------------------------------------------------------------------
 def cmd_hpatches(args: argparse.Namespace) -> int:
     ensemble = get_ensemble_conf(args)
+    check_outputs(args, out="dir", cache="dir")
     seqs_arg = [s for spec in (args.sequences or []) for s in spec.split(",") if s]
     exclude = frozenset() if args.all_sequences else hp.D2NET_EXCLUDE
     datasets = {args.name: hp.load_dataset(args.root, seqs_arg or None, exclude, args.kind)}
@@ -115,6 +121,7 @@ def cmd_rotate_hpatches(args: argparse.Namespace) -> int:
     dst = Path(args.dst).resolve()
     if src == dst or src in dst.parents:
         raise RordError("DST must not be SRC or inside it")
+    check_outputs(args, labels={"dst": "DST"}, dst="dir")
     seqs = hp.load_dataset(src, seqs_arg or None, exclude)
     out = hp.rotate_dataset(seqs, dst, args.seed)
     n = sum(len(s.targets) for s in out)
@@ -125,6 +132,7 @@ def cmd_rotate_hpatches(args: argparse.Namespace) -> int:
 # -- pose ------------------------------------------------------------------------------------
 def cmd_pose(args: argparse.Namespace) -> int:
     ensemble = get_ensemble_conf(args)
+    check_outputs(args, out="dir", cache="dir")
     sources = _sources(args)
     rot = {"no": [False], "yes": [True], "both": [False, True]}[args.rotate180]
     rows = []
@@ -155,6 +163,7 @@ def _f(v) -> str:
 # -- vpr -------------------------------------------------------------------------------------
 def cmd_vpr(args: argparse.Namespace) -> int:
     ensemble = get_ensemble_conf(args)
+    check_outputs(args, out="dir", cache="dir")
     sources = _sources(args)
     for name in ("radius", "tolerance", "threshold"):
         if getattr(args, name) <= 0:

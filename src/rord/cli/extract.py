@@ -9,7 +9,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from rord.cli.common import add_model_args, extractor_spec, get_extractor
+from rord.cli.common import add_model_args, check_outputs, extractor_spec, get_extractor
 from rord.errors import RordError
 from rord.io.features import save_npz
 from rord.io.images import list_images, read_image
@@ -30,6 +30,7 @@ def cmd_extract(args: argparse.Namespace) -> int:
         return extract_store(args)
     if not args.inputs:
         raise RordError("no images given")
+    check_outputs(args, out="dir")
     ex = get_extractor(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -46,6 +47,7 @@ def cmd_extract(args: argparse.Namespace) -> int:
 def extract_store(args: argparse.Namespace) -> int:
     """``rord extract --images DIR --out features.h5`` (resumes; Dask with --scheduler/--workers)."""
     out = check_h5(args.out, "--out")
+    check_outputs(args, inputs=(args.images,), out="file")
     root, names = list_images(args.images, args.inputs)
     distributed = args.scheduler is not None or args.workers is not None
     t0 = time.perf_counter()

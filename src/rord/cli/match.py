@@ -12,15 +12,17 @@ import numpy as np
 from rord.cli.common import (
     add_ensemble_args,
     add_model_args,
+    check_outputs,
     get_ensemble_conf,
     get_extractor,
+    human_out,
     report,
 )
 from rord.cli.extract import check_h5
 from rord.errors import RordError
 from rord.io.camera import check_depth_shape, read_camera, read_depth
 from rord.io.homography import load_homography
-from rord.io.images import read_image, write_image
+from rord.io.images import image_header, read_image, write_image
 from rord.io.pairs import read_pairs
 from rord.ortho.rectify import rectify_rgbd
 from rord.pipelines.distributed import match_distributed
@@ -36,6 +38,7 @@ def cmd_match(args: argparse.Namespace) -> int:
         return match_store(args)
     if args.image0 is None or args.image1 is None:
         raise RordError("give two images: rord match A.jpg B.jpg")
+    check_outputs(args, inputs=(args.image0, args.image1), json="json", viz="image")
     ensemble = get_ensemble_conf(args)
     if args.ortho_a or args.ortho_b or args.ortho:
         return match_orthographic(args, ensemble)
@@ -44,8 +47,18 @@ def cmd_match(args: argparse.Namespace) -> int:
     res = match_images(
         img0, img1, ex, geometry=args.geometry, threshold=args.threshold, ensemble_conf=ensemble
     )
-    report(res, args, img0, img1)
+    report(res, args, img0, img1, exif_orientations(args.image0, args.image1))
     return 0
+
+
+def exif_orientations(*paths: str) -> dict:
+    """The images' EXIF orientation tags, for the JSON: rord does not apply them (coordinates
+    are in stored-pixel order, as COLMAP's), so a 6 or 8 means the viewer shows it turned."""
+    tags = []
+    for p in paths:
+        h = image_header(p)
+        tags.append(1 if h is None else h.orientation)
+    return {"exif_orientation": tags}
 
 
 def ortho_homographies(
@@ -87,7 +100,10 @@ def match_orthographic(args: argparse.Namespace, ensemble: dict) -> int:
         img0, img1, Hs[0], Hs[1], ex, args.ortho_size, args.geometry, args.threshold, ensemble
     )
     mo = out["ortho"]["matches"]
-    print(f"orthographic views: {mo.num_inliers} {mo.geometry} inliers of {len(mo)} matches")
+    print(
+        f"orthographic views: {mo.num_inliers} {mo.geometry} inliers of {len(mo)} matches",
+        file=human_out(args),
+    )
     extra = {
         "orthographic": {
             "homography0": out["H0"].tolist(),
@@ -99,7 +115,8 @@ def match_orthographic(args: argparse.Namespace, ensemble: dict) -> int:
             "num_inliers": mo.num_inliers,
             "model": None if mo.model is None else np.asarray(mo.model).tolist(),
             "matches_inside_images": int(out["original"]["ortho_mask"].sum()),
-        }
+        },
+        **exif_orientations(args.image0, args.image1),
     }
     quiet = argparse.Namespace(**{**vars(args), "viz": None})
     report(out["original"], quiet, img0, img1, extra)
@@ -122,7 +139,7 @@ def match_orthographic(args: argparse.Namespace, ensemble: dict) -> int:
             title=f"original views: {m.num_inliers}/{len(m)} inliers",
         )
         write_image(args.viz, stack_panels(top, bottom))
-        print(f"wrote {args.viz}")
+        print(f"wrote {args.viz}", file=human_out(args))
     return 0
 
 
@@ -132,6 +149,7 @@ def match_store(args: argparse.Namespace) -> int:
     out = check_h5(args.out, "--out")
     if out.resolve() == features.resolve():
         raise RordError("--out must differ from --features")
+    check_outputs(args, inputs=(args.pairs,), out="file")
     pairs = read_pairs(args.pairs)
     conf = match_conf(
         {
@@ -169,7 +187,7 @@ def register_cli(sub: argparse._SubParsersAction) -> None:
     m.add_argument("--threshold", type=float, default=3.0, help="RANSAC inlier threshold (px)")
     add_ensemble_args(m)
     m.add_argument("--viz", default=None, help="write a picture of the matches (PNG)")
-    m.add_argument("--json", default=None, help="write the result as JSON")
+    m.add_argument("--json", default=None, help="write the result as JSON ('-': stdout)")
     m.add_argument("--ortho-a", default=None, help="rectifying homography (.npy) of image A")
     m.add_argument("--ortho-b", default=None, help="rectifying homography (.npy) of image B")
     m.add_argument(

@@ -10,6 +10,7 @@ from pathlib import Path
 from rord.cli.common import (
     add_ensemble_args,
     add_model_args,
+    check_outputs,
     get_ensemble_conf,
     get_extractor,
     report,
@@ -36,6 +37,7 @@ def cmd_models(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     out = Path(args.out)
     ensemble = get_ensemble_conf(args)
+    check_outputs(args, out="dir")
     out.mkdir(parents=True, exist_ok=True)
     img0, img1, H = demo_pair(args.angle)
     ex = get_extractor(args)

@@ -4,26 +4,43 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 import numpy as np
 
-from rord.cli.common import add_ensemble_args, add_model_args, get_ensemble_conf, get_extractor
-from rord.conf import atomic_write_json
+from rord.cli.common import (
+    add_ensemble_args,
+    add_model_args,
+    check_outputs,
+    get_ensemble_conf,
+    get_extractor,
+    human_out,
+    write_json_output,
+)
 from rord.errors import RordError
+from rord.geometry.camera import check_intrinsics
 from rord.io.camera import DEFAULT_MAX_DEPTH, check_depth_shape, read_camera, read_depth
 from rord.io.homography import load_homography, save_homography
-from rord.io.images import read_image
+from rord.io.images import image_header, read_image
 from rord.ortho.ipm import ipm_from_camera, ipm_from_points, ipm_sequence
 from rord.ortho.rectify import DEFAULT_SIZE, rectify_rgbd
-from rord.ortho.regions import parse_region, pick_region
+from rord.ortho.regions import (
+    POINTS_FORMAT,
+    REGIONS_FORMAT,
+    parse_points,
+    parse_region,
+    pick_region,
+)
 from rord.pipelines.rgbd import register_rgbd
 
 
 def cmd_ortho(args: argparse.Namespace) -> int:
+    check_outputs(args, inputs=(args.image, args.depth, args.camera, args.region), out="prefix")
     cam = read_camera(args.camera)
-    rgb = read_image(args.image)
-    depth = read_depth(args.depth)
     region = pick_region(parse_region(args.region), args.image)
+    rgb = read_image(args.image)
+    check_intrinsics(cam, rgb.shape, str(args.camera))
+    depth = read_depth(args.depth)
     view = rectify_rgbd(
         rgb,
         depth,
@@ -46,13 +63,30 @@ def cmd_ortho(args: argparse.Namespace) -> int:
 
 def cmd_ipm(args: argparse.Namespace) -> int:
     size = (args.width, args.height_px)
+    frames = [Path(p) for p in args.images]
+    if frames and not args.out:
+        raise RordError("--out DIR is needed to write the bird's-eye views")
+    check_outputs(
+        args, inputs=(*frames, args.load, args.points, args.camera), save="file", out="dir"
+    )
+    if frames:  # one <stem>.png per frame: refuse collisions and overwriting a frame
+        dsts = [(Path(args.out) / f"{p.stem}.png").resolve() for p in frames]
+        if len(set(dsts)) < len(dsts):
+            dup = next(d for d in dsts if dsts.count(d) > 1)
+            raise RordError(f"two frames would both be written to {dup} (same file stem)")
+        ins = {p.resolve() for p in frames}
+        hit = next((d for d in dsts if d in ins), None)
+        if hit is not None:
+            raise RordError(f"--out {args.out} would overwrite the input frame {hit}")
     if args.load:
         H = load_homography(args.load)
     elif args.points:
-        pts = np.array([[float(v) for v in p.split(",")] for p in args.points.split()], np.float64)
-        H = ipm_from_points(pts, size)
+        H = ipm_from_points(np.array(parse_points(args.points), np.float64), size)
     elif args.cam_height is not None and args.pitch is not None and args.camera:
         cam = read_camera(args.camera)
+        first = image_header(frames[0]) if frames else None
+        if first is not None:
+            check_intrinsics(cam, (first.height, first.width), str(args.camera))
         H = ipm_from_camera(
             cam.K,
             args.cam_height,
@@ -71,8 +105,6 @@ def cmd_ipm(args: argparse.Namespace) -> int:
         save_homography(args.save, H)
         print(f"wrote {args.save}")
     if args.images:
-        if not args.out:
-            raise RordError("--out DIR is needed to write the bird's-eye views")
         read_image(args.images[0])  # fail early on a bad first frame
         written = ipm_sequence(args.images, H, size, args.out)
         print(f"wrote {len(written)} bird's-eye view(s) to {args.out}")
@@ -89,7 +121,8 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
     o.add_argument(
         "--region",
         default="auto",
-        help="auto | regions.json | mask.png | 'x0,y0,x1,y1' | 'x,y x,y x,y …'",
+        help="auto | regions.json | mask.png | 'x0,y0,x1,y1' | 'x,y x,y x,y …' (pixels). "
+        + REGIONS_FORMAT,
     )
     o.add_argument("--size", type=int, default=DEFAULT_SIZE)
     o.add_argument("--max-depth", type=float, default=DEFAULT_MAX_DEPTH)
@@ -104,7 +137,7 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--points",
         default=None,
-        help="four road points 'x,y x,y x,y x,y' (near left, near right, far right, far left)",
+        help=POINTS_FORMAT,
     )
     p.add_argument("--camera", default=None, help="camera file (with --cam-height, --pitch)")
     p.add_argument("--cam-height", type=float, default=None, help="camera height above ground (m)")
@@ -133,7 +166,7 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
     r.add_argument("--icp", action="store_true", help="refine with point-to-plane ICP")
     r.add_argument("--ply", default=None, help="write both clouds, registered, as PLY")
     r.add_argument("--viz", default=None, help="write a picture of the matches (PNG)")
-    r.add_argument("--json", default=None, help="write the result as JSON")
+    r.add_argument("--json", default=None, help="write the result as JSON ('-': stdout)")
     r.add_argument("--inlier-threshold", type=float, default=0.05, help="3D RANSAC threshold (m)")
     r.add_argument(
         "--max-depth", type=float, default=DEFAULT_MAX_DEPTH, help="ignore depth beyond (m)"
@@ -154,8 +187,12 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
 
 def cmd_register(args: argparse.Namespace) -> int:
     ensemble = get_ensemble_conf(args)
+    inputs = (args.rgb1, args.depth1, args.rgb2, args.depth2, args.camera)
+    check_outputs(args, inputs=inputs, json="json", viz="image", ply="file")
     cam = read_camera(args.camera)
     rgb0, rgb1 = read_image(args.rgb1), read_image(args.rgb2)
+    for img, name in ((rgb0, args.rgb1), (rgb1, args.rgb2)):
+        check_intrinsics(cam, img.shape, f"{args.camera} (for {name})")
     d0, d1 = read_depth(args.depth1), read_depth(args.depth2)
     check_depth_shape(d0, rgb0.shape, f"depth {args.depth1}")
     check_depth_shape(d1, rgb1.shape, f"depth {args.depth2}")
@@ -176,20 +213,23 @@ def cmd_register(args: argparse.Namespace) -> int:
         )
     out = register_rgbd(rgb0, d0, rgb1, d1, cam.K, cam.depth_scale, get_extractor(args), conf)
     np.set_printoptions(precision=5, suppress=True)
-    print("transform (maps camera-1 points into camera 2):")
-    print(out["T"])
+    say = human_out(args)
+    print("transform (maps camera-1 points into camera 2):", file=say)
+    print(out["T"], file=say)
     print(
         f"{len(out['matches'])} matches, {out['num_valid']} with valid depth, "
-        f"{out['num_inliers']} 3D inliers; 3D inlier residual RMSE {out['residual_rmse']:.4f} m"
+        f"{out['num_inliers']} 3D inliers; 3D inlier residual RMSE {out['residual_rmse']:.4f} m",
+        file=say,
     )
     if "icp" in out:
         print(
             f"ICP: fitness {out['icp']['fitness']:.3f}, point-to-plane RMSE {out['icp']['rmse']:.4f} m, "
-            f"match residual after ICP {out['residual_rmse_icp']:.4f} m"
+            f"match residual after ICP {out['residual_rmse_icp']:.4f} m",
+            file=say,
         )
     for key in ("ply", "viz"):
         if key in out:
-            print(f"wrote {out[key]}")
+            print(f"wrote {out[key]}", file=say)
     if args.json:
         data = {
             "model": args.model,
@@ -209,6 +249,5 @@ def cmd_register(args: argparse.Namespace) -> int:
                 "icp": out["icp"],
                 "residual_rmse_icp_m": out["residual_rmse_icp"],
             }
-        atomic_write_json(args.json, data)
-        print(f"wrote {args.json}")
+        write_json_output(args.json, data, args)
     return 0

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from rord.cli.common import check_outputs
 from rord.errors import RordError
 from rord.io.h5store import FeatureStore
 from rord.io.images import list_images
@@ -14,6 +15,7 @@ from rord.pipelines.pairs import by_radius, exhaustive, sequential
 def cmd_pairs(args: argparse.Namespace) -> int:
     if (args.images is None) == (args.features is None):
         raise RordError("give exactly one of --images DIR|LIST or --features features.h5")
+    check_outputs(args, inputs=(args.images, args.features, args.positions), out="file")
     if args.images is not None:
         _, names = list_images(args.images)
     else:

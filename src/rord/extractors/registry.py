@@ -13,7 +13,6 @@ The peers' packages are optional: their modules import them only when a peer is 
 from __future__ import annotations
 
 import importlib.util
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -251,7 +250,7 @@ def list_models() -> list[dict]:
     rows = []
     for s in REGISTRY.values():
         if s.source == "bundled":
-            where = str(s.file) if s.file.is_file() else "not trained yet (falls back to sift)"
+            where = str(s.file) if s.file.is_file() else f"MISSING: {s.file} (reinstall rord)"
         elif s.source == "user":
             where = f"--weights PATH (×{s.n_weights})"
         elif s.source == "opencv":
@@ -261,6 +260,19 @@ def list_models() -> list[dict]:
         desc = f"peer: {s.description}" if s.source == "peer" else s.description
         rows.append({"name": s.name, "description": desc, "weights": where})
     return rows
+
+
+def check_bundled(spec: ModelSpec) -> Path:
+    """The bundled weights file of ``spec``; a one-line error saying how to repair the install
+    when it is missing (rord never swaps in another model silently)."""
+    path = spec.file
+    if path is None or not path.is_file():
+        raise RordError(
+            f"the bundled weights of model '{spec.name}' are missing from this install ({path}): "
+            "reinstall rord (pip install --force-reinstall rord; in a git checkout: "
+            "git checkout -- src/rord/weights && pip install -e .), or pass --weights FILE"
+        )
+    return path
 
 
 def load_model(
@@ -279,13 +291,8 @@ def load_model(
         path = Path(weights[0]) if weights else spec.file
         if len(weights) > 1:
             raise RordError(f"model '{name}' takes at most one --weights file")
-        if not path.is_file() and not weights:
-            print(
-                f"note: model '{name}' has no trained weights in this install; using sift",
-                file=sys.stderr,
-            )
-            mk = (conf or {}).get("max_keypoints") or dict(OPENCV)["max_keypoints"]
-            return OpenCVExtractor("sift", model_conf("sift", {"max_keypoints": mk}))
+        if not weights:
+            check_bundled(spec)
         full = model_conf(name, conf)
         net, _ = load_model_file(path)
         missing = [h for h in spec.heads if h not in net.heads]

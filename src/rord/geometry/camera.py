@@ -11,6 +11,10 @@ import numpy as np
 
 from rord.errors import RordError
 
+# plausible focal lengths, as a multiple of the image's longer side: a field of view of about
+# 169° (fisheye-wide for a pinhole model) down to 0.6° (a 2400 mm telephoto on full frame)
+FOCAL_RANGE = (0.05, 100.0)
+
 
 def as_intrinsics(K: Any) -> np.ndarray:
     """A 3×3 float intrinsics matrix from a camera (anything with ``.K``, e.g.
@@ -22,6 +26,31 @@ def as_intrinsics(K: Any) -> np.ndarray:
         K = np.array([[K[0], 0, K[2]], [0, K[1], K[3]], [0, 0, 1.0]])
     if K.shape != (3, 3) or not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0:
         raise RordError("intrinsics must be a 3×3 matrix with positive focal lengths")
+    return K
+
+
+def check_intrinsics(K: Any, image_shape: tuple[int, ...], name: str = "camera") -> np.ndarray:
+    """``as_intrinsics`` plus sanity for an image of ``image_shape`` (H, W, …): focal lengths
+    within ``FOCAL_RANGE`` × the longer side, the principal point within one image size of
+    the image, no skew. A one-line error names the value (e.g. a focal length of 1e-300, which
+    would overflow every later step)."""
+    K = as_intrinsics(K)
+    h, w = int(image_shape[0]), int(image_shape[1])
+    side = max(w, h)
+    lo, hi = FOCAL_RANGE[0] * side, FOCAL_RANGE[1] * side
+    for label, f in (("fx", K[0, 0]), ("fy", K[1, 1])):
+        if not lo <= f <= hi:
+            raise RordError(
+                f"{name}: {label} = {f:g} px is implausible for a {w}×{h} image (expected "
+                f"{lo:g}…{hi:g} px, a field of view between 0.6° and 169°)"
+            )
+    for label, c, n in (("cx", K[0, 2], w), ("cy", K[1, 2], h)):
+        if not -n <= c <= 2 * n:
+            raise RordError(
+                f"{name}: principal point {label} = {c:g} px is far outside the {w}×{h} image"
+            )
+    if K[0, 1] != 0 or K[1, 0] != 0 or K[2, 0] != 0 or K[2, 1] != 0 or K[2, 2] != 1:
+        raise RordError(f"{name}: intrinsics must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]")
     return K
 
 

@@ -19,6 +19,8 @@ from rord.geometry.camera import as_intrinsics
 
 DEFAULT_MAX_DEPTH = 10.0  # metres; consumer RGB-D sensors are unreliable beyond this
 DEFAULT_DEPTH_SCALE = 1000.0  # raw units per metre when a camera file does not say (millimetres)
+# raw depth units per metre: 1 (metres) … 1000 (mm), 5000 (TUM), 256 (KITTI) fall well inside
+DEPTH_SCALE_RANGE = (1e-3, 1e6)
 
 
 @dataclass(frozen=True)
@@ -71,8 +73,16 @@ def read_camera(
         raise RordError(f"{p}: expected 'fx fy cx cy [depth_scale]', found {len(vals)} number(s)")
     fx, fy, cx, cy = vals[:4]
     scale = vals[4] if len(vals) > 4 else default_depth_scale
-    if not (fx > 0 and fy > 0 and (scale is None or scale > 0) and np.isfinite(vals).all()):
-        raise RordError(f"{p}: focal lengths and depth scale must be positive")
+    if not np.isfinite(vals).all():
+        raise RordError(f"{p}: camera values must be finite numbers, got {vals}")
+    if not (fx > 0 and fy > 0):
+        raise RordError(f"{p}: focal lengths must be positive, got fx = {fx:g}, fy = {fy:g}")
+    lo, hi = DEPTH_SCALE_RANGE
+    if scale is not None and not lo <= scale <= hi:
+        raise RordError(
+            f"{p}: depth scale {scale:g} (raw units per metre) is outside {lo:g}…{hi:g} "
+            "(1000 for millimetres, 5000 for TUM, 1 for metres)"
+        )
     return Camera(fx, fy, cx, cy, scale)
 
 

@@ -1,15 +1,27 @@
-"""Images: robust reading (any of grayscale, RGB, RGBA, 8/16-bit, float → uint8 RGB), atomic
-writing, and the image lists of many-image commands (a folder, a text list, or files)."""
+"""Images: robust reading (any of grayscale, RGB, RGBA, palette, 8/16-bit, float → uint8 RGB),
+atomic writing, and the image lists of many-image commands (a folder, a text list, or files).
+
+Reading is guarded: the file's header is read first (Pillow reads only the header), and an image
+of more than ``pixel_limit()`` pixels (default ``DEFAULT_MAX_PIXELS``; environment variable
+``RORD_MAX_PIXELS`` to change it) is refused before any pixel is decoded, so a small compressed
+file cannot claim gigabytes (a decompression bomb). Coordinates are in stored-pixel order: the
+EXIF orientation tag is not applied (as COLMAP and the depth maps / calibrations of RGB-D data
+use the stored pixel grid); ``image_header`` reports it.
+"""
 
 from __future__ import annotations
 
 import os
 import re
+import threading
+import warnings
 from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
+from PIL import Image, TiffImagePlugin, UnidentifiedImageError
 
 from rord.conf import atomic_write_bytes
 from rord.errors import RordError
@@ -22,7 +34,115 @@ IMAGE_EXTS = frozenset(
 MIN_SIDE = (
     16  # smaller than this cannot hold a single 4-pixel feature cell with its 3x3 neighbourhood
 )
-MAX_PIXELS = 20000 * 20000
+# refuse images with more pixels than this before decoding them (200 MP: every camera sensor on
+# sale; a 200 MP RGB image alone takes 600 MB decoded); RORD_MAX_PIXELS overrides it
+DEFAULT_MAX_PIXELS = 200_000_000
+MAX_PIXELS_ENV = "RORD_MAX_PIXELS"
+EXIF_ORIENTATION = 0x0112
+_PIL_LOCK = threading.Lock()
+
+
+def pixel_limit() -> int:
+    """The pixel limit of ``read_image``: ``RORD_MAX_PIXELS`` if set, else ``DEFAULT_MAX_PIXELS``."""
+    raw = os.environ.get(MAX_PIXELS_ENV, "").strip().replace("_", "")
+    if not raw:
+        return DEFAULT_MAX_PIXELS
+    try:
+        value = int(float(raw)) if raw.lower() not in ("inf", "nan") else -1
+    except ValueError:
+        value = -1
+    if value <= 0:
+        raise RordError(f"{MAX_PIXELS_ENV} must be a positive number of pixels, got {raw!r}")
+    return value
+
+
+@dataclass(frozen=True)
+class ImageHeader:
+    """What an image file's header says, read without decoding its pixels."""
+
+    width: int
+    height: int
+    format: str  # Pillow's name: PNG, JPEG, TIFF, WEBP, BMP, PPM ...
+    orientation: int = 1  # EXIF orientation tag (1: none / upright; not applied by rord)
+
+    @property
+    def pixels(self) -> int:
+        return self.width * self.height
+
+
+def image_header(path: str | Path) -> ImageHeader | None:
+    """Size, format and EXIF orientation from the header (None: a format Pillow cannot parse)."""
+    p = Path(path)
+    with _PIL_LOCK, warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # Pillow warns about odd EXIF blocks
+        limit, Image.MAX_IMAGE_PIXELS = Image.MAX_IMAGE_PIXELS, None  # we apply our own limit
+        try:
+            with Image.open(p) as im:
+                w, h = im.size
+                fmt = im.format or "?"
+                orientation = _orientation(im)
+            if fmt == "PNG":  # chunk CRCs to the end: a truncated PNG fails here, quietly
+                with Image.open(p) as im:
+                    im.verify()
+        except UnidentifiedImageError:
+            return _tiff_header(p)
+        except (OSError, SyntaxError, ValueError, EOFError) as e:
+            raise RordError(
+                f"cannot decode image (corrupt or truncated: {_first_line(e)}): {p}"
+            ) from None
+        finally:
+            Image.MAX_IMAGE_PIXELS = limit
+    return ImageHeader(int(w), int(h), fmt, orientation if 1 <= orientation <= 8 else 1)
+
+
+def _orientation(im: Image.Image) -> int:
+    """The EXIF orientation tag, from header data only (a PNG's getexif() would decode it all)."""
+    try:
+        if im.format == "PNG":
+            exif = Image.Exif()
+            if "exif" in im.info:
+                exif.load(im.info["exif"])
+        else:
+            exif = im.getexif()
+        return int(exif.get(EXIF_ORIENTATION, 1) or 1)
+    except Exception:  # noqa: BLE001 - a broken EXIF block is no reason to refuse the image
+        return 1
+
+
+def _tiff_header(p: Path) -> ImageHeader | None:
+    """Width and height of a TIFF's first image from its tags (TIFFs Pillow cannot open, e.g.
+    32-bit float RGB, which OpenCV decodes)."""
+    with open(p, "rb") as f:
+        head = f.read(8)
+        if head[:4] not in (b"II*\x00", b"MM\x00*"):
+            return None
+        try:
+            ifd = TiffImagePlugin.ImageFileDirectory_v2(head)
+            f.seek(ifd.next)
+            ifd.load(f)
+            w, h = int(ifd[256]), int(ifd[257])  # ImageWidth, ImageLength
+        except Exception:  # noqa: BLE001 - unreadable tags: let the decoder judge the file
+            return None
+    return ImageHeader(w, h, "TIFF", int(ifd.get(EXIF_ORIENTATION, 1) or 1))
+
+
+def _first_line(e: BaseException) -> str:
+    text = str(e).strip()
+    return text.splitlines()[0] if text else type(e).__name__
+
+
+def check_image_size(width: int, height: int, path: str | Path, limit: int | None = None) -> None:
+    """One-line errors for an image too large (over the pixel limit) or too small."""
+    limit = pixel_limit() if limit is None else int(limit)
+    if width * height > limit:
+        raise RordError(
+            f"image too large: {path} is {width}×{height} ({width * height / 1e6:.1f} megapixels), "
+            f"over the limit of {limit / 1e6:g} megapixels (set {MAX_PIXELS_ENV} to raise it)"
+        )
+    if min(width, height) < MIN_SIDE:
+        raise RordError(
+            f"image too small ({width}×{height}); each side must be at least {MIN_SIDE} px: {path}"
+        )
 
 
 def to_rgb_uint8(image: np.ndarray) -> np.ndarray:
@@ -57,21 +177,34 @@ def to_rgb_uint8(image: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(img)
 
 
-def read_image(path: str | Path) -> np.ndarray:
-    """Read an image file as H×W×3 uint8 RGB, with a clear error for anything unreadable."""
+def read_image(path: str | Path, max_pixels: int | None = None) -> np.ndarray:
+    """Read an image file as H×W×3 uint8 RGB in stored-pixel order, with a one-line error for
+    anything unreadable; images over ``max_pixels`` (default: ``pixel_limit()``) are refused from
+    their header, before decoding."""
     p = Path(path)
     if not p.exists():
         raise RordError(f"image not found: {p}")
     if p.is_dir():
         raise RordError(f"expected an image file, got a directory: {p}")
-    data = np.fromfile(str(p), dtype=np.uint8)
-    if data.size == 0:
+    if not p.is_file():
+        raise RordError(f"not a regular file: {p}")
+    if p.stat().st_size == 0:
         raise RordError(f"image file is empty: {p}")
-    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    limit = pixel_limit() if max_pixels is None else int(max_pixels)
+    try:
+        header = image_header(p)
+    except PermissionError:
+        raise RordError(f"cannot read image (permission denied): {p}") from None
+    if header is not None:
+        check_image_size(header.width, header.height, p, limit)
+    try:
+        data = np.fromfile(str(p), dtype=np.uint8)
+    except OSError as e:
+        raise RordError(f"cannot read image {p}: {_first_line(e)}") from None
+    img = _decode(data)
     if img is None:
-        raise RordError(f"cannot decode image (not an image or unsupported format): {p}")
-    if img.shape[0] * img.shape[1] > MAX_PIXELS:
-        raise RordError(f"image too large ({img.shape[1]}×{img.shape[0]}): {p}")
+        raise RordError(f"cannot decode image (not an image, truncated or unsupported format): {p}")
+    check_image_size(img.shape[1], img.shape[0], p, limit)
     if img.ndim == 3 and img.shape[2] == 3:
         img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
     elif img.ndim == 3 and img.shape[2] == 4:
@@ -80,6 +213,19 @@ def read_image(path: str | Path) -> np.ndarray:
         return to_rgb_uint8(img)
     except RordError as e:
         raise RordError(f"{p}: {e}") from None
+
+
+def _decode(data: np.ndarray) -> np.ndarray | None:
+    """cv2.imdecode without OpenCV's own log lines on stderr (the caller reports failures)."""
+    log = cv2.utils.logging
+    level = log.getLogLevel()
+    log.setLogLevel(log.LOG_LEVEL_SILENT)
+    try:
+        return cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    except cv2.error:
+        return None
+    finally:
+        log.setLogLevel(level)
 
 
 def write_image(path: str | Path, rgb: np.ndarray) -> None:

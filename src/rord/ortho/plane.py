@@ -15,49 +15,73 @@ import numpy as np
 
 from rord.errors import RordError
 from rord.geometry.camera import as_intrinsics, backproject
+from rord.ortho.regions import check_region
+
+MIN_PLANE_POINTS = 10  # valid depth pixels a region needs before a plane is fitted to it
+# a region whose 3D points spread less than this fraction across as along them is a line
+MIN_PLANE_SPREAD = 0.01
 
 
 def region_mask(region: Any, shape: tuple[int, ...]) -> np.ndarray:
     """A boolean H×W mask from a region of interest.
 
     Accepted: a polygon (N×2 points, N ≥ 3), a box ``(x0, y0, x1, y1)``, a mask array or mask image
-    path, or a dict ``{"polygon": ...}`` / ``{"box": ...}`` / ``{"mask": path}`` (the JSON form).
+    path, or a dict ``{"polygon": ...}`` / ``{"box": ...}`` / ``{"mask": path}`` (the JSON form,
+    checked by ``rord.ortho.regions.check_region``). Coordinates must be finite.
     """
     h, w = shape[:2]
     if isinstance(region, dict):
+        region = check_region(region)
         if "polygon" in region:
-            return region_mask(np.asarray(region["polygon"], np.float64).reshape(-1, 2), shape)
+            return region_mask(np.asarray(region["polygon"], np.float64), shape)
         if "box" in region:
-            return region_mask(tuple(region["box"]), shape)
-        if "mask" in region:
-            return region_mask(region["mask"], shape)
-        raise RordError("region must have a 'polygon', 'box' or 'mask' entry")
+            return region_mask(np.asarray(region["box"], np.float64), shape)
+        return region_mask(Path(region["mask"]), shape)
     if isinstance(region, str | Path):
-        m = cv2.imdecode(np.fromfile(str(region), np.uint8), cv2.IMREAD_GRAYSCALE)
+        p = Path(region)
+        if not p.is_file():
+            raise RordError(f"region mask image not found: {p}")
+        m = cv2.imdecode(np.fromfile(str(p), np.uint8), cv2.IMREAD_GRAYSCALE)
         if m is None:
-            raise RordError(f"cannot read region mask image: {region}")
+            raise RordError(f"cannot read region mask image: {p}")
         region = m > 0
     arr = np.asarray(region)
-    if arr.ndim == 2 and arr.shape == (h, w) and (arr.dtype == bool or arr.shape[1] != 2):
+    if arr.dtype == bool or (arr.ndim == 2 and arr.shape == (h, w) and arr.shape[1] != 2):
+        if arr.shape != (h, w):
+            raise RordError(f"region mask is {arr.shape[1]}×{arr.shape[0]}, image is {w}×{h}")
         return arr.astype(bool)
+    if not np.issubdtype(arr.dtype, np.number) or arr.dtype.kind == "c":
+        raise RordError(f"cannot interpret a region of type {arr.dtype} (polygon, box or mask)")
     if arr.ndim == 1 and arr.size == 4:
+        if not np.isfinite(arr).all():
+            raise RordError(f"box coordinates must be finite, got {arr.tolist()}")
         x0, y0, x1, y1 = arr.astype(np.float64)
         if not (x1 > x0 and y1 > y0):
             raise RordError(f"box must be (x0, y0, x1, y1) with x1 > x0 and y1 > y0, got {arr}")
         m = np.zeros((h, w), bool)
         m[
-            max(int(np.ceil(y0)), 0) : max(int(np.floor(y1)) + 1, 0),
-            max(int(np.ceil(x0)), 0) : max(int(np.floor(x1)) + 1, 0),
+            max(int(np.ceil(min(y0, h))), 0) : max(int(np.floor(min(y1, h))) + 1, 0),
+            max(int(np.ceil(min(x0, w))), 0) : max(int(np.floor(min(x1, w))) + 1, 0),
         ] = True
         return m
     if arr.ndim == 2 and arr.shape[1] == 2:
         if len(arr) < 3:
             raise RordError(f"a polygon needs at least 3 points, got {len(arr)}")
+        if not np.isfinite(arr).all():
+            raise RordError("polygon coordinates must be finite (NaN or infinity found)")
+        lim = 4.0 * max(h, w)  # also keeps the int32 pixel coordinates of fillPoly safe
+        far = np.abs(arr).max(1) > lim
+        if far.any():
+            x, y = arr[np.argmax(far)]
+            raise RordError(f"polygon point ({x:g}, {y:g}) is far outside the {w}×{h} image")
         m = np.zeros((h, w), np.uint8)
         cv2.fillPoly(m, [np.round(arr).astype(np.int32).reshape(-1, 1, 2)], 1)
         return m.astype(bool)
     if arr.ndim == 2:
-        raise RordError(f"region mask is {arr.shape[1]}×{arr.shape[0]}, image is {w}×{h}")
+        raise RordError(
+            f"cannot interpret a region of shape {arr.shape}: a polygon has 2 columns (x, y), "
+            f"a mask is the image's size ({w}×{h})"
+        )
     raise RordError(f"cannot interpret region of shape {arr.shape} (polygon, box or mask)")
 
 
@@ -143,6 +167,12 @@ def fit_plane(
     if inl.sum() < 3:
         raise RordError("no plane found in the region (fewer than 3 inliers)")
     centroid = pts[inl].mean(0)
+    sv = np.linalg.svd(pts[inl] - centroid, compute_uv=False)
+    if not sv[0] > 0 or sv[1] < MIN_PLANE_SPREAD * sv[0]:
+        raise RordError(
+            "the region's 3D points lie (nearly) on a line; cannot fit a plane "
+            "(give a wider region)"
+        )
     if n @ centroid > 0:  # face the camera (at the origin)
         n = -n
     d = float(-n @ centroid)

@@ -19,12 +19,12 @@ import cv2
 import numpy as np
 
 from rord.errors import RordError
-from rord.geometry.camera import as_intrinsics, backproject
+from rord.geometry.camera import as_intrinsics, backproject, check_intrinsics
 from rord.geometry.homography import check_homography
 from rord.io.camera import DEFAULT_MAX_DEPTH, Camera, check_depth_shape, depth_to_metres
 from rord.io.homography import save_homography
 from rord.io.images import write_image
-from rord.ortho.plane import Plane, dominant_plane, fit_plane, region_mask
+from rord.ortho.plane import MIN_PLANE_POINTS, Plane, dominant_plane, fit_plane, region_mask
 
 DEFAULT_SIZE = 400  # the RoRD demo's orthographic views are 400×400
 MAX_VIEW_ANGLE = 80.0  # degrees between the plane normal and the viewing ray: beyond = edge-on
@@ -178,7 +178,7 @@ def rectify_rgbd(
 
     ``depth`` is raw (divided by ``depth_scale``, default the camera's) and registered to ``rgb``.
     """
-    K = as_intrinsics(camera)
+    K = check_intrinsics(camera, np.asarray(rgb).shape)
     if depth_scale is None:
         depth_scale = camera.depth_scale if isinstance(camera, Camera) else 1.0
     depth = np.asarray(depth)
@@ -196,8 +196,11 @@ def rectify_rgbd(
         n_valid = int(np.isfinite(z[mask]).sum())
         if n_valid == 0:
             raise RordError("the region has no valid depth (all zero, NaN or beyond max range)")
-        if n_valid < 3:
-            raise RordError(f"the region has only {n_valid} valid depth pixel(s); need at least 3")
+        if n_valid < MIN_PLANE_POINTS:
+            raise RordError(
+                f"the region has only {n_valid} valid depth pixel(s); need at least "
+                f"{MIN_PLANE_POINTS} for a plane"
+            )
         pts, _ = backproject(z, K, mask)
         plane = fit_plane(pts, threshold, seed=seed)
         how = "region"

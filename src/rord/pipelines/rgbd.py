@@ -16,8 +16,8 @@ import numpy as np
 from rord.conf import merge_conf
 from rord.errors import RordError
 from rord.geometry.camera import (
-    as_intrinsics,
     backproject,
+    check_intrinsics,
     depth_normals,
     lift,
     organised_cloud,
@@ -82,7 +82,7 @@ def rigid_from_matches(
     Options are REGISTER_CONF's keys, as ``conf`` or keyword arguments.
     """
     conf = merge_conf(REGISTER_CONF, {**(conf or {}), **kwargs})
-    K = as_intrinsics(K)
+    K = check_intrinsics(K, np.asarray(depth0).shape)  # a focal length of 1e-300 would overflow
     pts0 = np.asarray(pts0, np.float64).reshape(-1, 2)
     pts1 = np.asarray(pts1, np.float64).reshape(-1, 2)
     if len(pts0) != len(pts1):
@@ -148,7 +148,7 @@ def register_rgbd(
     (the pipeline result), "icp" (when run) and the paths written ("ply", "viz").
     """
     conf = merge_conf(REGISTER_CONF, conf)
-    K = as_intrinsics(K)
+    K = check_intrinsics(K, np.asarray(rgb0).shape)
     for d, img, name in ((depth0, rgb0, "depth 0"), (depth1, rgb1, "depth 1")):
         check_depth_shape(np.asarray(d), np.asarray(img).shape, name)
     if conf["homographies"] is not None:
