@@ -27,8 +27,16 @@ def merge_conf(default: dict, user: dict | None, strict: bool = True) -> dict:
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:
-    """Write to a temporary file in the same folder, fsync, then rename over the target."""
+    """Write to a temporary file in the same folder, fsync, then rename over the target.
+
+    A target that exists and is neither a file nor a folder (/dev/null, /dev/stdout, a named
+    pipe) is written to directly: renaming over it would replace the device.
+    """
     p = Path(path)
+    if p.exists() and not p.is_file() and not p.is_dir():
+        with open(p, "wb") as f:
+            f.write(data)
+        return
     p.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=".tmp")
     try:

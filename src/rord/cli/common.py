@@ -111,8 +111,9 @@ def check_outputs(
     or '-' for stdout), 'image' (a file OpenCV can encode: .png, .jpg, …), 'dir' (a folder,
     created when missing) or 'prefix' (PREFIX.npy and PREFIX.png). Unset options are skipped.
     Refused: a folder where a file is expected, a file where a folder is, a path under a file,
-    a device or other non-regular file, a folder rord cannot create files in, an unknown image
-    extension, two options naming one file, and an output that is one of ``inputs``. ``labels``
+    a folder rord cannot create files in, an unknown image extension, two options naming one
+    file, and an output that is one of ``inputs``. An existing device or named pipe
+    (/dev/null) is accepted for files: it is written in place, not replaced. ``labels``
     names positional arguments in the messages (default: ``--option-name``).
     """
     labels = labels or {}
@@ -137,7 +138,7 @@ def check_outputs(
             raise RordError(f"{flag} {value!r}: give a file prefix, e.g. out/view")
         files = [path.with_suffix(".npy"), path.with_suffix(".png")] if kind == "prefix" else [path]
         for f in files:
-            _check_file(f, flag, image=kind in ("image", "prefix"))
+            _check_file(f, flag, image=kind == "image" or f.suffix == ".png")
             key = f.resolve()
             if key in seen and seen[key] != flag:
                 raise RordError(f"{seen[key]} and {flag} name the same file {f}")
@@ -149,8 +150,8 @@ def check_outputs(
 def _check_file(path: Path, flag: str, image: bool = False) -> None:
     if path.is_dir():
         raise RordError(f"{flag} {path} is a folder; give a file name")
-    if path.exists() and not path.is_file():
-        raise RordError(f"{flag} {path} is not a regular file")
+    if path.exists() and not path.is_file():  # /dev/null, a named pipe: written in place
+        return
     if image and path.suffix and not cv2.haveImageWriter(str(path)):
         raise RordError(
             f"{flag} {path}: unknown image type {path.suffix or '(no extension)'!r} "
