@@ -103,6 +103,9 @@ def F(tmp_path_factory) -> dict[str, str]:
     cv2.imwrite(put("good.png"), photo)
     png = (d / "good.png").read_bytes()
     put("trunc.png", png[: len(png) // 2])
+    flipped = bytearray(png)
+    flipped[len(png) // 2] ^= 0xFF  # one bit-flipped byte inside the image data
+    put("crc.png", bytes(flipped))
     ok, jpg = cv2.imencode(".jpg", photo)
     put("trunc.jpg", jpg.tobytes()[: len(jpg) // 2])
     for ext in (".tif", ".bmp", ".ppm", ".webp"):
@@ -237,6 +240,7 @@ CASES = [
     ("limit-env", lambda F: match(F), "set RORD_MAX_PIXELS", {"RORD_MAX_PIXELS": "1000"}),
     ("limit-env-bad", lambda F: match(F), "RORD_MAX_PIXELS must be", {"RORD_MAX_PIXELS": "x"}),
     ("trunc-png", lambda F: match(F, "trunc.png"), "truncated", {}),
+    ("crc-png", lambda F: match(F, "crc.png"), "CRC error in its IDAT chunk", {}),
     ("trunc-jpg", lambda F: match(F, "trunc.jpg"), "cannot decode", {}),
     ("trunc-tif", lambda F: match(F, "trunc.tif"), "cannot decode", {}),
     ("trunc-bmp", lambda F: match(F, "trunc.bmp"), "cannot decode", {}),
@@ -467,6 +471,23 @@ def test_unwritable_folder_fails_before_any_work(F, tmp_path, capfd):
             assert "cannot write in" in err and out == "", (out, err)  # nothing computed first
     finally:
         locked.chmod(0o755)
+
+
+def test_a_write_failing_mid_run_is_one_line(F, tmp_path, capfd, monkeypatch):
+    """What no check can foresee (the disk fills up while writing) still ends as one line."""
+    import errno
+
+    import rord.conf
+
+    def full(fd):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(rord.conf.os, "fsync", full)
+    rc, out, err = run_case(
+        match(F, "good.png", "good.png", "--json", str(tmp_path / "r.json")), capfd
+    )
+    assert rc == 2 and err.strip() == "rord: error: No space left on device", err
+    assert list(tmp_path.iterdir()) == []  # the temporary file is gone too
 
 
 def test_json_to_stdout_keeps_stdout_valid_json(F, capfd):

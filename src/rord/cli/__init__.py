@@ -32,6 +32,10 @@ def main(argv: list[str] | None = None) -> int:
     except RordError as e:
         print(f"rord: error: {e}", file=sys.stderr)
         return 2
+    except OSError as e:  # the system refused (disk full, permissions changed mid-run): one line
+        where = f": {e.filename}" if getattr(e, "filename", None) else ""
+        print(f"rord: error: {e.strerror or e}{where}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("rord: interrupted", file=sys.stderr)
         return 130

@@ -15,6 +15,7 @@ import os
 import re
 import threading
 import warnings
+import zlib
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -81,9 +82,6 @@ def image_header(path: str | Path) -> ImageHeader | None:
                 w, h = im.size
                 fmt = im.format or "?"
                 orientation = _orientation(im)
-            if fmt == "PNG":  # chunk CRCs to the end: a truncated PNG fails here, quietly
-                with Image.open(p) as im:
-                    im.verify()
         except UnidentifiedImageError:
             return _tiff_header(p)
         except (OSError, SyntaxError, ValueError, EOFError) as e:
@@ -201,6 +199,10 @@ def read_image(path: str | Path, max_pixels: int | None = None) -> np.ndarray:
         data = np.fromfile(str(p), dtype=np.uint8)
     except OSError as e:
         raise RordError(f"cannot read image {p}: {_first_line(e)}") from None
+    if header is not None and header.format == "PNG":
+        problem = png_problem(data)
+        if problem:  # libpng would print its own complaint on stderr before failing
+            raise RordError(f"cannot decode image (corrupt or truncated PNG: {problem}): {p}")
     img = _decode(data)
     if img is None:
         raise RordError(f"cannot decode image (not an image, truncated or unsupported format): {p}")
@@ -213,6 +215,26 @@ def read_image(path: str | Path, max_pixels: int | None = None) -> np.ndarray:
         return to_rgb_uint8(img)
     except RordError as e:
         raise RordError(f"{p}: {e}") from None
+
+
+def png_problem(data: np.ndarray | bytes) -> str | None:
+    """Why a PNG's bytes are broken (a chunk cut short, a CRC mismatch, no IEND), or None.
+
+    Walks the chunks with zlib's CRC (about 1 GB/s, a few % of decoding)."""
+    mv = memoryview(data).cast("B")
+    size, pos = len(mv), 8
+    while pos + 12 <= size:
+        n = int.from_bytes(mv[pos : pos + 4], "big")
+        end = pos + 12 + n
+        kind = bytes(mv[pos + 4 : pos + 8])
+        if end > size:
+            return f"file ends inside its {kind.decode('latin-1')} chunk"
+        if zlib.crc32(mv[pos + 4 : pos + 8 + n]) != int.from_bytes(mv[pos + 8 + n : end], "big"):
+            return f"CRC error in its {kind.decode('latin-1')} chunk"
+        pos = end
+        if kind == b"IEND":
+            return None
+    return "file ends before its IEND chunk"
 
 
 def _decode(data: np.ndarray) -> np.ndarray | None:
