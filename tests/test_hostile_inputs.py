@@ -158,6 +158,11 @@ def F(tmp_path_factory) -> dict[str, str]:
     put("w_trunc.safetensors", data[: len(data) // 2])
     put("weights.txt", b"hello, I am a text file\n")
     write_original(Path(put("d2.pth")))
+    conv = "dense_feature_extraction.model.0.weight"
+    write_original(Path(put("d2_nan.pth")), extra={conv: torch.full((64, 3, 3, 3), float("nan"))})
+    write_original(
+        Path(put("d2_int.pth")), extra={conv: torch.zeros((64, 3, 3, 3), dtype=torch.int32)}
+    )
 
     # RGB-D scene, cameras, regions
     f.update(rgbd_files(d))
@@ -274,6 +279,18 @@ CASES = [
         "w-text-vgg",
         lambda F: [*rord_ce(F, "weights.txt")[:4], "d2net-vgg16", "--weights", F["weights.txt"]],
         "is not a safetensors or PyTorch checkpoint file",
+        {},
+    ),
+    (
+        "pth-nan",
+        lambda F: [*rord_ce(F, "d2.pth")[:4], "d2net-vgg16", "--weights", F["d2_nan.pth"]],
+        "model.0.weight holds 1728 non-finite value(s)",
+        {},
+    ),
+    (
+        "pth-int32",
+        lambda F: [*rord_ce(F, "d2.pth")[:4], "d2net-vgg16", "--weights", F["d2_int.pth"]],
+        "model.0.weight has dtype int32, expected float",
         {},
     ),
     ("w-pth-for-rord", lambda F: rord_ce(F, "d2.pth"), "is a PyTorch checkpoint, not a rord", {}),
