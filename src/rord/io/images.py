@@ -84,6 +84,8 @@ def image_header(path: str | Path) -> ImageHeader | None:
                 orientation = _orientation(im)
         except UnidentifiedImageError:
             return _tiff_header(p)
+        except PermissionError:
+            raise RordError(f"cannot read image (permission denied): {p}") from None
         except (OSError, SyntaxError, ValueError, EOFError) as e:
             raise RordError(
                 f"cannot decode image (corrupt or truncated: {_first_line(e)}): {p}"
@@ -189,10 +191,7 @@ def read_image(path: str | Path, max_pixels: int | None = None) -> np.ndarray:
     if p.stat().st_size == 0:
         raise RordError(f"image file is empty: {p}")
     limit = pixel_limit() if max_pixels is None else int(max_pixels)
-    try:
-        header = image_header(p)
-    except PermissionError:
-        raise RordError(f"cannot read image (permission denied): {p}") from None
+    header = image_header(p)
     if header is not None:
         check_image_size(header.width, header.height, p, limit)
     try:
