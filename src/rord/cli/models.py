@@ -11,6 +11,7 @@ from rord.cli.common import (
     add_ensemble_args,
     add_model_args,
     add_viz_args,
+    check_outputs,
     get_ensemble_conf,
     get_extractor,
     report,
@@ -39,6 +40,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     out = Path(args.out)
     ensemble = get_ensemble_conf(args)
     viz_conf(args)
+    check_outputs(args, out="dir")
     out.mkdir(parents=True, exist_ok=True)
     img0, img1, H = demo_pair(args.angle)
     ex = get_extractor(args)
