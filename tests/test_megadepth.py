@@ -21,6 +21,7 @@ from rord.train.megadepth import (
     pair_target,
     warp_with_depth,
 )
+from rord.train.scene_info import convert_scene_info
 from rord.train.trainer import build_net, train
 
 torch.set_num_threads(1)
@@ -95,7 +96,9 @@ HOLE_B = (slice(120, 150), slice(180, 220))
 
 
 def write_scene(root, name="synth", overlap=0.8, keys=None):
-    (root / "scene_info").mkdir(parents=True, exist_ok=True)
+    """The scene in D2-Net's layout (object arrays) under d2net_scene_info/, converted into
+    rord's pickle-free scene_info/ (as a user runs ``rord convert-megadepth`` once)."""
+    (root / "d2net_scene_info").mkdir(parents=True, exist_ok=True)
     (root / "images").mkdir(exist_ok=True)
     (root / "depths").mkdir(exist_ok=True)
     for k, (R, C) in enumerate(CAMS):
@@ -112,7 +115,11 @@ def write_scene(root, name="synth", overlap=0.8, keys=None):
         "overlap_matrix": np.array([[-1, overlap], [overlap, -1.0]]),
         "scale_ratio_matrix": np.array([[1, 1.1], [1.1, 1.0]]),
     }
-    np.savez(root / "scene_info" / f"{name}.npz", **{k: info[k] for k in keys or info})
+    d2 = root / "d2net_scene_info" / f"{name}.npz"
+    np.savez(d2, **{k: info[k] for k in keys or info})
+    if keys is None:
+        convert_scene_info(d2, root / "scene_info")
+    return d2
 
 
 @pytest.fixture(scope="module")
@@ -188,16 +195,17 @@ def test_pair_selection_follows_overlap_and_scale_ratio(tmp_path):
         ov[i, j] = ov[j, i] = o
         sr[i, j] = sr[j, i] = s
     paths = np.array(["a.png", "b.png", "c.png", None], dtype=object)  # 3: not registered
-    (tmp_path / "scene_info").mkdir()
     np.savez(
-        tmp_path / "scene_info" / "s.npz",
+        tmp_path / "d2.npz",
         image_paths=paths,
         depth_paths=paths,
-        intrinsics=np.stack([K] * n),
-        poses=np.stack([np.eye(4)] * n),
+        intrinsics=np.array([K, K, K, None], dtype=object),
+        poses=np.array([np.eye(4)] * 3 + [None], dtype=object),
         overlap_matrix=ov,
         scale_ratio_matrix=sr,
     )
+    convert_scene_info(tmp_path / "d2.npz", tmp_path / "scene_info")
+    assert (tmp_path / "scene_info" / "d2.npz").is_file()
     got = {(i, j) for _, i, j in MegaDepthPairs(tmp_path).pairs}
     assert got == {(0, 1), (1, 0), (1, 2), (2, 1)}
     got = {(i, j) for _, i, j in MegaDepthPairs(tmp_path, max_scale_ratio=2).pairs}
@@ -255,11 +263,19 @@ def test_trainer_runs_on_depth_pairs(scene, tmp_path):
 
 
 def test_bad_scene_info_and_missing_depth_raise(tmp_path):
-    write_scene(tmp_path / "a", keys=["image_paths", "depth_paths", "intrinsics", "poses"])
+    d2 = write_scene(tmp_path / "a", keys=["image_paths", "depth_paths", "intrinsics", "poses"])
     with pytest.raises(RordError, match="lacks overlap_matrix, scale_ratio_matrix"):
+        convert_scene_info(d2, tmp_path / "a" / "scene_info")
+    assert not (tmp_path / "a" / "scene_info").exists()
+    (tmp_path / "a" / "scene_info").mkdir()
+    np.savez(tmp_path / "a" / "scene_info" / "s.npz", intrinsics=np.stack([K, K]))
+    with pytest.raises(RordError, match="lacks image_paths, depth_paths, poses, overlap"):
         MegaDepthPairs(tmp_path / "a")
-    with pytest.raises(RordError, match="no scene_info folder"):
+    with pytest.raises(RordError, match="MegaDepth root not found"):
         MegaDepthPairs(tmp_path / "nothing")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(RordError, match="no scene_info folder"):
+        MegaDepthPairs(tmp_path / "empty")
     write_scene(tmp_path / "b")
     (tmp_path / "b" / "depths" / "1.h5").unlink()
     ds = MegaDepthPairs(tmp_path / "b")

@@ -1,10 +1,51 @@
-"""`rord train` (train or fine-tune a compact model; resumes) and `rord export` (run → model)."""
+"""`rord train` (train or fine-tune a compact model; resumes), `rord export` (run → model) and
+`rord convert-megadepth` (D2-Net's pickled scene info → the pickle-free files training reads)."""
 
 from __future__ import annotations
 
 import argparse
+import sys
 
-from rord.train.trainer import export, train
+from rord.extractors.registry import REGISTRY
+from rord.train.pairs import MODES
+from rord.train.run import RESUME_CHANGEABLE, flag
+from rord.train.scene_info import convert_scene_info
+from rord.train.trainer import TRAIN_CONF, export, train
+
+D = TRAIN_CONF  # the defaults every flag's help shows
+BUNDLED = ", ".join(n for n, s in REGISTRY.items() if s.source == "bundled")
+
+TRAIN_HELP = f"""\
+Train or fine-tune rord's compact network with the RoRD recipe (homography pairs from a photo
+folder and/or D2-Net's MegaDepth depth/pose pairs, D2-Net's loss).
+
+The run folder (--out) holds config.json, log.jsonl, checkpoint.pt and, at the end,
+model.safetensors. Running the same command again resumes from the last checkpoint exactly
+(pairs are a function of --seed and the step). A resumed run keeps its settings: giving a
+setting with another value is refused; only {", ".join(flag(k) for k in RESUME_CHANGEABLE)}
+may change (--steps extends or shortens the run; the cosine schedule is recomputed for the new
+length from the checkpoint on). One `rord train` at a time per run folder.
+
+Examples:
+  rord train --data photos/ --out runs/mine --steps 1000
+  rord train --data photos/ --out runs/mine-rord --mode rord --train-head rord \\
+      --freeze-backbone --copy-head-from vanilla --init rord-compact --steps 600
+"""
+
+CONVERT_HELP = """\
+Convert D2-Net's MegaDepth scene info (scene_info/<scene>.npz from its preprocess_scene.py) into
+the pickle-free .npz files `rord train --megadepth` reads. Run it once, on files you trust.
+
+D2-Net's files keep paths, intrinsics and poses in object arrays, which are Python pickles, and
+unpickling can run arbitrary code; so `rord train` never unpickles and refuses those files. This
+command is the one place that reads them, through a restricted unpickler that builds only numpy
+arrays, strings, numbers and None: a pickle naming anything else (a function, a class) is refused
+before it is called, and nothing is written. Only the six fields training needs are read.
+
+Example:
+  rord convert-megadepth /data/d2net/scene_info /data/megadepth/scene_info
+  rord train --megadepth /data/megadepth --out runs/md --steps 2000
+"""
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -13,6 +54,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         for k, v in {
             "data": args.data,
             "megadepth": args.megadepth,
+            "scene_info": args.scene_info,
             "out": args.out,
             "arch": args.arch,
             "mode": args.mode,
@@ -32,7 +74,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         }.items()
         if v is not None
     }
-    path = train(conf)
+    path = train(conf, progress=sys.stderr.isatty())
     print(f"exported {path}")
     return 0
 
@@ -42,42 +84,115 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_convert_megadepth(args: argparse.Namespace) -> int:
+    written = convert_scene_info(args.src, args.dst)
+    print(f"converted {len(written)} scene info file(s) into {args.dst}")
+    return 0
+
+
 def register_cli(sub: argparse._SubParsersAction) -> None:
     t = sub.add_parser(
-        "train", help="train or fine-tune the compact model (resumes an existing run)"
+        "train",
+        help="train or fine-tune the compact model (resumes an existing run)",
+        description=TRAIN_HELP,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    t.add_argument("--data", action="append", default=None, help="image folder (repeatable)")
+    t.add_argument(
+        "--data",
+        action="append",
+        default=None,
+        metavar="FOLDER",
+        help="folder of photos, searched recursively (repeatable); images whose shorter side is "
+        "below --crop (after bounding the longer side to 1024 px) are skipped with a note "
+        "(default: none; --data and/or --megadepth is needed)",
+    )
     t.add_argument(
         "--megadepth",
         default=None,
-        help="D2-Net MegaDepth root (scene_info/*.npz): depth/pose pairs",
+        metavar="ROOT",
+        help="MegaDepth root for depth/pose pairs (the whole batch, or half of it with --data); "
+        "its scene info must be pickle-free: see `rord convert-megadepth --help` (default: none)",
     )
-    t.add_argument("--out", required=True, help="run folder (checkpoints, log, model)")
-    t.add_argument("--mode", choices=["standard", "rord", "rot45", "combined"], default=None)
-    t.add_argument("--arch", choices=["compact", "c4"], default=None)
-    t.add_argument("--train-head", choices=["vanilla", "rord"], default=None)
     t.add_argument(
-        "--freeze-backbone", action="store_true", help="train the head only (the RoRD recipe)"
+        "--scene-info",
+        default=None,
+        metavar="FOLDER",
+        help="folder of the converted scene info files (default: ROOT/scene_info)",
     )
-    t.add_argument("--copy-head-from", choices=["vanilla", "rord"], default=None)
     t.add_argument(
-        "--init", default=None, help="start from a rord model (.safetensors) or run folder"
+        "--out", required=True, help="run folder (config.json, log.jsonl, checkpoint.pt, model)"
     )
-    for name, typ in [
-        ("steps", int),
-        ("batch", int),
-        ("crop", int),
-        ("lr", float),
-        ("seed", int),
-        ("threads", int),
-        ("ckpt-every", int),
-        ("val-every", int),
-        ("plot-every", int),
+    t.add_argument(
+        "--mode",
+        choices=[*MODES, "combined"],
+        default=None,
+        help="homography pairs: standard (±20°, scale 0.7–1.4, stronger perspective), rord "
+        "(0–360°, the paper's), rot45 (±45°, for --arch c4), combined (standard + rord) "
+        f"(default {D['mode']})",
+    )
+    t.add_argument(
+        "--arch",
+        choices=["compact", "c4"],
+        default=None,
+        help="network: compact CNN or c4 (exactly 90°-equivariant) "
+        f"(default {D['arch']}; with --init: the starting model's)",
+    )
+    t.add_argument(
+        "--train-head",
+        choices=["vanilla", "rord"],
+        default=None,
+        help=f"the descriptor head trained (default {D['train_head']})",
+    )
+    t.add_argument(
+        "--freeze-backbone",
+        action="store_true",
+        help="train the head only, backbone frozen (the RoRD recipe; default: train both)",
+    )
+    t.add_argument(
+        "--copy-head-from",
+        choices=["vanilla", "rord"],
+        default=None,
+        help="start the trained head as a copy of this head (RoRD: vanilla) (default: no copy)",
+    )
+    t.add_argument(
+        "--init",
+        default=None,
+        metavar="MODEL",
+        help=f"start from a bundled model ({BUNDLED}), a rord .safetensors file or a run "
+        "folder (its model.safetensors) (default: random weights)",
+    )
+    for name, typ, what in [
+        ("steps", int, "training steps"),
+        ("batch", int, "pairs per step"),
+        ("crop", int, "side of the square training crops, px"),
+        ("lr", float, f"peak learning rate (warm-up, then cosine decay to {D['min_lr']:g})"),
+        ("seed", int, "seed of the pairs and the initial weights"),
+        ("threads", int, "torch CPU threads"),
+        ("ckpt-every", int, "write checkpoint.pt every N steps (and at the end)"),
+        ("val-every", int, "validation MMA@3 on held-out images every N steps (0: never)"),
+        ("plot-every", int, "picture of a training pair every N steps (0: never)"),
     ]:
-        t.add_argument(f"--{name}", type=typ, default=None)
+        default = D[name.replace("-", "_")]
+        shown = "all cores" if default is None and name == "threads" else default
+        t.add_argument(f"--{name}", type=typ, default=None, help=f"{what} (default {shown})")
     t.set_defaults(func=cmd_train)
 
     x = sub.add_parser("export", help="turn a training run into a model file")
-    x.add_argument("run")
-    x.add_argument("--out", default=None)
+    x.add_argument("run", help="run folder (with checkpoint.pt)")
+    x.add_argument(
+        "--out",
+        default=None,
+        metavar="PATH",
+        help="model file to write (default RUN/model.safetensors; a folder: PATH/model.safetensors)",
+    )
     x.set_defaults(func=cmd_export)
+
+    c = sub.add_parser(
+        "convert-megadepth",
+        help="convert D2-Net's MegaDepth scene info (pickles) once into files training reads",
+        description=CONVERT_HELP,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    c.add_argument("src", help="D2-Net scene info folder (*.npz) or one .npz file")
+    c.add_argument("dst", help="output folder (DST/<scene>.npz; not the input folder)")
+    c.set_defaults(func=cmd_convert_megadepth)

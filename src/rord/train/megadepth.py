@@ -1,8 +1,10 @@
 """Training pairs from depth + pose (D2-Net's MegaDepth layout).
 
-A root holds ``scene_info/<scene>.npz`` with ``image_paths``, ``depth_paths`` (relative to the
-root), ``intrinsics`` (3×3 each), ``poses`` (4×4 world→camera each), ``overlap_matrix`` and
-``scale_ratio_matrix``; depth maps are HDF5 files with a dataset ``depth`` (metres, 0 = invalid).
+A root holds ``scene_info/<scene>.npz`` (or another folder, ``scene_info=``) with ``image_paths``,
+``depth_paths`` (relative to the root), ``intrinsics`` (3×3 each), ``poses`` (4×4 world→camera each),
+``overlap_matrix`` and ``scale_ratio_matrix``, in the pickle-free format of ``rord.train.scene_info``
+(D2-Net's own files hold pickles: ``rord convert-megadepth`` converts them once); depth maps are HDF5
+files with a dataset ``depth`` (metres, 0 = invalid).
 Pairs are selected as D2-Net does (overlap in [min, max], scale ratio ≤ max). Their ground truth is
 not a homography but point correspondences: pixels of a are back-projected with a's depth, moved
 by the relative pose, projected into b and kept where b's depth agrees (relative tolerance).
@@ -22,15 +24,7 @@ import numpy as np
 from rord.errors import RordError
 from rord.io import camera as camera_io
 from rord.io.images import read_image
-
-SCENE_KEYS = (
-    "image_paths",
-    "depth_paths",
-    "intrinsics",
-    "poses",
-    "overlap_matrix",
-    "scale_ratio_matrix",
-)
+from rord.train.scene_info import read_scene_info
 
 
 @dataclass
@@ -198,12 +192,19 @@ class MegaDepthPairs:
         crop: int = 256,
         depth_tol: float = 0.05,
         min_matches: int = 64,
+        scene_info: str | Path | None = None,
     ) -> None:
         self.root = Path(root)
         self.crop, self.depth_tol, self.min_matches = crop, depth_tol, min_matches
-        info_dir = self.root / "scene_info"
+        if not self.root.is_dir():
+            raise RordError(f"MegaDepth root not found: {self.root}")
+        info_dir = Path(scene_info) if scene_info else self.root / "scene_info"
         if not info_dir.is_dir():
-            raise RordError(f"{self.root}: no scene_info folder (expected scene_info/<scene>.npz)")
+            raise RordError(
+                f"{self.root}: no scene_info folder (expected scene_info/<scene>.npz)"
+                if scene_info is None
+                else f"scene info folder not found: {info_dir}"
+            )
         files = sorted(info_dir.glob("*.npz"))
         if scenes is not None:
             files = [info_dir / f"{s}.npz" for s in scenes]
@@ -213,7 +214,7 @@ class MegaDepthPairs:
         self.pairs: list[tuple[str, int, int]] = []
         for f in files:
             name = f.stem
-            info = self._load_info(f)
+            info = read_scene_info(f)
             self.scenes[name] = info
             valid = (
                 (info["overlap_matrix"] >= min_overlap_ratio)
@@ -230,38 +231,6 @@ class MegaDepthPairs:
                 f"{self.root}: no image pairs with overlap in "
                 f"[{min_overlap_ratio}, {max_overlap_ratio}] and scale ratio ≤ {max_scale_ratio}"
             )
-
-    @staticmethod
-    def _load_info(path: Path) -> dict:
-        if not path.is_file():
-            raise RordError(f"scene info not found: {path}")
-        try:
-            # D2-Net's files store paths as object arrays (None for unregistered images)
-            with np.load(path, allow_pickle=True) as z:
-                missing = [k for k in SCENE_KEYS if k not in z.files]
-                if missing:
-                    raise RordError(f"scene info {path} lacks {', '.join(missing)}")
-                info = {k: z[k] for k in SCENE_KEYS}
-        except (OSError, ValueError) as e:
-            raise RordError(f"cannot read scene info {path}: {e}") from None
-        n = len(info["image_paths"])
-        for k, shape in (
-            ("depth_paths", (n,)),
-            ("overlap_matrix", (n, n)),
-            ("scale_ratio_matrix", (n, n)),
-        ):
-            if info[k].shape != shape:
-                raise RordError(f"scene info {path}: {k} has shape {info[k].shape}, not {shape}")
-        for k, m in (("intrinsics", 3), ("poses", 4)):
-            # entries of unregistered images may be None (object arrays)
-            arr = [
-                None if _as_str(p) is None else np.asarray(x, np.float64)
-                for p, x in zip(info["image_paths"], info[k])
-            ]
-            if len(arr) != n or any(a is not None and a.shape != (m, m) for a in arr):
-                raise RordError(f"scene info {path}: {k} must hold one {m}×{m} matrix per image")
-            info[k] = arr
-        return info
 
     def __len__(self) -> int:
         return len(self.pairs)

@@ -8,6 +8,7 @@ training resumes exactly without saving data-loader state.
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -51,20 +52,47 @@ def list_images(roots: list[str | Path]) -> list[Path]:
 
 
 def load_gray_images(
-    paths: list[Path], max_side: int = 1024, progress: bool = True
+    paths: list[Path], max_side: int = 1024, progress: bool = True, min_side: int = 0
 ) -> list[np.ndarray]:
+    """Gray images, longer side bounded by ``max_side``; unreadable ones and those whose shorter
+    side (after that bound) is below ``min_side`` (the crop) are skipped with one note on stderr,
+    and a one-line error when none is left."""
     imgs = []
+    unreadable: list[str] = []
+    small: list[str] = []
     for p in tqdm(paths, desc="loading images", disable=not progress, leave=False):
         g = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
         if g is None:
+            unreadable.append(p.name)
             continue
         s = max_side / max(g.shape)
         if s < 1:
             g = cv2.resize(g, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
+        if min(g.shape) < min_side:
+            small.append(f"{p.name} {g.shape[1]}×{g.shape[0]}")
+            continue
         imgs.append(g)
+    why = []
+    if unreadable:
+        why.append(f"{len(unreadable)} unreadable ({_some(unreadable)})")
+    if small:
+        why.append(
+            f"{len(small)} with a side below the {min_side} px crop after bounding the longer "
+            f"side to {max_side} px ({_some(small)})"
+        )
     if not imgs:
-        raise RordError("none of the training images could be read")
+        raise RordError(f"none of the {len(paths)} training image(s) is usable: {'; '.join(why)}")
+    if why:
+        print(
+            f"note: skipped {len(paths) - len(imgs)} of {len(paths)} training images: "
+            + "; ".join(why),
+            file=sys.stderr,
+        )
     return imgs
+
+
+def _some(names: list[str], k: int = 3) -> str:
+    return ", ".join(names[:k]) + (f", … {len(names) - k} more" if len(names) > k else "")
 
 
 @dataclass

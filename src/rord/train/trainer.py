@@ -12,6 +12,7 @@ import json
 import math
 import time
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -21,6 +22,7 @@ from tqdm import tqdm
 from rord.conf import atomic_write_bytes, atomic_write_json, merge_conf
 from rord.errors import RordError
 from rord.extractors.dense import DenseExtractor
+from rord.extractors.registry import REGISTRY
 from rord.geometry.homography import warp_points
 from rord.io.images import write_image
 from rord.matching import mutual_nn
@@ -29,18 +31,30 @@ from rord.nets.equivariant import EquivariantNet
 from rord.nets.weights import load_model_file, save_model
 from rord.train.loss import d2_loss
 from rord.train.megadepth import MegaDepthPairs, pair_target
-from rord.train.pairs import batch_pairs, list_images, load_gray_images, make_pair
+from rord.train.pairs import MODES, batch_pairs, list_images, load_gray_images, make_pair
+from rord.train.run import (
+    RunLock,
+    checkpoint_settings,
+    clean_temporary,
+    flag,
+    load_checkpoint,
+    note,
+    read_config_json,
+    resume_settings,
+    trim_log,
+)
 
 TRAIN_CONF = {
     "data": [],
     # scene-info root (D2-Net MegaDepth layout): depth/pose pairs, the whole batch, or half of it
     # when "data" is given too
     "megadepth": None,
+    "scene_info": None,  # folder of the pickle-free scene info files (default: <megadepth>/scene_info)
     "out": "runs/default",
     "arch": "compact",  # 'compact' | 'c4' (exactly 90°-equivariant, rord.nets.equivariant)
     "width": [32, 64, 128, 128],
     "descriptor_dim": 128,
-    "init": None,  # rord .safetensors model or run folder to start from
+    "init": None,  # bundled model name (rord-compact, rord-ce …), .safetensors file or run folder
     "mode": "standard",  # 'standard' | 'rord' | 'rot45' | 'combined'
     "train_head": "vanilla",
     "freeze_backbone": False,  # the RoRD recipe: True, train only the head's last layer
@@ -80,14 +94,74 @@ def new_net(conf: dict) -> CompactNet | EquivariantNet:
     return cls(("vanilla", "rord"), tuple(conf["width"]), conf["descriptor_dim"])
 
 
-def build_net(conf: dict) -> CompactNet | EquivariantNet:
+def resolve_init(value: str | Path) -> Path:
+    """``--init``: a bundled model's name (see ``rord models``), a .safetensors file or a run folder."""
+    name = str(value)
+    bundled = sorted(n for n, s in REGISTRY.items() if s.source == "bundled")
+    if name in REGISTRY:
+        spec = REGISTRY[name]
+        if spec.source != "bundled":
+            raise RordError(
+                f"--init {name}: not one of rord's bundled models ({', '.join(bundled)})"
+            )
+        if not spec.file.is_file():
+            raise RordError(f"--init {name}: its weights {spec.file} are missing from this install")
+        return spec.file
+    p = Path(value)
+    if p.is_dir():
+        if not (p / "model.safetensors").is_file():
+            raise RordError(
+                f"--init {p}: a folder without model.safetensors (run `rord export {p}` first)"
+            )
+        return p / "model.safetensors"
+    if p.is_file():
+        return p
+    raise RordError(
+        f"--init {name}: no such model file, run folder or bundled model ({', '.join(bundled)})"
+    )
+
+
+# the network's shape; with --init it comes from the starting model unless given
+NET_KEYS = ("arch", "width", "descriptor_dim")
+
+
+def load_init(conf: dict, given: dict) -> tuple[Any, dict]:
+    """The starting model of ``conf['init']``, and ``conf`` with its architecture adopted.
+
+    An architecture given explicitly that differs from the model's is a one-line error.
+    """
+    path = resolve_init(conf["init"])
+    src, _ = load_model_file(path)
+    cfg = src.config()
+    if cfg.get("arch") not in ("compact", "c4"):
+        raise RordError(
+            f"--init {conf['init']}: a {cfg.get('arch')} network; rord train trains compact or c4"
+        )
+    conf = dict(conf)
+    for k in NET_KEYS:
+        theirs = cfg[k]
+        if k in given and json.dumps(given[k]) != json.dumps(theirs):
+            raise RordError(
+                f"--init {conf['init']} has {k} {theirs}, not {given[k]} (drop {flag(k)})"
+            )
+        conf[k] = theirs
+    return src, conf
+
+
+def build_net(conf: dict, src: Any = None) -> CompactNet | EquivariantNet:
+    """A new network for ``conf``, started from ``src`` (or ``conf['init']``) when given."""
     net = new_net(conf)
-    if conf["init"]:
-        p = Path(conf["init"])
-        src, _ = load_model_file(p / "model.safetensors" if p.is_dir() else p)
-        missing, unexpected = net.load_state_dict(src.state_dict(), strict=False)
+    if src is None and conf.get("init"):
+        src, _ = load_model_file(resolve_init(conf["init"]))
+    if src is not None:
+        try:
+            missing, unexpected = net.load_state_dict(src.state_dict(), strict=False)
+        except RuntimeError as e:
+            raise RordError(f"--init {conf['init']}: {str(e).splitlines()[-1].strip()}") from None
         if missing or unexpected:
-            raise RordError(f"--init {p}: missing {missing[:3]}, unexpected {unexpected[:3]}")
+            raise RordError(
+                f"--init {conf['init']}: missing {missing[:3]}, unexpected {unexpected[:3]}"
+            )
     if conf["copy_head_from"]:
         net.heads[conf["train_head"]].load_state_dict(
             net.heads[conf["copy_head_from"]].state_dict()
@@ -137,24 +211,18 @@ def save_checkpoint(path: Path, net, opt, step: int, conf: dict) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
-def load_checkpoint(path: Path) -> dict:
-    try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:
-        raise RordError(f"cannot resume from {path}: {str(e).splitlines()[0]}") from None
-
-
 def validation_mma(
     net: CompactNet, head: str, images: list[np.ndarray], conf: dict, mode: str
 ) -> float:
-    """MMA@3 of MNN matches on seeded held-out pairs (384 px crops)."""
+    """MMA@3 of MNN matches on seeded held-out pairs (384 px crops; smaller images: their short side)."""
     if not images:
         return float("nan")
     ex = DenseExtractor(net, {"heads": [head], "max_keypoints": 1024, "device": "cpu"})
     rng = np.random.default_rng(12345)
     correct = total = 0
     for k in range(conf["val_pairs"]):
-        pair = make_pair(images[k % len(images)], rng, 384, mode)
+        img = images[k % len(images)]
+        pair = make_pair(img, rng, min(384, *img.shape[:2]), mode)
         fa = ex.extract(pair.a)[head]
         fb = ex.extract(pair.b)[head]
         i0, i1, _ = mutual_nn(fa.descriptors, fb.descriptors)
@@ -165,47 +233,120 @@ def validation_mma(
     return correct / max(total, 1)
 
 
+def check_conf(conf: dict) -> None:
+    """Settings a run cannot work with: one line naming the option."""
+
+    def bad(k: str, why: str) -> RordError:
+        return RordError(f"{flag(k)} {conf[k]!r}: {why}")
+
+    for k, lo in (("steps", 1), ("batch", 1), ("crop", 32), ("ckpt_every", 1)):
+        if not isinstance(conf[k], int) or isinstance(conf[k], bool) or conf[k] < lo:
+            raise bad(k, f"must be a whole number ≥ {lo}")
+    for k in ("val_every", "val_pairs", "plot_every", "holdout_every", "seed", "warmup"):
+        if not isinstance(conf[k], int) or isinstance(conf[k], bool) or conf[k] < 0:
+            raise bad(k, "must be a whole number ≥ 0")
+    if conf["threads"] is not None and (
+        not isinstance(conf["threads"], int) or conf["threads"] < 1
+    ):
+        raise bad("threads", "must be a whole number ≥ 1")
+    for k in ("lr", "min_lr", "clip", "margin"):
+        v = conf[k]
+        if not isinstance(v, int | float) or not math.isfinite(v) or v <= 0:
+            raise bad(k, "must be a positive number")
+    if conf["mode"] not in (*MODES, "combined"):
+        raise bad("mode", f"not one of {', '.join((*MODES, 'combined'))}")
+    if conf["arch"] not in ("compact", "c4"):
+        raise bad("arch", "not compact or c4")
+    for k in ("train_head", "copy_head_from"):
+        if conf[k] not in ("vanilla", "rord") and not (k == "copy_head_from" and conf[k] is None):
+            raise bad(k, "not vanilla or rord")
+
+
 def train(user_conf: dict, progress: bool = True, stop_at: int | None = None) -> Path | None:
     """Run (or resume) a training run; returns the path of the exported model.
 
+    Everything that can be checked (settings, a resumed run's checkpoint, the data, the starting
+    model) is checked before the run folder is written; one process at a time owns a folder.
     ``stop_at`` ends the process early after that step, as a kill would (used by tests).
     """
+    user_conf = dict(user_conf)
+    if isinstance(user_conf.get("data"), str | Path):
+        user_conf["data"] = [user_conf["data"]]
     out = Path(user_conf.get("out", TRAIN_CONF["out"]))
-    resume = (out / "checkpoint.pt").is_file()
+    if out.exists() and not out.is_dir():
+        raise RordError(f"--out {out} is a file, not a run folder")
+    lock = RunLock()
+    try:
+        if out.is_dir():  # an existing run: own it before reading it
+            lock.acquire(out)
+        return _train(out, user_conf, lock, progress, stop_at)
+    finally:
+        lock.release()
+
+
+def _train(
+    out: Path, user_conf: dict, lock: RunLock, progress: bool, stop_at: int | None
+) -> Path | None:
+    ck = load_checkpoint(out / "checkpoint.pt") if (out / "checkpoint.pt").is_file() else None
+    resume = ck is not None
     if resume:
-        saved = json.loads((out / "config.json").read_text())
-        # a resumed run keeps its recipe; only the length and logging cadence may change
-        overrides = {
-            k: user_conf[k]
-            for k in ("steps", "ckpt_every", "val_every", "threads")
-            if k in user_conf
-        }
-        conf = merge_conf(TRAIN_CONF, saved | overrides)
+        conf = merge_conf(TRAIN_CONF, resume_settings(out, ck, user_conf, TRAIN_CONF))
     else:
         conf = merge_conf(TRAIN_CONF, user_conf)
+    check_conf(conf)
+    if not conf["data"] and not conf["megadepth"]:
+        raise RordError("no training data given (--data FOLDER or --megadepth ROOT)")
     if conf["threads"]:
         torch.set_num_threads(int(conf["threads"]))
-    if not conf["data"] and not conf["megadepth"]:
-        raise RordError("no training data given (--data FOLDER or a megadepth root)")
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(out / "config.json", conf)
-    depth = MegaDepthPairs(conf["megadepth"], crop=conf["crop"]) if conf["megadepth"] else None
-    images = load_gray_images(list_images(conf["data"]), progress=progress) if conf["data"] else []
+    src = None
+    if conf["init"] and not resume:
+        src, conf = load_init(conf, user_conf)
+    depth = (
+        MegaDepthPairs(conf["megadepth"], crop=conf["crop"], scene_info=conf["scene_info"])
+        if conf["megadepth"]
+        else None
+    )
+    images = (
+        load_gray_images(list_images(conf["data"]), progress=progress, min_side=conf["crop"])
+        if conf["data"]
+        else []
+    )
     n = conf["holdout_every"]
     val_images = images[::n] if n else []
     train_images = [im for i, im in enumerate(images) if not n or i % n] or images
 
+    # everything checked: from here on the run folder is written
+    if not lock.held:
+        lock.acquire(out)
+        if (out / "checkpoint.pt").is_file():
+            raise RordError(f"another run started in {out} meanwhile; run again to resume it")
+    step = int(ck["step"]) if resume else 0
+    clean_temporary(out)
+    dropped = trim_log(out / "log.jsonl", step)
+    if resume:
+        note(
+            f"resuming {out} at step {step} of {conf['steps']}"
+            + (f" ({dropped} log record(s) after the checkpoint dropped)" if dropped else "")
+        )
+    elif dropped:
+        note(f"{out} had no checkpoint yet: starting at step 0 ({dropped} log record(s) dropped)")
+    atomic_write_json(out / "config.json", conf)
+
     torch.manual_seed(conf["seed"])
-    net = build_net(conf if not resume else conf | {"init": None, "copy_head_from": None})
+    net = build_net(conf | {"init": None, "copy_head_from": None} if resume else conf, src)
     params = trainable_parameters(net, conf)
     opt = torch.optim.Adam(params, lr=conf["lr"])
-    step = 0
     if resume:
-        ck = load_checkpoint(out / "checkpoint.pt")
-        net.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["optim"])
-        step = int(ck["step"])
-        torch.set_rng_state(ck["torch_rng"])
+        try:
+            net.load_state_dict(ck["model"])
+            opt.load_state_dict(ck["optim"])
+            torch.set_rng_state(ck["torch_rng"])
+        except (RuntimeError, ValueError, KeyError, TypeError) as e:
+            first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+            raise RordError(
+                f"cannot resume from {out / 'checkpoint.pt'}: it does not fit the run's "
+                f"settings ({first})"
+            ) from None
     net = net.to(memory_format=torch.channels_last)
     modes = ["standard", "rord"] if conf["mode"] == "combined" else [conf["mode"]]
     head = conf["train_head"]
@@ -280,15 +421,32 @@ def train(user_conf: dict, progress: bool = True, stop_at: int | None = None) ->
 
 
 def export(run: str | Path, dest: str | Path | None = None) -> Path:
-    """A run's weights → model.safetensors with its config and provenance."""
+    """A run's weights → model.safetensors with its config and provenance.
+
+    ``dest``: the file to write (default ``<run>/model.safetensors``); an existing folder gets
+    ``model.safetensors`` inside it.
+    """
     run = Path(run)
     if not (run / "checkpoint.pt").is_file():
         raise RordError(f"{run} is not a training run (no checkpoint.pt)")
     ck = load_checkpoint(run / "checkpoint.pt")
-    conf = json.loads(ck["config"])
+    saved = checkpoint_settings(ck)
+    if saved is None:
+        saved = read_config_json(run / "config.json")
+        if saved is None:
+            raise RordError(f"cannot export {run}: no settings in checkpoint.pt or config.json")
+    conf = merge_conf(TRAIN_CONF, saved, strict=False)
     net = new_net(conf)
-    net.load_state_dict(ck["model"])
+    try:
+        net.load_state_dict(ck["model"])
+    except RuntimeError as e:
+        first = (str(e).strip().splitlines() or ["mismatch"])[0]
+        raise RordError(
+            f"cannot export {run}: its weights do not fit its settings ({first})"
+        ) from None
     dest = Path(dest) if dest else run / "model.safetensors"
+    if dest.is_dir():
+        dest = dest / "model.safetensors"
     meta = {
         "training": conf,
         "steps": int(ck["step"]),
