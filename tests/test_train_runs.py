@@ -1,10 +1,13 @@
 """`rord train` on hostile and broken inputs: nothing runs from data files, every failure is one
 line (exit 2, nothing written), resumed runs keep their settings, logs and folders stay clean."""
 
+import io
 import json
+import pickle
 import subprocess
 import sys
 import time
+import zipfile
 
 import cv2
 import numpy as np
@@ -135,17 +138,17 @@ def test_conversion_keeps_every_field_and_training_reads_the_result(tmp_path, ca
     T[:3, 3] = (1, 2, 3)
     n = 3
     ov = np.array([[-1, 0.7, 0.2], [0.7, -1, 0.0], [0.2, 0.0, -1]])
+    arrays = {
+        "image_paths": np.array(["Undistorted_SfM/0015/images/a.jpg", None, b"x/c.jpg"], object),
+        "depth_paths": np.array(["phoenix/a.h5", None, "phoenix/c.h5"], dtype=object),
+        "intrinsics": np.array([K, None, K * 2], dtype=object),
+        "poses": np.array([T.ravel(), None, T.ravel()], dtype=object),  # D2-Net: flat 4×4
+        "overlap_matrix": ov,
+        "scale_ratio_matrix": np.ones((n, n)),
+        "points3D_id_to_2D": np.array([{1: [2, 3]}, {}, {}], dtype=object),  # never read
+    }
     (tmp_path / "d2").mkdir()
-    np.savez(
-        tmp_path / "d2" / "0015.npz",
-        image_paths=np.array(["Undistorted_SfM/0015/images/a.jpg", None, b"x/c.jpg"], object),
-        depth_paths=np.array(["phoenix/a.h5", None, "phoenix/c.h5"], dtype=object),
-        intrinsics=np.array([K, None, K * 2], dtype=object),
-        poses=np.array([T, None, np.float64(1) * T], dtype=object),
-        overlap_matrix=ov,
-        scale_ratio_matrix=np.ones((n, n)),
-        points3D_id_to_2D=np.array([{1: [2, 3]}, {}, {}], dtype=object),  # never read
-    )
+    np.savez(tmp_path / "d2" / "0015.npz", **arrays)
     rc, out, err = run_cli(capsys, "convert-megadepth", tmp_path / "d2", tmp_path / "safe")
     assert rc == 0, err
     assert "converted 1 scene info file(s)" in out
@@ -158,6 +161,25 @@ def test_conversion_keeps_every_field_and_training_reads_the_result(tmp_path, ca
     np.testing.assert_array_equal(info["overlap_matrix"], ov)
     with np.load(tmp_path / "safe" / "0015.npz", allow_pickle=False) as z:  # no object arrays
         assert all(z[k].dtype != object for k in z.files)
+    # files written by numpy 1.x (as D2-Net's are) name numpy.core, not numpy._core
+    with zipfile.ZipFile(tmp_path / "d2" / "old.npz", "w") as zf:
+        for k, a in arrays.items():
+            buf = io.BytesIO()
+            if a.dtype != object:
+                np.lib.format.write_array(buf, a)
+            else:
+                header = {"descr": "|O", "fortran_order": False, "shape": a.shape}
+                np.lib.format.write_array_header_1_0(buf, header)
+                pickled = pickle.dumps(a, protocol=3)
+                assert b"numpy._core.multiarray" in pickled
+                buf.write(pickled.replace(b"numpy._core.multiarray", b"numpy.core.multiarray"))
+            zf.writestr(f"{k}.npy", buf.getvalue())
+    rc, _, err = run_cli(capsys, "convert-megadepth", tmp_path / "d2" / "old.npz", tmp_path / "o")
+    assert rc == 0, err
+    old = read_scene_info(tmp_path / "o" / "old.npz")
+    assert all(
+        np.array_equal(old[k], info[k], equal_nan=k in ("intrinsics", "poses")) for k in info
+    )
     # converting into the input folder would destroy the original: refused
     rc, _, err = run_cli(capsys, "convert-megadepth", tmp_path / "d2", tmp_path / "d2")
     assert_one_line_error(rc, err, "the input itself")
@@ -310,9 +332,13 @@ def test_resume_refuses_edited_config_json_and_broken_checkpoints(tmp_path, caps
         ck.write_bytes(bad)
         rc, _, err = run_cli(capsys, "train", "--data", data, "--out", run)
         assert_one_line_error(rc, err, "cannot resume from")
-    # a checkpoint without its settings, and no config.json: nothing to resume with
     ck.write_bytes(good)
     d = torch.load(ck, weights_only=True)
+    torch.save(d | {"model": {"backbone.0.weight": torch.zeros(1)}}, ck)  # weights of another net
+    rc, _, err = run_cli(capsys, "train", "--data", data, "--out", run)
+    assert_one_line_error(rc, err, "does not fit the run's settings")
+    assert (run / "config.json").read_text() == json.dumps(conf)  # nothing rewritten
+    # a checkpoint without its settings, and no config.json: nothing to resume with
     del d["config"]
     torch.save(d, ck)
     (run / "config.json").unlink()
@@ -424,3 +450,15 @@ def test_init_by_bundled_name_adopts_its_network(tmp_path, capsys, data):
         rc, _, err = run_cli(capsys, "train", "--data", data, "--out", out, "--init", init, *extra)
         assert_one_line_error(rc, err, needle)
         assert not out.exists()
+
+
+def test_export_out_may_name_a_folder(tmp_path, capsys, data):
+    run = tmp_path / "run"
+    train(tiny_conf(data, run, 2), progress=False)
+    (tmp_path / "models").mkdir()
+    rc, out, err = run_cli(capsys, "export", run, "--out", tmp_path / "models")
+    assert rc == 0, err
+    net, meta = load_model_file(tmp_path / "models" / "model.safetensors")
+    assert meta and net.config()["width"] == [8, 8, 16, 16]
+    rc, _, err = run_cli(capsys, "export", tmp_path / "models")
+    assert_one_line_error(rc, err, "is not a training run")

@@ -130,11 +130,14 @@ def comparable(key: str, value: Any) -> Any:
     return json.loads(json.dumps(value))
 
 
-def differences(saved: dict, given: dict, defaults: dict, skip: tuple[str, ...]) -> list[str]:
-    """'--key saved (now given)' for every given setting that differs from the saved one."""
+def differences(
+    saved: dict, given: dict, defaults: dict, skip: tuple[str, ...], unset_none: bool = False
+) -> list[str]:
+    """'--key saved (now given)' for every given setting that differs from the saved one
+    (``unset_none``: a setting given as None counts as not given)."""
     out = []
     for k, v in given.items():
-        if k in skip or k == "out":
+        if k in skip or k == "out" or (unset_none and v is None):
             continue
         before = saved.get(k, defaults.get(k))
         if comparable(k, v) != comparable(k, before):
@@ -176,14 +179,14 @@ def resume_settings(out: Path, ck: dict, user_conf: dict, defaults: dict) -> dic
                 f"{'; '.join(edited)}; a run's settings cannot change (start a new --out)"
             )
         saved = saved | {k: on_disk[k] for k in RESUME_CHANGEABLE if k in on_disk}
-    changed = differences(saved, user_conf, defaults, RESUME_CHANGEABLE)
+    changed = differences(saved, user_conf, defaults, RESUME_CHANGEABLE, unset_none=True)
     if changed:
         allowed = ", ".join(flag(k) for k in RESUME_CHANGEABLE)
         raise RordError(
             f"{out} was started with {'; '.join(changed)}: a resumed run keeps its settings "
             f"(only {allowed} may change); use a new --out for new settings"
         )
-    return saved | {k: user_conf[k] for k in RESUME_CHANGEABLE if k in user_conf}
+    return saved | {k: user_conf[k] for k in RESUME_CHANGEABLE if user_conf.get(k) is not None}
 
 
 def clean_temporary(out: Path) -> list[Path]:

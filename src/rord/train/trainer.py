@@ -315,6 +315,22 @@ def _train(
     val_images = images[::n] if n else []
     train_images = [im for i, im in enumerate(images) if not n or i % n] or images
 
+    torch.manual_seed(conf["seed"])
+    net = build_net(conf | {"init": None, "copy_head_from": None} if resume else conf, src)
+    params = trainable_parameters(net, conf)
+    opt = torch.optim.Adam(params, lr=conf["lr"])
+    if resume:
+        try:
+            net.load_state_dict(ck["model"])
+            opt.load_state_dict(ck["optim"])
+            torch.set_rng_state(ck["torch_rng"])
+        except (RuntimeError, ValueError, KeyError, TypeError) as e:
+            first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+            raise RordError(
+                f"cannot resume from {out / 'checkpoint.pt'}: it does not fit the run's "
+                f"settings ({first})"
+            ) from None
+
     # everything checked: from here on the run folder is written
     if not lock.held:
         lock.acquire(out)
@@ -332,21 +348,6 @@ def _train(
         note(f"{out} had no checkpoint yet: starting at step 0 ({dropped} log record(s) dropped)")
     atomic_write_json(out / "config.json", conf)
 
-    torch.manual_seed(conf["seed"])
-    net = build_net(conf | {"init": None, "copy_head_from": None} if resume else conf, src)
-    params = trainable_parameters(net, conf)
-    opt = torch.optim.Adam(params, lr=conf["lr"])
-    if resume:
-        try:
-            net.load_state_dict(ck["model"])
-            opt.load_state_dict(ck["optim"])
-            torch.set_rng_state(ck["torch_rng"])
-        except (RuntimeError, ValueError, KeyError, TypeError) as e:
-            first = (str(e).strip().splitlines() or [type(e).__name__])[0]
-            raise RordError(
-                f"cannot resume from {out / 'checkpoint.pt'}: it does not fit the run's "
-                f"settings ({first})"
-            ) from None
     net = net.to(memory_format=torch.channels_last)
     modes = ["standard", "rord"] if conf["mode"] == "combined" else [conf["mode"]]
     head = conf["train_head"]
