@@ -191,6 +191,52 @@ def test_conversion_keeps_every_field_and_training_reads_the_result(tmp_path, ca
         read_scene_info(tmp_path / "safe" / "0015.npz")
 
 
+def broken_scene_files(d):
+    """Scene info files that are not what they claim: text, truncated, a garbage pickle member."""
+    d.mkdir(parents=True)
+    good = d / "good.npz"
+    np.savez(
+        good,
+        image_paths=np.array(["a.png", None], dtype=object),
+        depth_paths=np.array(["a.h5", "b.h5"]),
+        intrinsics=np.stack([np.eye(3)] * 2),
+        poses=np.stack([np.eye(4)] * 2),
+        overlap_matrix=np.ones((2, 2)),
+        scale_ratio_matrix=np.ones((2, 2)),
+    )
+    (d / "text.npz").write_text("hello")
+    (d / "truncated.npz").write_bytes(good.read_bytes()[:300])
+    member = io.BytesIO()
+    np.lib.format.write_array_header_1_0(
+        member, {"descr": "|O", "fortran_order": False, "shape": (2,)}
+    )
+    member.write(b"\x80\x03garbage")
+    with zipfile.ZipFile(good) as src, zipfile.ZipFile(d / "garbage.npz", "w") as dst:
+        for n in src.namelist():
+            dst.writestr(n, member.getvalue() if n == "image_paths.npy" else src.read(n))
+    good.unlink()
+    return {
+        "text": ("not an .npz archive", "cannot read scene info"),
+        "truncated": ("cannot read scene info", "cannot read scene info"),
+        "garbage": ("pickled object arrays", "refused to unpickle"),
+    }
+
+
+def test_broken_scene_info_files_are_one_line_errors(tmp_path, capsys):
+    cases = broken_scene_files(tmp_path / "files")
+    for name, (train_msg, convert_msg) in cases.items():
+        md = tmp_path / name
+        (md / "scene_info").mkdir(parents=True)
+        (md / "scene_info" / "s.npz").write_bytes((tmp_path / "files" / f"{name}.npz").read_bytes())
+        rc, _, err = run_cli(capsys, "train", "--megadepth", md, "--out", tmp_path / "run")
+        assert_one_line_error(rc, err, train_msg)
+        rc, _, err = run_cli(
+            capsys, "convert-megadepth", tmp_path / "files" / f"{name}.npz", tmp_path / "out"
+        )
+        assert_one_line_error(rc, err, convert_msg)
+    assert not (tmp_path / "run").exists() and not (tmp_path / "out").exists()
+
+
 def test_crafted_checkpoint_runs_no_code_on_resume_or_export(tmp_path, capsys, data):
     marker = tmp_path / "PWNED"
     run = tmp_path / "run"

@@ -106,19 +106,20 @@ def _read_member(zf: zipfile.ZipFile, member: str, where: str) -> np.ndarray:
     """One array of a D2-Net .npz: plain arrays as numpy reads them, object arrays restricted."""
     with zf.open(member) as fp:
         try:
-            return np.lib.format.read_array(fp, allow_pickle=False)
-        except ValueError as e:
-            if "allow_pickle" not in str(e):
-                raise
+            header = _npy_header(fp)
+            dtype = np.lib.format.descr_to_dtype(header["descr"])
+        except Exception as e:  # noqa: BLE001 - any malformed header is a bad file
+            raise RordError(f"{where}: {member} is not a readable .npy array ({e})") from None
+        if dtype.hasobject:
+            try:
+                arr = _ArraysOnly(fp).load()
+            except Exception as e:  # noqa: BLE001 - a refused or broken pickle, of any kind
+                raise RordError(f"{where}: refused to unpickle {member}: {e}") from None
+            if not isinstance(arr, np.ndarray) or arr.shape != tuple(header["shape"]):
+                raise RordError(f"{where}: {member} is not the array its header announces")
+            return arr
     with zf.open(member) as fp:
-        header = _npy_header(fp)
-        try:
-            arr = _ArraysOnly(fp).load()
-        except Exception as e:  # noqa: BLE001 - a refused or broken pickle, of any kind
-            raise RordError(f"{where}: refused to unpickle {member}: {e}") from None
-    if not isinstance(arr, np.ndarray) or arr.shape != tuple(header["shape"]):
-        raise RordError(f"{where}: {member} is not the array its header announces")
-    return arr
+        return np.lib.format.read_array(fp, allow_pickle=False, max_header_size=MAX_HEADER)
 
 
 def _path_list(values, where: str, key: str) -> list[str]:
@@ -242,10 +243,12 @@ def read_scene_info(path: str | Path) -> dict[str, np.ndarray]:
     if not p.is_file():
         raise RordError(f"scene info not found: {p}")
     try:
+        with p.open("rb") as fh:
+            is_zip = fh.read(4) == b"PK\x03\x04"
+        if not is_zip:
+            raise RordError(f"scene info {p} is not an .npz archive")
         z = np.load(p, allow_pickle=False)
     except ValueError as e:
-        if "pickle" in str(e):
-            raise RordError(f"scene info {p} is a pickle; {CONVERT_HINT}") from None
         raise RordError(f"cannot read scene info {p}: {e}") from None
     except (OSError, EOFError, zipfile.BadZipFile) as e:
         raise RordError(f"cannot read scene info {p}: {e}") from None
