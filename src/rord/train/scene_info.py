@@ -109,13 +109,19 @@ def _read_member(zf: zipfile.ZipFile, member: str, where: str) -> np.ndarray:
             header = _npy_header(fp)
             dtype = np.lib.format.descr_to_dtype(header["descr"])
         except Exception as e:  # noqa: BLE001 - any malformed header is a bad file
-            raise RordError(f"{where}: {member} is not a readable .npy array ({e})") from None
+            raise RordError(
+                f"{where}: {member} is not a readable .npy array ({_line(e)})"
+            ) from None
         if dtype.hasobject:
             try:
                 arr = _ArraysOnly(fp).load()
             except Exception as e:  # noqa: BLE001 - a refused or broken pickle, of any kind
-                raise RordError(f"{where}: refused to unpickle {member}: {e}") from None
-            if not isinstance(arr, np.ndarray) or arr.shape != tuple(header["shape"]):
+                raise RordError(f"{where}: refused to unpickle {member}: {_line(e)}") from None
+            try:
+                ok = isinstance(arr, np.ndarray) and arr.shape == tuple(header["shape"])
+            except TypeError:
+                ok = False
+            if not ok:
                 raise RordError(f"{where}: {member} is not the array its header announces")
             return arr
     with zf.open(member) as fp:
@@ -166,8 +172,8 @@ def read_d2net_scene_info(path: str | Path) -> dict[str, np.ndarray]:
             if missing:
                 raise RordError(f"scene info {p} lacks {', '.join(missing)}")
             raw = {k: _read_member(zf, members[k], str(p)) for k in SCENE_KEYS}
-    except (OSError, ValueError, EOFError, SyntaxError, zipfile.BadZipFile) as e:
-        raise RordError(f"cannot read scene info {p}: {e}") from None
+    except (OSError, ValueError, EOFError, MemoryError, zipfile.BadZipFile) as e:
+        raise RordError(f"cannot read scene info {p}: {_line(e)}") from None
     images = _path_list(raw["image_paths"], str(p), "image_paths")
     depths = _path_list(raw["depth_paths"], str(p), "depth_paths")
     n = len(images)
@@ -248,10 +254,8 @@ def read_scene_info(path: str | Path) -> dict[str, np.ndarray]:
         if not is_zip:
             raise RordError(f"scene info {p} is not an .npz archive")
         z = np.load(p, allow_pickle=False)
-    except ValueError as e:
-        raise RordError(f"cannot read scene info {p}: {e}") from None
-    except (OSError, EOFError, zipfile.BadZipFile) as e:
-        raise RordError(f"cannot read scene info {p}: {e}") from None
+    except (OSError, ValueError, EOFError, MemoryError, zipfile.BadZipFile) as e:
+        raise RordError(f"cannot read scene info {p}: {_line(e)}") from None
     if not isinstance(z, np.lib.npyio.NpzFile):
         raise RordError(f"scene info {p} is not an .npz archive")
     try:
@@ -266,9 +270,9 @@ def read_scene_info(path: str | Path) -> dict[str, np.ndarray]:
                 f"scene info {p} holds pickled object arrays (D2-Net's original format); "
                 + CONVERT_HINT
             ) from None
-        raise RordError(f"cannot read scene info {p}: {e}") from None
-    except (OSError, EOFError, TypeError, zipfile.BadZipFile) as e:
-        raise RordError(f"cannot read scene info {p}: {e}") from None
+        raise RordError(f"cannot read scene info {p}: {_line(e)}") from None
+    except (OSError, EOFError, TypeError, MemoryError, zipfile.BadZipFile) as e:
+        raise RordError(f"cannot read scene info {p}: {_line(e)}") from None
     finally:
         z.close()
     if version != FORMAT_VERSION:
@@ -279,6 +283,11 @@ def read_scene_info(path: str | Path) -> dict[str, np.ndarray]:
     for k in ("intrinsics", "poses", "overlap_matrix", "scale_ratio_matrix"):
         info[k] = info[k].astype(np.float64)
     return info
+
+
+def _line(e: BaseException) -> str:
+    """An exception as one line (crafted files can put newlines in names)."""
+    return " ".join(str(e).split()) or type(e).__name__
 
 
 def _text(s) -> str:
