@@ -224,7 +224,10 @@ def evaluate(
             "accuracy": pair_accuracy(dist, thresholds),
         }  # fmt: skip
         if ransac_threshold is not None:
-            m = verify(m, {"geometry": "homography", "threshold": ransac_threshold})
+            # the protocol counts every RANSAC inlier (no minimum beyond the minimal sample)
+            m = verify(
+                m, {"geometry": "homography", "threshold": ransac_threshold, "min_inliers": 0}
+            )
             w, h = _image_size(f0, seq.ref)
             err = corner_error(m.model, H, w, h)
             rec["inliers"] = m.num_inliers

@@ -147,7 +147,9 @@ def estimate_pair(
     rec: dict = {"i": i, "j": j, "rotated_pair": fi.rotated != fj.rotated, "matches": len(m)}
     rec["gt_rotation_deg"] = float(rotation_error_deg(T_gt[:3, :3], np.eye(3)))
     if prefilter != "none":
-        v = verify(m, {"geometry": prefilter, "threshold": prefilter_threshold})
+        v = verify(  # the protocol keeps every inlier (no minimum beyond the minimal sample)
+            m, {"geometry": prefilter, "threshold": prefilter_threshold, "min_inliers": 0}
+        )
         m = m.subset(v.inliers)
         rec["prefilter_inliers"] = len(m)
     try:

@@ -203,7 +203,8 @@ def evaluate(
             scores = []
             for c in cand:
                 m = match_heads(fq, feats(database[c], dview), match_conf)
-                m = verify(m, {"geometry": geometry, "threshold": threshold})
+                # candidates are ranked by every inlier (no minimum beyond the minimal sample)
+                m = verify(m, {"geometry": geometry, "threshold": threshold, "min_inliers": 0})
                 scores.append(m.num_inliers)
             rec = {
                 "query": q.path.name, "timestamp": q.timestamp, "position": q.position.tolist(),

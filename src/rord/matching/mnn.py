@@ -65,6 +65,8 @@ def cyclic_shift(d: np.ndarray, k: int, group: int) -> np.ndarray:
     """Descriptors (N×(C·group)) with their orientation axis shifted by k: the descriptor the same
     point would have after a k·90° image rotation (for 90°-equivariant networks)."""
     n = len(d)
+    if n == 0:  # an image without keypoints: nothing to shift (reshape(0, -1, g) is ambiguous)
+        return d
     return np.roll(d.reshape(n, -1, group), k, axis=2).reshape(n, -1)
 
 
@@ -76,7 +78,11 @@ def mutual_nn_oriented(
     max_distance: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """MNN under the relative orientation (0…group-1 steps of 360°/group) that gives the most
-    mutual matches — a global orientation vote, cheap because only the matcher runs 4 times."""
+    mutual matches — a global orientation vote, cheap because only the matcher runs 4 times.
+    An empty side gives no matches (and orientation step 0)."""
+    if len(d0) == 0 or len(d1) == 0:
+        z = np.zeros(0, np.int64)
+        return z, z.copy(), np.zeros(0, np.float32), 0
     best = None
     for k in range(group):
         res = mutual_nn(d0, cyclic_shift(d1, k, group), ratio, max_distance)
