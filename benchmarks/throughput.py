@@ -67,7 +67,9 @@ def build(model: str, multiscale: bool, device: str, max_kp: int):
         from rord.nets.vgg import D2NetVGG
 
         net = D2NetVGG()
-    conf = {"device": device, "multiscale": multiscale, "max_keypoints": max_kp}
+    # --max-keypoints is per head here (as in the README's table); rord's cap is per image
+    n_heads = len(net.head_names)
+    conf = {"device": device, "multiscale": multiscale, "max_keypoints": max_kp * n_heads}
     return DenseExtractor(net, conf)
 
 

@@ -12,7 +12,7 @@ SRC = Path(__file__).resolve().parents[1] / "src"
 # lowest first; a module may import its own package and the packages of lower layers only
 LAYERS = [
     ["errors"],
-    ["conf", "types"],
+    ["conf", "types", "progress"],
     ["geometry", "viz"],
     ["io", "nets"],
     ["matching", "extractors"],

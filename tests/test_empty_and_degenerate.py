@@ -88,9 +88,7 @@ def test_flat_vs_flat_d2_counts_no_inliers(blanks, tmp_path):
 def _matches(p0, p1) -> Matches:
     n = len(p0)
     z = np.arange(n)
-    return Matches(
-        np.asarray(p0, np.float32), np.asarray(p1, np.float32), z, z, np.zeros(n), z * 0
-    )
+    return Matches(np.asarray(p0, np.float32), np.asarray(p1, np.float32), z, z, np.zeros(n), z * 0)
 
 
 def test_verify_rejects_degenerate_estimates():

@@ -333,7 +333,7 @@ def test_dense_two_head_model_and_its_cache(fixture_root: Path, tmp_path: Path):
     seqs[0].targets = seqs[0].targets[:2]
     src = FeatureSource(extractor=ex, label="net", cache_dir=tmp_path / "c")
     res = hp.evaluate(seqs, src)
-    assert res["num_features"] == 600  # 300 per head, both heads counted
+    assert res["num_features"] == 300  # 300 keypoints per image: each head's best 150
     # identity H and only brightness changes: the ensemble's kept half is mostly right
     assert 0.5 < res["mma"]["i"][2] <= 1.0
     again = FeatureSource(extractor=ex, label="net", cache_dir=tmp_path / "c")

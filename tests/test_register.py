@@ -278,7 +278,10 @@ def test_register_uses_the_ensemble_options(rgbd_pair, tmp_path, capsys):
         out = register_rgbd(rgb0, d0, rgb1, d1, K, 1000.0, ex, conf)
         assert out["matches"].info["ensemble_rule"] == ("consensus" if rule == "auto" else rule)
         n[rule, kf] = len(out["matches"])
-    assert n["distance", 0.5] == int(np.ceil(0.5 * n["distance", 1.0])) > 20, n
+    # half the pooled matches; a keypoint two heads paired differently keeps its best match
+    # (rord.types.point_matches), so the halves are not exact
+    assert abs(n["distance", 0.5] - 0.5 * n["distance", 1.0]) <= 0.05 * n["distance", 1.0], n
+    assert n["distance", 0.5] > 20, n
     base, depth1 = _rendered_register_args(rgbd_pair, tmp_path)
     j = tmp_path / "r.json"
     argv = [*base, "--depth1", depth1, "--model", "rord-ce", "--device", "cpu", "--json", str(j)]

@@ -26,6 +26,7 @@ from rord.matching import match_heads
 from rord.nets.compact import CompactNet
 from rord.pipelines.pairs import by_radius, exhaustive, sequential
 from rord.pipelines.store import extract_to_store, extractor_meta, iter_extract, match_to_store
+from rord.types import PointSet, point_matches
 
 from .conftest import FREIBURG, SHARED
 
@@ -139,23 +140,30 @@ def test_dual_head_store_runs_the_ensemble(images, tmp_path):
     extract_to_store(
         ex, root, names[:2], out, extractor_meta(ex, "rord-ce", None, True), show_progress=False
     )
+    direct = [ex.extract(read_image(root / n)) for n in names[:2]]
     with FeatureStore(out) as fs:
         assert fs.head_names == ["vanilla", "rord"]
         f0, f1 = fs.read(names[0]), fs.read(names[1])
         with h5py.File(out, "r") as f:
-            assert f[names[0]]["descriptors"].dtype == np.float16
-            assert set(np.unique(f[names[0]]["heads"][()])) == {0, 1}
-    direct0 = ex.extract(read_image(root / names[0]))
+            g = f[names[0]]
+            assert g["descriptors"].dtype == np.float16
+            # one keypoint set: both heads' points once, the rord head's descriptors beside them
+            n = len(PointSet.from_heads(direct[0]))
+            assert g["keypoints"].shape == (n, 2) and g["descriptors"].shape == (128, n)
+            assert len(g["index.vanilla"]) == len(direct[0]["vanilla"])
+            assert g["descriptors.rord"].shape == (128, len(direct[0]["rord"]))
     for h in ("vanilla", "rord"):
-        np.testing.assert_allclose(f0[h].keypoints, direct0[h].keypoints, atol=1e-4)
-        np.testing.assert_allclose(f0[h].descriptors, direct0[h].descriptors, atol=2e-3)  # fp16
+        np.testing.assert_allclose(f0[h].keypoints, direct[0][h].keypoints, atol=1e-4)
+        np.testing.assert_allclose(f0[h].descriptors, direct[0][h].descriptors, atol=2e-3)  # fp16
     m = match_heads(f0, f1)
     assert set(m.head) == {0, 1}  # both heads feed the ensemble
+    mp = point_matches(m, PointSet.from_heads(f0), PointSet.from_heads(f1))
     mo = tmp_path / "m.h5"
     match_to_store(out, [(names[0], names[1])], mo, {"keep_fraction": 0.5}, show_progress=False)
     k, _ = read_matches(mo, names[0], names[1])
-    assert len(k) == len(m)
-    np.testing.assert_array_equal(np.sort(k[:, 0]), np.sort(m.idx0))
+    assert len(k) == len(mp) > 20
+    order = np.argsort(mp.idx0)
+    np.testing.assert_array_equal(k, np.stack([mp.idx0[order], mp.idx1[order]], 1))
 
 
 def test_batched_extraction_equals_extract(images, tmp_path):
@@ -264,7 +272,7 @@ def test_other_options_do_not_mix_into_a_store(images, tmp_path):
     extract_to_store(
         ex, root, names[:1], out, extractor_meta(ex, "sift", None, False), show_progress=False
     )
-    with pytest.raises(RordError, match="other options"):
+    with pytest.raises(RordError, match="was written with fp16=false, this run has true"):
         extract_to_store(
             ex, root, names, out, extractor_meta(ex, "sift", None, True), show_progress=False
         )
@@ -280,8 +288,9 @@ def test_cli_extract_and_match(images, tmp_path, capsys):
     extract += ["--model", "sift", "--max-keypoints", "256"]
     try:
         rc = main(extract)
-        assert rc == 2  # the broken image is reported ...
-        assert "could not be read" in capsys.readouterr().err
+        assert rc == 1  # completed with a failure: the broken image is reported ...
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "1 of 5 image(s) failed" in err[0] and "broken.png" in err[0]
         with FeatureStore(out) as fs:  # ... and the good ones are stored
             assert len(fs) == 4 and "broken.png" not in fs
     finally:

@@ -134,7 +134,7 @@ def cmd_pose(args: argparse.Namespace) -> int:
             for s in sources:
                 res = pose.evaluate_sequence(
                     seq, s, args.mode, args.num_ref, args.num_db, r, ensemble, args.threshold,
-                    args.prefilter, args.prefilter_threshold,
+                    args.prefilter, args.prefilter_threshold, progress=True,
                 )  # fmt: skip
                 sm = res["summary"]
                 print(f"{seq.name} {s.label} {res['mode']}{' rot180' if r else ''}: {sm['pairs']} pairs, "

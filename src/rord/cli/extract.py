@@ -15,6 +15,7 @@ from rord.io.features import save_npz
 from rord.io.images import list_images, read_image
 from rord.pipelines.distributed import extract_distributed
 from rord.pipelines.store import extract_to_store, extractor_meta, set_threads
+from rord.types import PointSet
 
 
 def check_h5(path: str | None, flag: str) -> Path:
@@ -30,56 +31,110 @@ def cmd_extract(args: argparse.Namespace) -> int:
         return extract_store(args)
     if not args.inputs:
         raise RordError("no images given")
-    ex = get_extractor(args)
     out = Path(args.out)
+    targets = npz_targets(args.inputs, out)  # before anything is built or written
+    ex = get_extractor(args)
     out.mkdir(parents=True, exist_ok=True)
-    for path in tqdm(args.inputs, desc="extract", disable=len(args.inputs) < 2):
-        feats = ex.extract(read_image(path))
-        save_npz(out / f"{Path(path).stem}.npz", feats)
-        if len(feats) > 1:  # one file per head too, for tools that expect a single descriptor set
-            for name, f in feats.items():
-                save_npz(out / f"{Path(path).stem}.{name}.npz", f)
-    print(f"wrote {len(args.inputs)} feature file(s) to {out}")
+    n_points = 0
+    for path, target in tqdm(targets, desc="extract", disable=len(targets) < 2):
+        points = PointSet.from_heads(ex.extract(read_image(path)))
+        save_npz(target, points)
+        n_points += len(points)
+    print(
+        f"wrote {len(targets)} feature file(s) to {out} "
+        f"({n_points / len(targets):.0f} keypoints per image)"
+    )
     return 0
 
 
-def extract_store(args: argparse.Namespace) -> int:
-    """``rord extract --images DIR --out features.h5`` (resumes; Dask with --scheduler/--workers)."""
-    out = check_h5(args.out, "--out")
-    root, names = list_images(args.images, args.inputs)
+def npz_targets(inputs: list[str], out: Path) -> list[tuple[str, Path]]:
+    """(image, out/<stem>.npz) for each input; two inputs that would write one file (the same
+    stem, also differing only in case, as on case-insensitive file systems) are an error."""
+    seen: dict[str, str] = {}
+    targets = []
+    for path in inputs:
+        name = f"{Path(path).stem}.npz"
+        key = name.casefold()
+        if key in seen:
+            raise RordError(
+                f"{seen[key]} and {path} would both be written to {out / name}: give images with "
+                "distinct names, or use --images DIR --out features.h5 (keys are relative paths)"
+            )
+        seen[key] = path
+        targets.append((path, out / name))
+    return targets
+
+
+def report_failures(failed: dict[str, str], total: int, what: str, store: Path) -> int:
+    """The one-line summary of a batch run that completed with failures (exit 1), or 0."""
+    if not failed:
+        return 0
+    first = next(iter(sorted(failed)))
+    print(
+        f"rord: {len(failed)} of {total} {what} failed (recorded in {store}; --retry-failed "
+        f"tries them again), e.g. {failed[first]}",
+        file=sys.stderr,
+    )
+    return 1
+
+
+def extract_store(args: argparse.Namespace, out: Path | None = None) -> int:
+    """``rord extract --images DIR --out features.h5`` (resumes; Dask with --scheduler/--workers).
+
+    Exit 0, or 1 when some images failed (each recorded in the store with its reason)."""
+    out = out or check_h5(args.out, "--out")
+    root, names = list_images(args.images, getattr(args, "inputs", None))
     distributed = args.scheduler is not None or args.workers is not None
+    retry = bool(getattr(args, "retry_failed", False))
     t0 = time.perf_counter()
     if distributed:
         res = extract_distributed(
-            root, names, out, extractor_spec(args), args.fp16, args.scheduler, args.workers
+            root,
+            names,
+            out,
+            extractor_spec(args),
+            args.fp16,
+            args.scheduler,
+            args.workers,
+            retry_failed=retry,
         )
     else:
         set_threads()
         ex = get_extractor(args)
         meta = extractor_meta(ex, args.model, args.weights, args.fp16)
-        res = extract_to_store(ex, root, names, out, meta, show_progress=sys.stderr.isatty())
+        res = extract_to_store(ex, root, names, out, meta, retry_failed=retry)
     wall = time.perf_counter() - t0
     rate = res["new"] / res["seconds"] if res["seconds"] > 0 and res["new"] else 0.0
+    earlier = len(res["failed"]) - res["failed_now"]
     print(
-        f"{out}: {res['new']} image(s) extracted ({rate:.2f} img/s), {res['skipped']} already "
-        f"there, {wall:.1f} s"
+        f"{out}: {res['new']} image(s) extracted ({rate:.2f} img/s), "
+        f"{res['skipped'] - earlier} already there, "
+        + (f"{earlier} failed earlier, " if earlier else "")
+        + f"{wall:.1f} s"
     )
-    if res["errors"]:
-        raise RordError(
-            f"{len(res['errors'])} image(s) could not be read, e.g. "
-            f"{res['errors'][0]} (the others are in {out})"
-        )
-    return 0
+    failures = {n: f"{n}: {r}" if not r.startswith(n) else r for n, r in res["failed"].items()}
+    return report_failures(failures, len(names), "image(s)", out)
 
 
 def register_cli(sub: argparse._SubParsersAction) -> None:
     e = sub.add_parser(
-        "extract", help="extract features: one DIR/<stem>.npz per image, or an HDF5 store"
+        "extract",
+        help="extract features: one DIR/<stem>.npz per image, or an HDF5 store",
+        description="Extract features: one OUT/<stem>.npz per image (D2-Net layout, one keypoint "
+        "set with every head's descriptors; two images with the same stem are an error), or "
+        "with --images or an .h5 --out an HDF5 store in hloc's layout that resumes. Exit "
+        "status: 0 done, 1 completed but some images failed (each recorded in the store with "
+        "its reason; a one-line summary on stderr), 2 bad input.",
     )
     e.add_argument("inputs", nargs="*", help="image files")
     e.add_argument("--images", default=None, help="folder or text list of images (HDF5 store mode)")
     e.add_argument("--out", required=True, help="output folder for .npz, or features.h5")
     e.add_argument("--fp16", action="store_true", help="store descriptors as float16 (HDF5)")
+    e.add_argument(
+        "--retry-failed",
+        action="store_true",
+        help="HDF5 mode: extract again the images an earlier run recorded as failed",
+    )
     e.add_argument(
         "--scheduler", default=None, help="Dask scheduler address, or 'local' (HDF5 mode)"
     )

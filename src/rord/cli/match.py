@@ -4,8 +4,8 @@ pairs of a list from a feature store into an HDF5 match store."""
 from __future__ import annotations
 
 import argparse
-import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -16,22 +16,26 @@ from rord.cli.common import (
     get_extractor,
     report,
 )
-from rord.cli.extract import check_h5
+from rord.cli.extract import check_h5, extract_store, report_failures
 from rord.errors import RordError
 from rord.io.camera import check_depth_shape, read_camera, read_depth
+from rord.io.h5store import FeatureStore
 from rord.io.homography import load_homography
 from rord.io.images import read_image, write_image
-from rord.io.pairs import read_pairs
+from rord.io.pairs import read_pairs, read_positions, write_pairs
 from rord.ortho.rectify import rectify_rgbd
 from rord.pipelines.distributed import match_distributed
 from rord.pipelines.pair import match_images, match_ortho
+from rord.pipelines.pairs import by_radius, exhaustive, sequential
 from rord.pipelines.store import match_conf, match_to_store, set_threads
 from rord.viz import draw_matches, stack_panels
 
 
 def cmd_match(args: argparse.Namespace) -> int:
     if args.geometry is None:
-        args.geometry = "fundamental" if args.pairs else "homography"
+        args.geometry = "fundamental" if args.pairs or args.images else "homography"
+    if args.images:
+        return match_folder(args)
     if args.pairs:
         return match_store(args)
     if args.image0 is None or args.image1 is None:
@@ -126,10 +130,14 @@ def match_orthographic(args: argparse.Namespace, ensemble: dict) -> int:
     return 0
 
 
-def match_store(args: argparse.Namespace) -> int:
-    """``rord match --pairs pairs.txt --features features.h5 --out matches.h5``."""
-    features = check_h5(args.features, "--features")
-    out = check_h5(args.out, "--out")
+def match_store(
+    args: argparse.Namespace, features: Path | None = None, out: Path | None = None
+) -> int:
+    """``rord match --pairs pairs.txt --features features.h5 --out matches.h5``.
+
+    Exit 0, or 1 when some pairs failed (each recorded in the store with its reason)."""
+    features = features or check_h5(args.features, "--features")
+    out = out or check_h5(args.out, "--out")
     if out.resolve() == features.resolve():
         raise RordError("--out must differ from --features")
     pairs = read_pairs(args.pairs)
@@ -141,22 +149,77 @@ def match_store(args: argparse.Namespace) -> int:
             "rule": args.ensemble_rule,
         }
     )
+    retry = bool(getattr(args, "retry_failed", False))
     t0 = time.perf_counter()
     if args.scheduler is not None or args.workers is not None:
-        res = match_distributed(features, pairs, out, conf, args.scheduler, args.workers)
+        res = match_distributed(
+            features, pairs, out, conf, args.scheduler, args.workers, retry_failed=retry
+        )
     else:
         set_threads()
-        res = match_to_store(features, pairs, out, conf, show_progress=sys.stderr.isatty())
+        res = match_to_store(features, pairs, out, conf, retry_failed=retry)
     rate = res["new"] / res["seconds"] if res["seconds"] > 0 and res["new"] else 0.0
+    earlier = len(res["failed"]) - res["failed_now"]
     print(
-        f"{out}: {res['new']} pair(s) matched ({rate:.1f} pairs/s), {res['skipped']} already "
-        f"there, {time.perf_counter() - t0:.1f} s"
+        f"{out}: {res['new']} pair(s) matched ({rate:.1f} pairs/s), "
+        f"{res['skipped'] - earlier} already there, "
+        + (f"{earlier} failed earlier, " if earlier else "")
+        + f"{time.perf_counter() - t0:.1f} s"
     )
-    return 0
+    return report_failures(
+        res["failed"], res["new"] + res["skipped"] + res["failed_now"], "pair(s)", out
+    )
+
+
+PAIRS_MODES = ("exhaustive", "sequential", "radius")
+
+
+def match_folder(args: argparse.Namespace) -> int:
+    """``rord match --images DIR --out OUTDIR/``: OUTDIR/features.h5, pairs.txt and matches.h5,
+    as hloc's pipelines do; each stage resumes (``rord extract``, ``rord pairs``, ``rord match
+    --pairs`` run one after the other). Pairs are made from the images whose features exist."""
+    if args.image0 or args.image1 or args.pairs or args.features:
+        raise RordError("--images takes no image files, --pairs or --features (it makes them)")
+    if args.out is None:
+        raise RordError("--images needs --out OUTDIR (features.h5, pairs.txt, matches.h5 go there)")
+    outdir = Path(args.out)
+    if outdir.suffix in (".h5", ".hdf5", ".txt") or outdir.is_file():
+        raise RordError(f"--out must be a folder with --images, got {outdir}")
+    if args.pairs_mode == "radius" and (args.positions is None or args.radius is None):
+        raise RordError("--pairs-mode radius needs --positions FILE and --radius R")
+    if args.window < 1:
+        raise RordError(f"--window must be at least 1 (got {args.window})")
+    get_ensemble_conf(args)  # bad options fail before any work
+    features, pairs_txt, matches = (
+        outdir / "features.h5",
+        outdir / "pairs.txt",
+        outdir / "matches.h5",
+    )
+    outdir.mkdir(parents=True, exist_ok=True)
+    rc_extract = extract_store(args, features)
+    with FeatureStore(features) as fs:
+        names = fs.names()
+    if args.pairs_mode == "exhaustive":
+        pairs = exhaustive(names)
+    elif args.pairs_mode == "sequential":
+        pairs = sequential(names, args.window)
+    else:
+        pos = read_positions(args.positions, gps=args.gps)
+        pairs = by_radius(names, pos, args.radius, args.max_neighbours)
+    if not pairs:
+        raise RordError(f"no pairs from {len(names)} image(s) with --pairs-mode {args.pairs_mode}")
+    write_pairs(pairs_txt, pairs)
+    print(f"{pairs_txt}: {len(pairs)} pairs ({args.pairs_mode}) of {len(names)} images")
+    args.pairs = str(pairs_txt)
+    rc_match = match_store(args, features, matches)
+    return max(rc_extract, rc_match)
 
 
 def register_cli(sub: argparse._SubParsersAction) -> None:
-    m = sub.add_parser("match", help="match two images (or pairs from a feature store)")
+    m = sub.add_parser(
+        "match",
+        help="match two images, a folder (--images DIR --out OUTDIR/), or a pair list of a store",
+    )
     m.add_argument("image0", nargs="?")
     m.add_argument("image1", nargs="?")
     add_model_args(m)
@@ -181,11 +244,36 @@ def register_cli(sub: argparse._SubParsersAction) -> None:
     m.add_argument(
         "--ortho-size", type=int, default=400, help="size of the orthographic views (px)"
     )
-    m.add_argument("--pairs", default=None, help="pair list (store mode)")
-    m.add_argument("--features", default=None, help="features.h5 (store mode)")
-    m.add_argument("--out", default=None, help="matches.h5 (store mode)")
-    m.add_argument(
+    st = m.add_argument_group(
+        "many images",
+        "--images DIR --out OUTDIR/ writes OUTDIR/features.h5, pairs.txt and matches.h5 (each "
+        "resumes); --pairs --features --out matches.h5 matches a pair list from a feature store. "
+        "Exit status 1: completed, but some images or pairs failed (recorded in the store with "
+        "their reasons, summarised in one line on stderr; --retry-failed tries them again).",
+    )
+    st.add_argument("--images", default=None, help="image folder or text list (folder pipeline)")
+    st.add_argument(
+        "--pairs-mode",
+        choices=PAIRS_MODES,
+        default="exhaustive",
+        help="--images: which pairs to match (default exhaustive)",
+    )
+    st.add_argument("--window", type=int, default=5, help="sequential: images after each one")
+    st.add_argument("--positions", default=None, help="radius: file of 'name x y z' or poses")
+    st.add_argument("--gps", action="store_true", help="radius: positions are 'name lat lon [alt]'")
+    st.add_argument("--radius", type=float, default=None, help="radius: distance (m or pose unit)")
+    st.add_argument("--max-neighbours", type=int, default=None, help="radius: keep the k nearest")
+    st.add_argument("--fp16", action="store_true", help="--images: float16 descriptors")
+    st.add_argument("--pairs", default=None, help="pair list (store mode)")
+    st.add_argument("--features", default=None, help="features.h5 (store mode)")
+    st.add_argument("--out", default=None, help="matches.h5 (store mode), or OUTDIR with --images")
+    st.add_argument(
+        "--retry-failed",
+        action="store_true",
+        help="try again the images / pairs an earlier run recorded as failed",
+    )
+    st.add_argument(
         "--scheduler", default=None, help="Dask scheduler address, or 'local' (store mode)"
     )
-    m.add_argument("--workers", type=int, default=None)
+    st.add_argument("--workers", type=int, default=None, help="number of Dask workers (local)")
     m.set_defaults(func=cmd_match)

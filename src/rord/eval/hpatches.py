@@ -18,7 +18,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
 from rord.conf import atomic_write_bytes, atomic_write_json
 from rord.errors import RordError
@@ -28,6 +27,8 @@ from rord.geometry.homography import corner_error, rotation_homography, warp_poi
 from rord.io.homography import format_homography, read_homography
 from rord.io.images import IMAGE_EXTS, read_image, write_image
 from rord.matching import match_heads, verify
+from rord.progress import track
+from rord.types import PointSet
 
 THRESHOLDS = list(range(1, 11))  # px, the D2-Net / RoRD MMA curves
 
@@ -186,7 +187,9 @@ def pair_accuracy(dist: np.ndarray, thresholds=THRESHOLDS) -> list[float]:
 
 
 def _n_feats(f: dict) -> int:
-    return int(sum(len(v) for v in f.values()))
+    """Keypoints of an image: its distinct points (heads and views that describe the same point
+    count it once)."""
+    return len(PointSet.from_heads(f))
 
 
 def _image_size(f: dict, path: Path) -> tuple[int, int]:
@@ -211,7 +214,7 @@ def evaluate(
     pairs = []
     n_feats: dict[str, int] = {}
     todo = [(s, t) for s in seqs for t in s.targets]
-    for seq, (k, path, H) in tqdm(todo, desc=source.label, disable=not progress):
+    for seq, (k, path, H) in track(todo, f"hpatches {source.label}", "pairs", progress):
         f0 = source.features(seq.ref, f"{seq.name}/{seq.ref.name}")
         f1 = source.features(path, f"{seq.name}/{path.name}")
         n_feats[str(seq.ref)] = _n_feats(f0)

@@ -39,6 +39,7 @@ from rord.io.camera import read_depth
 from rord.io.images import read_image
 from rord.matching import match_heads, verify
 from rord.pipelines.rgbd import rigid_from_matches
+from rord.progress import track
 
 FLIP = np.diag([-1.0, -1.0, 1.0, 1.0])  # camera turned 180° about its optical axis
 
@@ -262,6 +263,7 @@ def evaluate_sequence(
     threshold: float | None = None,
     prefilter: str = "auto",
     prefilter_threshold: float = 3.0,
+    progress: bool = False,
 ) -> dict:
     """The protocol on one sequence for one method: per-pair records and their summary.
 
@@ -284,7 +286,7 @@ def evaluate_sequence(
         estimate_pair(
             seq, i, j, source, mode, match_conf, threshold, prefilter, prefilter_threshold
         )
-        for i, j in pairs
+        for i, j in track(pairs, f"pose {seq.name} {source.label}", "pairs", progress)
     ]
     return {
         "sequence": seq.name, "format": seq.fmt, "method": source.label, "backend": source.backend,

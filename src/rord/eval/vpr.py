@@ -22,7 +22,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
 from rord.conf import atomic_write_bytes, atomic_write_json
 from rord.errors import RordError
@@ -31,6 +30,7 @@ from rord.eval.sources import FeatureSource
 from rord.io.homography import load_homography
 from rord.io.images import IMAGE_EXTS, read_image, to_rgb_uint8
 from rord.matching import match_heads, verify
+from rord.progress import track
 
 # pattern of the sensor's top-left 2×2 block → OpenCV code (OpenCV names the pattern one
 # pixel further in, hence the apparent mismatch)
@@ -196,7 +196,7 @@ def evaluate(
 
     recs = []
     try:
-        for q in tqdm(queries, desc=f"vpr {source.label}", disable=not progress):
+        for q in track(queries, f"vpr {source.label}", "queries", progress):
             d_prior = np.linalg.norm(dpos - q.position, axis=1)
             cand = np.flatnonzero(d_prior <= radius)
             fq = feats(q, qview)

@@ -100,7 +100,10 @@ class DenseExtractor:
         "multiscale": False,
         "scales": [0.5, 1.0, 2.0],
         "edge_threshold": 5.0,
-        "max_keypoints": None,  # top-k by score per head
+        # at most this many keypoints per image: with D2 detection each of the ``point_sets``
+        # separately detected sets (heads, and views added by RotatedViews) keeps its best
+        # max_keypoints // point_sets; the DoG detector finds max_keypoints points for all heads
+        "max_keypoints": None,
         "device": "auto",
         "precision": "auto",  # 'fp32' | 'bf16' | 'fp16' | 'auto' (bf16 on CPU, fp16 on GPU)
         "preprocessing": None,  # default: the network's own
@@ -129,6 +132,8 @@ class DenseExtractor:
             if self.cast is not None:
                 self.net = self.net.to(self.cast)
         self.point_heads = _point_heads(self.net, self.heads)
+        # sets sharing the keypoint budget under D2 detection (RotatedViews/PairExtractor raise it)
+        self.point_sets = len(self.heads)
         self.timings: dict[str, float] = {}
 
     # -- network -------------------------------------------------------------------------
@@ -285,6 +290,8 @@ class DenseExtractor:
         return kp.cpu(), score.cpu(), desc.cpu()
 
     def _assemble(self, per_head: dict[str, list], size: tuple[int, int]) -> dict[str, Features]:
+        cap = self.conf["max_keypoints"]
+        per_set = max(1, cap // max(1, self.point_sets)) if cap else None
         out = {}
         for name, parts in per_head.items():
             if parts:
@@ -294,7 +301,7 @@ class DenseExtractor:
             else:
                 dim = getattr(self.net, "descriptor_dim", 0)
                 kp, sc, de = np.zeros((0, 3)), np.zeros(0), np.zeros((0, dim))
-            out[name] = Features(kp, sc, de, size, self.group).top_k(self.conf["max_keypoints"])
+            out[name] = Features(kp, sc, de, size, self.group).top_k(per_set)
         return out
 
     @property

@@ -33,6 +33,8 @@ class RotatedViews:
         self.crop = crop
         self.shared = getattr(base, "conf", {}).get("detector") == "dog"
         self.heads = list(base.heads) + [f"{h}@{int(a)}" for a in self.angles for h in base.heads]
+        if not self.shared and hasattr(base, "point_sets"):  # each view detects its own points:
+            base.point_sets = len(self.heads)  # they share the image's keypoint budget
         self.timings: dict[str, float] = {}
 
     def _view(self, angle: float, w: int, h: int) -> tuple[np.ndarray, tuple[int, int]]:

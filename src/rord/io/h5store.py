@@ -4,14 +4,20 @@ The pipelines that fill them (single process or Dask) are ``rord.pipelines.store
 ``rord.pipelines.distributed``.
 
 features.h5, one group per image name (its path relative to the image folder; '/' makes nested
-groups, as in hloc):
+groups, as in hloc). Every distinct keypoint is stored once (``rord.types.PointSet``), so
+keypoint indices map one-to-one onto hloc's and COLMAP's:
     keypoints    N×2 float32   x right, y down, in pixels of the original image
     scales       N   float32   rord's third keypoint column (hloc ignores it)
     scores       N   float32
-    descriptors  D×N float32 (float16 with --fp16), L2-normalised columns, as hloc stores them
+    descriptors  D×N float32 (float16 with --fp16), L2-normalised columns, as hloc stores them:
+                               the first head's (zero columns for keypoints it does not describe)
     image_size   2   int32     (width, height)
-    heads        N   int8      only for models with several heads: which head found each keypoint;
-                               the head names are the file attribute ``heads`` (e.g. vanilla, rord)
+  only for models with several heads or views (their names, in order: the file attribute
+  ``heads``, e.g. vanilla, rord, vanilla@45, rord@45):
+    index.<name>        K int32      the keypoints set <name> describes, in its row order
+    descriptors.<name>  D×K          that set's descriptors (every set but the first)
+  The default model's heads and views describe the same DoG points (its 45° views only the K < N
+  inside the turned, cropped canvas); with D2 detection each set finds its own points.
 Keypoint convention: the centre of the top-left pixel is (0, 0), the OpenCV / rord / hloc-h5
 convention. COLMAP puts it at (0.5, 0.5); hloc adds 0.5 when it imports into COLMAP and so does
 ``rord.pipelines.colmap``. The convention is also written to the file attribute ``keypoint_origin``.
@@ -21,6 +27,17 @@ matches.h5, one group ``name0/name1`` per pair (names with '/' replaced by '-', 
 ``matching_scores0`` (N0 float32, cosine similarity of the matched descriptors, 0 elsewhere).
 With geometric verification only the inliers are kept; attributes ``num_matches`` (before
 verification), ``num_inliers`` and ``geometry``, and a ``model`` dataset when one was estimated.
+A matcher may add its own per-pair datasets and attributes (``write_match``: ``res["datasets"]``,
+``res["attrs"]``).
+
+Both files carry the attribute ``rord_meta``: JSON of everything that decides their content (the
+extractor's resolved options, each weights file's SHA-256 and the parameters' hash; the
+matcher's ensemble and verification options). A run resumes a store only with the same; else it
+stops with a one-line error naming the first differences.
+
+Failures: an image (or pair) that could not be processed is recorded with its reason in the
+group ``.rord_failed`` (attributes only, no datasets, so hloc's readers never see it; no image
+name starts with '.'), and not retried by a resumed run unless asked (``--retry-failed``).
 
 Crash safety: results are written in small *parts* (``out.parts/*.h5``), each built under a
 temporary name and renamed into place once complete, so a part is either whole or absent. The
@@ -48,10 +65,13 @@ import h5py
 import numpy as np
 
 from rord.errors import RordError
-from rord.types import Features, concat_heads
+from rord.types import Features, PointSet
 
 KEYPOINT_ORIGIN = "pixel-centre-at-integer (OpenCV/hloc-h5); COLMAP = this + 0.5"
 LEAF = {"features": "keypoints", "matches": "matches0"}
+FAILED = ".rord_failed"  # group of attributes: JSON lists of [item, reason]
+_FAILED_CHUNK = 32_000  # bytes of JSON per attribute (HDF5 attributes stay below 64 KiB)
+_REASON_CHARS = 300
 
 
 def names_to_pair(name0: str, name1: str) -> str:
@@ -61,41 +81,104 @@ def names_to_pair(name0: str, name1: str) -> str:
 
 # -- reading and writing one image's features --------------------------------------------------
 def write_features(
-    f: h5py.Group, name: str, feats: dict[str, Features], fp16: bool = False
+    f: h5py.Group, name: str, feats: dict[str, Features] | PointSet, fp16: bool = False
 ) -> None:
-    """One image's features (all heads) as an hloc group under ``f``."""
-    allf, head = concat_heads(feats)
-    if len(allf) and allf.descriptors.shape[1] == 0:
+    """One image's features (all heads and views, over one keypoint set) as an hloc group."""
+    ps = feats if isinstance(feats, PointSet) else PointSet.from_heads(feats)
+    names = ps.names
+    dims = {d.shape[1] for d in ps.descriptors.values() if len(d)}
+    if len(dims) > 1:
         raise RordError("the heads' descriptors differ in size; they cannot share one store")
+    dtype = np.float16 if fp16 else np.float32
     g = f.create_group(name)
-    g.create_dataset("keypoints", data=allf.keypoints[:, :2].astype(np.float32))
-    g.create_dataset("scales", data=allf.keypoints[:, 2].astype(np.float32))
-    g.create_dataset("scores", data=allf.scores.astype(np.float32))
-    desc = allf.descriptors.T.astype(np.float16 if fp16 else np.float32)
-    d = g.create_dataset("descriptors", data=np.ascontiguousarray(desc))
-    group = int(getattr(allf, "group", 1))
-    if group != 1:  # rows are C×group (cyclic orientation axis of equivariant nets)
-        d.attrs["group"] = group
-    g.create_dataset("image_size", data=np.asarray(allf.image_size, np.int32))
-    if len(feats) > 1:
-        g.create_dataset("heads", data=head.astype(np.int8))
+    g.create_dataset("keypoints", data=ps.keypoints[:, :2].astype(np.float32))
+    g.create_dataset("scales", data=ps.keypoints[:, 2].astype(np.float32))
+    g.create_dataset("scores", data=ps.scores.astype(np.float32))
+    first = ps.features()
+    d = g.create_dataset(
+        "descriptors", data=np.ascontiguousarray(first.descriptors.T.astype(dtype))
+    )
+    if first.group != 1:  # rows are C×group (cyclic orientation axis of equivariant nets)
+        d.attrs["group"] = first.group
+    g.create_dataset("image_size", data=np.asarray(ps.image_size, np.int32))
+    if len(names) > 1:
+        for i, n in enumerate(names):
+            g.create_dataset(f"index.{n}", data=ps.index[n].astype(np.int32))
+            if i == 0:
+                continue
+            dn = g.create_dataset(
+                f"descriptors.{n}", data=np.ascontiguousarray(ps.descriptors[n].T.astype(dtype))
+            )
+            if ps.groups[n] != 1:
+                dn.attrs["group"] = ps.groups[n]
+
+
+def _dataset(g: h5py.Group, key: str, where: str) -> np.ndarray:
+    obj = g.get(key)
+    if not isinstance(obj, h5py.Dataset):
+        raise RordError(f"{where}: no '{key}' dataset")
+    value = obj[()]
+    if not isinstance(value, np.ndarray) or not np.issubdtype(value.dtype, np.number):
+        raise RordError(f"{where}: '{key}' is not a numeric array")
+    return value
+
+
+def _shape(value: np.ndarray, shape: tuple, key: str, where: str) -> np.ndarray:
+    """``value`` when its shape matches ``shape`` (None: any size), else a one-line error."""
+    ok = value.ndim == len(shape) and all(s is None or s == v for s, v in zip(shape, value.shape))
+    if not ok:
+        want = "×".join("?" if s is None else str(s) for s in shape)
+        raise RordError(f"{where}: '{key}' has shape {value.shape}, expected {want}")
+    return value
+
+
+def read_points(g: h5py.Group, head_names: Sequence[str], where: str = "") -> PointSet:
+    """An image group back as a ``PointSet`` (float32 descriptors), shapes checked."""
+    where = where or g.name
+    kp = _shape(_dataset(g, "keypoints", where), (None, 2), "keypoints", where)
+    n = len(kp)
+    sc = (
+        _shape(_dataset(g, "scales", where), (n,), "scales", where)
+        if "scales" in g
+        else np.ones(n, np.float32)
+    )
+    kp3 = np.concatenate([kp.astype(np.float32), sc.astype(np.float32)[:, None]], 1)
+    scores = _shape(_dataset(g, "scores", where), (n,), "scores", where).astype(np.float32)
+    desc = _shape(_dataset(g, "descriptors", where), (None, n), "descriptors", where)
+    desc = desc.astype(np.float32).T
+    size = tuple(
+        int(v) for v in _shape(_dataset(g, "image_size", where), (2,), "image_size", where)
+    )
+    group = int(g["descriptors"].attrs.get("group", 1))
+    names = list(head_names) or ["default"]
+    if len(names) == 1:
+        return PointSet.from_heads({names[0]: Features(kp3, scores, desc, size, group)})
+    if "heads" in g:  # the earlier layout: the sets' rows concatenated, ``heads`` per row
+        head = _shape(_dataset(g, "heads", where), (n,), "heads", where)
+        allf = Features(kp3, scores, desc, size, group)
+        return PointSet.from_heads(
+            {h: allf.subset(np.flatnonzero(head == i)) for i, h in enumerate(names)}
+        )
+    index, descs, groups = {}, {}, {}
+    for i, h in enumerate(names):
+        idx = _shape(_dataset(g, f"index.{h}", where), (None,), f"index.{h}", where)
+        idx = idx.astype(np.int64)
+        if len(idx) and (idx.min() < 0 or idx.max() >= n):
+            raise RordError(f"{where}: 'index.{h}' does not index the {n} keypoints")
+        index[h] = idx
+        if i == 0:
+            descs[h], groups[h] = desc[idx], group
+            continue
+        key = f"descriptors.{h}"
+        dh = _shape(_dataset(g, key, where), (desc.shape[1], len(idx)), key, where)
+        descs[h] = dh.astype(np.float32).T
+        groups[h] = int(g[key].attrs.get("group", 1))
+    return PointSet(kp3, scores, size, index, descs, groups)
 
 
 def read_features(g: h5py.Group, head_names: Sequence[str]) -> dict[str, Features]:
     """An image group back as ``{head: Features}`` (float32 descriptors), in head order."""
-    kp = g["keypoints"][()].astype(np.float32)
-    sc = g["scales"][()] if "scales" in g else np.ones(len(kp), np.float32)
-    kp3 = np.concatenate([kp, sc.astype(np.float32)[:, None]], 1)
-    scores = g["scores"][()].astype(np.float32)
-    dset = g["descriptors"]
-    desc = dset[()].astype(np.float32).T
-    size = tuple(int(v) for v in g["image_size"][()])
-    group = int(dset.attrs.get("group", 1))
-    allf = Features(kp3, scores, desc, size, **({"group": group} if group != 1 else {}))
-    if len(head_names) <= 1:
-        return {head_names[0] if head_names else "default": allf}
-    head = g["heads"][()]
-    return {h: allf.subset(np.flatnonzero(head == i)) for i, h in enumerate(head_names)}
+    return read_points(g, head_names).to_heads()
 
 
 class FeatureStore:
@@ -109,11 +192,18 @@ class FeatureStore:
             self.file = h5py.File(self.path, "r")
         except OSError as e:
             raise RordError(f"cannot open feature store {self.path}: {e}") from None
-        self.meta = _read_meta(self.file)
+        try:
+            self.meta = _read_meta(self.file, self.path)
+        except RordError:
+            self.file.close()
+            raise
         if self.meta.get("kind", "features") != "features":
             self.file.close()
             raise RordError(f"{self.path} is not a feature store")
         heads = self.file.attrs.get("heads")
+        if heads is not None and (np.ndim(heads) != 1 or len(heads) == 0):
+            self.file.close()
+            raise RordError(f"{self.path}: its 'heads' attribute is not a list of head names")
         self.head_names = [str(h) for h in heads] if heads is not None else ["default"]
         self._names: list[str] | None = None
 
@@ -129,9 +219,12 @@ class FeatureStore:
         return len(self.names())
 
     def read(self, name: str) -> dict[str, Features]:
+        return self.read_points(name).to_heads()
+
+    def read_points(self, name: str) -> PointSet:
         if name not in self:
             raise RordError(f"image '{name}' is not in {self.path}")
-        return read_features(self.file[name], self.head_names)
+        return read_points(self.file[name], self.head_names, f"{self.path}: image '{name}'")
 
     def close(self) -> None:
         self.file.close()
@@ -145,14 +238,23 @@ class FeatureStore:
 
 def read_matches(path: str | Path, name0: str, name1: str) -> tuple[np.ndarray, np.ndarray]:
     """(K×2 keypoint indices, K scores) of a pair, in either order, as hloc's get_matches."""
-    with h5py.File(path, "r") as f:
+    try:
+        f = h5py.File(path, "r")
+    except OSError as e:
+        raise RordError(f"cannot open match store {path}: {e}") from None
+    with f:
         key, rev = names_to_pair(name0, name1), False
         if key not in f:
             key, rev = names_to_pair(name1, name0), True
             if key not in f:
                 raise RordError(f"pair ({name0}, {name1}) is not in {path}")
-        m0 = f[key]["matches0"][()]
-        sc = f[key]["matching_scores0"][()]
+        where = f"{path}: pair '{key}'"
+        m0 = _shape(_dataset(f[key], "matches0", where), (None,), "matches0", where)
+        sc = _shape(
+            _dataset(f[key], "matching_scores0", where), (len(m0),), "matching_scores0", where
+        )
+    if not np.issubdtype(m0.dtype, np.integer):
+        raise RordError(f"{path}: pair '{key}': 'matches0' is not an integer array")
     idx = np.flatnonzero(m0 >= 0)
     m = np.stack([idx, m0[idx]], -1)
     return (m[:, ::-1] if rev else m), sc[idx]
@@ -172,9 +274,56 @@ def list_items(f: h5py.Group, kind: str) -> list[str]:
     return out
 
 
-def _read_meta(f: h5py.Group) -> dict:
+def _read_meta(f: h5py.Group, where: str | Path | None = None) -> dict:
     raw = f.attrs.get("rord_meta")
-    return json.loads(raw) if raw is not None else {}
+    if raw is None:
+        return {}
+    try:
+        meta = json.loads(raw.decode() if isinstance(raw, bytes) else raw)
+    except (TypeError, ValueError, UnicodeDecodeError):
+        meta = None
+    if not isinstance(meta, dict):
+        raise RordError(
+            f"{where or f.filename}: its rord_meta attribute is not rord's JSON (a damaged or "
+            "foreign file); use a new --out"
+        )
+    return meta
+
+
+def read_failed(f: h5py.Group) -> dict[str, str]:
+    """The failures recorded in a store or part: {item: reason}."""
+    g = f.get(FAILED)
+    out: dict[str, str] = {}
+    if not isinstance(g, h5py.Group):
+        return out
+    for k in sorted(g.attrs):
+        try:
+            raw = g.attrs[k]
+            rows = json.loads(raw.decode() if isinstance(raw, bytes) else raw)
+            out.update({str(n): str(r) for n, r in rows})
+        except (TypeError, ValueError, UnicodeDecodeError):
+            raise RordError(f"{f.file.filename}: damaged failure record ({FAILED}/{k})") from None
+    return out
+
+
+def write_failed(f: h5py.Group, failed: dict[str, str]) -> None:
+    """Replace the failure record by ``failed`` (sorted, in attribute chunks below 64 KiB)."""
+    if FAILED in f:
+        del f[FAILED]
+    if not failed:
+        return
+    g = f.create_group(FAILED)
+    chunk: list[list[str]] = []
+    size, k = 0, 0
+    for name in sorted(failed):
+        row = [name, str(failed[name])[:_REASON_CHARS]]
+        n = len(json.dumps(row).encode())
+        if chunk and size + n > _FAILED_CHUNK:
+            g.attrs[f"{k:06d}"] = json.dumps(chunk)
+            chunk, size, k = [], 0, k + 1
+        chunk.append(row)
+        size += n
+    g.attrs[f"{k:06d}"] = json.dumps(chunk)
 
 
 def _write_meta(f: h5py.File, meta: dict) -> None:
@@ -211,8 +360,16 @@ def _fsync_dir(path: Path) -> None:
             os.close(fd)
 
 
-def write_part(directory: Path, name: str, meta: dict, fill: Callable[[h5py.File], None]) -> Path:
-    """Build a part under a temporary name, fsync it, then rename it into place (all or nothing)."""
+def write_part(
+    directory: Path,
+    name: str,
+    meta: dict,
+    fill: Callable[[h5py.File], None],
+    failed: dict[str, str] | None = None,
+) -> Path:
+    """Build a part under a temporary name, fsync it, then rename it into place (all or nothing).
+
+    ``failed``: items of this part that could not be processed, with their reasons."""
     directory.mkdir(parents=True, exist_ok=True)
     final = directory / name
     tmp = directory / f".{name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp"
@@ -220,6 +377,7 @@ def write_part(directory: Path, name: str, meta: dict, fill: Callable[[h5py.File
         with h5py.File(tmp, "w") as f:
             _write_meta(f, meta)
             fill(f)
+            write_failed(f, failed or {})
         _fsync_path(tmp)
         os.replace(tmp, final)
         _fsync_dir(directory)
@@ -257,13 +415,21 @@ def store_lock(out: str | Path) -> Iterator[None]:
 
 def scan_done(out: Path, meta: dict) -> set[str]:
     """Items already in ``out`` or in its whole parts; options must match the earlier run's."""
+    return scan(out, meta)[0]
+
+
+def scan(out: Path, meta: dict) -> tuple[set[str], dict[str, str]]:
+    """(items done, {item: reason} of items that failed) in ``out`` and its whole parts; the
+    options must match the earlier run's. An item done in one place is not a failure."""
     kind = meta["kind"]
     done: set[str] = set()
+    failed: dict[str, str] = {}
     if out.exists():
         try:
             with h5py.File(out, "r") as f:
-                _check_meta(_read_meta(f), meta, out)
+                _check_meta(_read_meta(f, out), meta, out)
                 done.update(list_items(f, kind))
+                failed.update(read_failed(f))
         except OSError as e:
             raise RordError(f"cannot open existing {out} to resume ({e}); remove it") from None
     pd = parts_dir(out)
@@ -271,22 +437,72 @@ def scan_done(out: Path, meta: dict) -> set[str]:
         for p in sorted(pd.glob("*.h5")):
             try:
                 with h5py.File(p, "r") as f:
-                    _check_meta(_read_meta(f), meta, out)
+                    _check_meta(_read_meta(f, p), meta, out)
                     done.update(list_items(f, kind))
+                    failed.update(read_failed(f))
             except OSError:  # cannot happen to a renamed part, unless the disk lost it
                 print(f"warning: unreadable part {p} removed; its work is redone", file=sys.stderr)
                 p.unlink()
-    return done
+    return done, {k: v for k, v in failed.items() if k not in done}
+
+
+def _flatten(obj: Any, path: str = "") -> dict[str, Any]:
+    if isinstance(obj, dict):
+        out: dict[str, Any] = {}
+        for k in sorted(obj):
+            out.update(_flatten(obj[k], f"{path}.{k}" if path else str(k)))
+        return out or {path: {}}
+    if path.rsplit(".", 1)[-1] == "weights":  # files are shown whole: name (sha256 …)
+        return {path: obj}
+    if isinstance(obj, list) and any(isinstance(v, (dict, list)) for v in obj):
+        out = {}
+        for i, v in enumerate(obj):
+            out.update(_flatten(v, f"{path}[{i}]"))
+        return out or {path: []}
+    return {path: obj}
+
+
+def _show(v: Any) -> str:
+    if v is None:
+        return "none"
+    if isinstance(v, list) and v and all(isinstance(w, dict) and "sha256" in w for w in v):
+        return " + ".join(f"{w.get('file')} (sha256 {str(w['sha256'])[:12]}…)" for w in v)
+    if isinstance(v, str) and len(v) > 16 and all(c in "0123456789abcdef" for c in v):
+        return v[:12] + "…"  # a hash
+    return json.dumps(v) if not isinstance(v, str) else v
+
+
+def meta_difference(found: dict, meta: dict, limit: int = 3) -> str | None:
+    """'max_keypoints=100, this run has 2048' for the first differing options, or None."""
+    a, b = _flatten(found), _flatten(json.loads(json.dumps(meta)))
+    keys = [
+        k
+        for k in sorted(set(a) | set(b), key=lambda k: (k.count("."), k))
+        if a.get(k, "∅") != b.get(k, "∅")
+    ]
+    if not keys:
+        return None
+    if "weights" in keys:  # other files: that the parameters differ too says nothing more
+        keys = [k for k in keys if k != "parameters_sha256"]
+    last = [k.rsplit(".", 1)[-1] for k in keys]
+
+    def label(k: str, short: str) -> str:
+        return short if last.count(short) == 1 and "[" not in short else k
+
+    shown = keys[:limit]
+    was = ", ".join(f"{label(k, s)}={_show(a.get(k))}" for k, s in zip(shown, last))
+    now = ", ".join(
+        (_show(b.get(k)) if len(shown) == 1 else f"{label(k, s)}={_show(b.get(k))}")
+        for k, s in zip(shown, last)
+    )
+    more = f" (and {len(keys) - limit} more)" if len(keys) > limit else ""
+    return f"was written with {was}{more}, this run has {now}"
 
 
 def _check_meta(found: dict, meta: dict, out: Path) -> None:
-    if json.dumps(found, sort_keys=True) != json.dumps(meta, sort_keys=True):
-        meta = json.loads(json.dumps(meta))
-        diff = sorted(k for k in set(found) | set(meta) if found.get(k) != meta.get(k))
-        raise RordError(
-            f"{out} (or {parts_dir(out).name}) was written with other options ({', '.join(diff)}); "
-            "use the same options or another --out"
-        )
+    diff = meta_difference(found, meta)
+    if diff is not None:
+        raise RordError(f"{out.name} {diff}; use a new --out or the same options")
 
 
 def merge_parts(out: Path, meta: dict) -> int:
@@ -314,10 +530,12 @@ def merge_parts(out: Path, meta: dict) -> int:
             _write_meta(dst, meta)
             have = set()
         with dst:
+            failed = read_failed(dst)
             source: dict[str, Path] = {}
             for p in parts:
                 with h5py.File(p, "r") as f:
-                    _check_meta(_read_meta(f), meta, out)
+                    _check_meta(_read_meta(f, p), meta, out)
+                    failed.update(read_failed(f))
                     for item in list_items(f, kind):
                         if item not in have and item not in source:
                             source[item] = p
@@ -333,6 +551,10 @@ def merge_parts(out: Path, meta: dict) -> int:
             finally:
                 if cur is not None:
                     cur.close()
+            done = have | set(source)
+            failed = {k: v for k, v in failed.items() if k not in done}
+            if failed or FAILED in dst:
+                write_failed(dst, failed)
         _fsync_path(tmp)
         os.replace(tmp, out)
         _fsync_dir(out.parent)
@@ -371,6 +593,9 @@ def _cleanup_parts(pd: Path) -> None:
 
 
 def write_match(f: h5py.Group, key: str, res: dict, geometry: str) -> None:
+    """One pair's group: ``matches0``, ``matching_scores0``, the counts, the model, and whatever
+    per-pair ``res["datasets"]`` (name → array) and ``res["attrs"]`` (name → value) a matcher
+    adds (e.g. an estimated rotation)."""
     g = f.create_group(key)
     g.create_dataset("matches0", data=res["matches0"])
     g.create_dataset("matching_scores0", data=res["matching_scores0"])
@@ -379,3 +604,7 @@ def write_match(f: h5py.Group, key: str, res: dict, geometry: str) -> None:
     g.attrs["geometry"] = geometry
     if res["model"] is not None:
         g.create_dataset("model", data=np.asarray(res["model"], np.float64))
+    for k, v in (res.get("datasets") or {}).items():
+        g.create_dataset(k, data=np.asarray(v))
+    for k, v in (res.get("attrs") or {}).items():
+        g.attrs[k] = v

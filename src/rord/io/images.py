@@ -13,6 +13,7 @@ import numpy as np
 
 from rord.conf import atomic_write_bytes
 from rord.errors import RordError
+from rord.io.text import read_lines
 
 # every file suffix rord treats as an image (folders, lists, datasets)
 IMAGE_EXTS = frozenset(
@@ -134,7 +135,7 @@ def list_images(
                 raise RordError(f"no images ({', '.join(sorted(IMAGE_EXTS))}) found in {src}")
         elif src.is_file():
             base = src.absolute().parent
-            lines = [ln.strip() for ln in src.read_text().splitlines()]
+            lines = [ln.strip() for ln in read_lines(src, "image list")]
             paths = [base / ln for ln in lines if ln and not ln.startswith("#")]
             if not paths:
                 raise RordError(f"image list {src} is empty")

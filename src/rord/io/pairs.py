@@ -10,6 +10,7 @@ import numpy as np
 
 from rord.conf import atomic_write_bytes
 from rord.errors import RordError
+from rord.io.text import read_lines
 
 Pair = tuple[str, str]
 EARTH_RADIUS_M = 6378137.0  # WGS84 equatorial radius
@@ -24,10 +25,8 @@ def read_positions(path: str | Path, gps: bool = False) -> dict[str, np.ndarray]
     mean position (equirectangular; exact enough within a few km, which is what a radius needs).
     """
     p = Path(path)
-    if not p.is_file():
-        raise RordError(f"positions file not found: {p}")
     out: dict[str, list[float]] = {}
-    for lineno, line in enumerate(p.read_text().splitlines(), 1):
+    for lineno, line in enumerate(read_lines(p, "positions file"), 1):
         tok = line.split()
         if not tok or tok[0].startswith("#"):
             continue
@@ -67,10 +66,8 @@ def read_positions(path: str | Path, gps: bool = False) -> dict[str, np.ndarray]
 def read_pairs(path: str | Path) -> list[Pair]:
     """hloc/SuperGlue pair list: the first two tokens of each line (extra columns are ignored)."""
     p = Path(path)
-    if not p.is_file():
-        raise RordError(f"pair list not found: {p}")
     pairs = []
-    for lineno, line in enumerate(p.read_text().splitlines(), 1):
+    for lineno, line in enumerate(read_lines(p, "pair list"), 1):
         tok = line.split()
         if not tok or tok[0].startswith("#"):
             continue

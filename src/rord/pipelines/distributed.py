@@ -35,7 +35,8 @@ from rord.io.h5store import (
     names_to_pair,
     part_name,
     parts_dir,
-    scan_done,
+    read_failed,
+    scan,
     store_lock,
 )
 from rord.pipelines.store import (
@@ -119,12 +120,13 @@ def meta_task(spec: dict, fp16: bool) -> dict:
     return extractor_meta(_extractor(spec), spec["model"], spec["weights"], fp16)
 
 
-def _items_of_part(out: Path, part: str, kind: str) -> set[str] | None:
+def _items_of_part(out: Path, part: str, kind: str) -> tuple[set[str], dict[str, str]] | None:
+    """(items, failures) of a shard's part when an earlier attempt wrote it, else None."""
     path = parts_dir(out) / part
     if not path.exists():
         return None
     with h5py.File(path, "r") as f:
-        return set(list_items(f, kind))
+        return set(list_items(f, kind)), read_failed(f)
 
 
 def _check_merged(added: int, results: list[dict], out: Path) -> None:
@@ -140,31 +142,28 @@ def extract_task(task: dict) -> dict:
     """Extract one shard into its own part; a no-op when that part already exists (a rerun)."""
     out = Path(task["out"])
     t0 = time.perf_counter()
-    done = _items_of_part(out, task["part"], "features")
-    if done is not None:  # an earlier attempt finished; its worker died before it reported
-        missing = [
-            f"{n}: not extracted (an earlier attempt failed on it)"
-            for n in task["names"]
-            if n not in done
-        ]
-        return {"part": task["part"], "n": len(done), "errors": missing, "seconds": 0.0}
+    earlier = _items_of_part(out, task["part"], "features")
+    if earlier is not None:  # an earlier attempt finished; its worker died before it reported
+        done, failed = earlier
+        return {"part": task["part"], "n": len(done), "failed": failed, "seconds": 0.0}
     torch.set_num_threads(_worker_threads())
     ex = _extractor(task["spec"])
     meta = extractor_meta(ex, task["spec"]["model"], task["spec"]["weights"], task["meta"]["fp16"])
     if json.dumps(meta, sort_keys=True) != json.dumps(task["meta"], sort_keys=True):
         raise RordError("a worker builds a different extractor than the first one (device?)")
-    n, errors = extract_names(
+    n, failed = extract_names(
         ex, Path(task["root"]), task["names"], out, task["meta"], num_workers=0, part=task["part"]
     )
-    return {"part": task["part"], "n": n, "errors": errors, "seconds": time.perf_counter() - t0}
+    return {"part": task["part"], "n": n, "failed": failed, "seconds": time.perf_counter() - t0}
 
 
 def match_task(task: dict) -> dict:
     out = Path(task["out"])
     t0 = time.perf_counter()
-    done = _items_of_part(out, task["part"], "matches")
-    if done is not None:
-        return {"part": task["part"], "n": len(done), "loads": 0, "seconds": 0.0}
+    earlier = _items_of_part(out, task["part"], "matches")
+    if earlier is not None:
+        done, failed = earlier
+        return {"part": task["part"], "n": len(done), "loads": 0, "failed": failed, "seconds": 0.0}
     torch.set_num_threads(_worker_threads())
     pairs = [tuple(p) for p in task["pairs"]]
     stats = match_names(
@@ -174,6 +173,7 @@ def match_task(task: dict) -> dict:
         "part": task["part"],
         "n": stats["pairs"],
         "loads": stats["loads"],
+        "failed": stats["failed"],
         "seconds": time.perf_counter() - t0,
     }
 
@@ -217,6 +217,7 @@ def extract_distributed(
     client: Any = None,
     shard: int | None = None,
     on_done: Callable[[dict, Any], None] | None = None,
+    retry_failed: bool = False,
 ) -> dict:
     """Extraction sharded over Dask workers into ``out`` (resumes like the single-process path).
 
@@ -230,8 +231,10 @@ def extract_distributed(
         if client is None:
             client = stack.enter_context(get_client(scheduler, workers))
         meta = client.submit(meta_task, spec, fp16, pure=False).result()
-        done = scan_done(out, meta)
-        todo = [(i, n) for i, n in enumerate(names) if n not in done]
+        done, failed_before = scan(out, meta)
+        wanted = set(names)
+        old = {} if retry_failed else {n: r for n, r in failed_before.items() if n in wanted}
+        todo = [(i, n) for i, n in enumerate(names) if n not in done and n not in old]
         n_workers = len(client.scheduler_info()["workers"]) or 1
         size = shard or shard_size(len(todo), n_workers, 64)
         tasks = []
@@ -253,11 +256,12 @@ def extract_distributed(
         seconds = time.perf_counter() - t0
         stack.close()  # a local cluster's memory back before the merge
         _check_merged(merge_parts(out, meta), results, out)
-    errors = [e for r in results for e in r["errors"]]
+    failed = {n: e for r in results for n, e in r["failed"].items()}
     return {
         "new": sum(r["n"] for r in results),
         "skipped": len(names) - len(todo),
-        "errors": errors,
+        "failed": {**old, **failed},
+        "failed_now": len(failed),
         "seconds": seconds,
         "shards": len(tasks),
         "workers": n_workers,
@@ -274,6 +278,7 @@ def match_distributed(
     client: Any = None,
     shard: int | None = None,
     on_done: Callable[[dict, Any], None] | None = None,
+    retry_failed: bool = False,
 ) -> dict:
     """Matching sharded over Dask workers; each shard reads its images' features once."""
     features, out = Path(features).absolute(), Path(out).absolute()
@@ -283,7 +288,7 @@ def match_distributed(
     if not features.is_file():
         raise RordError(f"feature store not found: {features}")
     with store_lock(out), contextlib.ExitStack() as stack:
-        meta, todo, skipped = plan_matching(features, pairs, out, conf)
+        meta, todo, skipped, old = plan_matching(features, pairs, out, conf, retry_failed)
         if client is None:
             client = stack.enter_context(get_client(scheduler, workers))
         n_workers = len(client.scheduler_info()["workers"]) or 1
@@ -307,9 +312,12 @@ def match_distributed(
         seconds = time.perf_counter() - t0
         stack.close()
         _check_merged(merge_parts(out, meta), results, out)
+    failed = {k: e for r in results for k, e in r["failed"].items()}
     return {
         "new": sum(r["n"] for r in results),
         "skipped": skipped,
+        "failed": {**old, **failed},
+        "failed_now": len(failed),
         "loads": sum(r["loads"] for r in results),
         "seconds": seconds,
         "shards": len(tasks),

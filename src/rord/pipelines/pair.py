@@ -16,7 +16,7 @@ from rord.extractors.registry import DEFAULT_MODEL, load_model
 from rord.geometry.homography import check_homography, warp_points
 from rord.matching import match_heads, verify
 from rord.ortho.rectify import DEFAULT_SIZE, view_coverage, view_size, warp_to_ortho
-from rord.types import Features, Matches, concat_heads
+from rord.types import Features, Matches, PointSet, point_matches
 
 
 def match_images(
@@ -31,7 +31,10 @@ def match_images(
 ) -> dict:
     """Match two RGB/gray images; returns a dict with features, matches and timings.
 
-    ``model`` is a registry name or an extractor from ``load_model``.
+    ``model`` is a registry name or an extractor from ``load_model``. ``features0/1`` are the
+    extractor's ``{head: Features}``; ``points0/1`` the same as one keypoint set per image
+    (``rord.types.PointSet``) and ``keypoints0/1`` its keypoints as ``Features``; the matches'
+    ``idx0``/``idx1`` index those keypoints (one match per keypoint, see ``point_matches``).
     """
     extractor = load_model(model, weights, extract_conf) if isinstance(model, str) else model
     t0 = time.perf_counter()
@@ -39,19 +42,18 @@ def match_images(
     t1 = time.perf_counter()
     f1 = extractor.extract(img1)
     t2 = time.perf_counter()
-    m = match_heads(f0, f1, ensemble_conf)
+    p0, p1 = PointSet.from_heads(f0), PointSet.from_heads(f1)
+    m = point_matches(match_heads(f0, f1, ensemble_conf), p0, p1)
     t3 = time.perf_counter()
     m = verify(m, {"geometry": geometry, "threshold": threshold})
     t4 = time.perf_counter()
-    all0, head0 = concat_heads(f0)
-    all1, head1 = concat_heads(f1)
     return {
         "features0": f0,
         "features1": f1,
-        "keypoints0": all0,
-        "keypoints1": all1,
-        "keypoint_head0": head0,
-        "keypoint_head1": head1,
+        "points0": p0,
+        "points1": p1,
+        "keypoints0": p0.features(),
+        "keypoints1": p1.features(),
         "matches": m,
         "timings": {
             "extract0": t1 - t0,
@@ -74,12 +76,10 @@ def result_to_json(res: dict, model_name: str) -> dict:
         "image0": {
             "size": list(k0.image_size),
             "keypoints": k0.keypoints[:, :2].round(2).tolist(),
-            "keypoint_head": res["keypoint_head0"].tolist(),
         },
         "image1": {
             "size": list(k1.image_size),
             "keypoints": k1.keypoints[:, :2].round(2).tolist(),
-            "keypoint_head": res["keypoint_head1"].tolist(),
         },
         "matches": np.stack([m.idx0, m.idx1], 1).tolist() if len(m) else [],
         "match_distance": m.distance.round(4).tolist(),
@@ -152,6 +152,12 @@ def match_ortho(
         kp[:, :2] = warp_points(Hinv, f.xy)
         return Features(kp, f.scores, f.descriptors, (img.shape[1], img.shape[0]))
 
+    def back_points(ps: PointSet, Hinv: np.ndarray, img: np.ndarray) -> PointSet:
+        kp = ps.keypoints.copy()
+        kp[:, :2] = warp_points(Hinv, ps.keypoints[:, :2])
+        size = (img.shape[1], img.shape[0])
+        return PointSet(kp, ps.scores, size, ps.index, ps.descriptors, ps.groups)
+
     p0, p1 = warp_points(inv0, m.pts0), warp_points(inv1, m.pts1)
     h0, w0 = img0.shape[:2]
     h1, w1 = img1.shape[:2]
@@ -183,6 +189,8 @@ def match_ortho(
     orig |= {
         "features0": f0,
         "features1": f1,
+        "points0": back_points(res["points0"], inv0, img0),
+        "points1": back_points(res["points1"], inv1, img1),
         "keypoints0": back(res["keypoints0"], inv0, img0),
         "keypoints1": back(res["keypoints1"], inv1, img1),
         "matches": mo,

@@ -3,31 +3,34 @@ shards the same work over Dask workers).
 
 Extraction writes ``{head: Features}`` per image into parts of ``features.h5``; dense single-scale
 D2 models run in batches of same-shaped images (``DenseExtractor.extract_batch``), decoding and
-resizing happen in loader processes. Matching reads each image's features once (an LRU cache)
+resizing happen in loader threads. Matching reads each image's features once (an LRU cache)
 and writes hloc ``matches0`` per pair. Both resume whatever an earlier, killed run left
 (``rord.io.h5store``: whole parts, merged into the store).
 """
 
 from __future__ import annotations
 
+import hashlib
+import itertools
+import json
 import os
 import time
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
-import cv2
 import h5py
 import numpy as np
 import torch
-from torch.utils.data import DataLoader
-from tqdm import tqdm
 
-from rord.conf import merge_conf
+from rord.conf import file_digest, merge_conf
 from rord.errors import RordError
 from rord.extractors.dense import DenseExtractor, network_input, resize_bounded
 from rord.extractors.opencv import OpenCVExtractor
+from rord.extractors.registry import REGISTRY
+from rord.extractors.views import RotatedViews
 from rord.io import h5store
 from rord.io.h5store import (
     FeatureStore,
@@ -35,7 +38,7 @@ from rord.io.h5store import (
     names_to_pair,
     part_name,
     parts_dir,
-    scan_done,
+    scan,
     store_lock,
     write_match,
     write_part,
@@ -43,33 +46,74 @@ from rord.io.h5store import (
 from rord.io.images import read_image
 from rord.matching import match_heads, verify
 from rord.matching.ensemble import ENSEMBLE_CONF, ensemble_conf
-from rord.matching.verify import MIN_MATCHES
-from rord.types import Features
+from rord.matching.verify import MIN_MATCHES, VERIFY_CONF
+from rord.progress import progress_bar
+from rord.types import Features, PointSet, point_matches
 
 FLUSH_SECONDS = 30.0  # a part is written at least this often, so a kill loses little work
 
 
 # -- extraction ----------------------------------------------------------------------------
 def extractor_meta(extractor: Any, model: str, weights: Sequence[str] | None, fp16: bool) -> dict:
-    """What decides the features' values: a store resumes only with the same."""
-    parts = getattr(extractor, "parts", [extractor])
-    confs = []
-    for p in parts:
-        conf = {k: v for k, v in getattr(p, "conf", {}).items() if k != "device"}
-        if isinstance(p, DenseExtractor):
-            conf["precision"] = p.precision
-            conf["net"] = type(p.net).__name__
-        elif isinstance(p, OpenCVExtractor):
-            conf["opencv"] = p.kind
-        confs.append(conf)
-    return {
+    """What decides the features' values: a store resumes only with the same.
+
+    The extractor's complete options after the strict merge (nested for views and paired nets),
+    each weights file's name and content SHA-256 (the bundled file when none is given), and a hash
+    of the networks' parameters themselves."""
+    files = [Path(w) for w in weights or []]
+    spec = REGISTRY.get(model)
+    if not files and spec is not None and spec.file is not None and spec.file.is_file():
+        files = [spec.file]
+    meta = {
         "kind": "features",
+        "layout": "one keypoint set per image",
         "model": model,
-        "weights": [Path(w).name for w in weights or []],
+        "weights": [{"file": f.name, "sha256": file_digest(f)} for f in files],
         "heads": list(extractor.heads),
-        "extractor": confs,
+        "extractor": describe_extractor(extractor),
         "fp16": bool(fp16),
     }
+    nets = _nets(extractor)
+    if nets:
+        h = hashlib.sha256()
+        for net in nets:
+            for k, v in net.state_dict().items():
+                h.update(k.encode())
+                h.update(v.detach().float().cpu().numpy().tobytes())
+        meta["parameters_sha256"] = h.hexdigest()
+    return meta
+
+
+def describe_extractor(ex: Any) -> dict:
+    """An extractor's resolved options as JSON (the device, which does not change values, left out)."""
+    if isinstance(ex, RotatedViews):
+        return {
+            "views": [float(a) for a in ex.angles],
+            "view_crop": ex.crop,
+            "view_border": ex.border,
+            "base": describe_extractor(ex.base),
+        }
+    if hasattr(ex, "parts"):
+        return {"parts": [describe_extractor(p) for p in ex.parts]}
+    conf = {k: v for k, v in getattr(ex, "conf", {}).items() if k != "device"}
+    out: dict = {"class": type(ex).__name__, **json.loads(json.dumps(conf, default=str))}
+    if isinstance(ex, DenseExtractor):
+        out |= {"precision": ex.precision, "net": type(ex.net).__name__}
+        out["point_sets"] = ex.point_sets
+    elif isinstance(ex, OpenCVExtractor):
+        out["opencv"] = ex.kind
+    else:
+        out["name"] = getattr(ex, "name", None)
+    return out
+
+
+def _nets(ex: Any) -> list:
+    if isinstance(ex, RotatedViews):
+        return _nets(ex.base)
+    if hasattr(ex, "parts"):
+        return [n for p in ex.parts for n in _nets(p)]
+    net = getattr(ex, "net", None)
+    return [net] if isinstance(net, torch.nn.Module) else []
 
 
 def _batchable(extractor: Any) -> bool:
@@ -78,7 +122,7 @@ def _batchable(extractor: Any) -> bool:
 
 
 class _ImageDataset:
-    """Decoding (and, for dense single-scale nets, resizing + normalising) in loader workers."""
+    """Decoding (and, for dense single-scale nets, resizing + normalising) of one image."""
 
     def __init__(self, root: Path, names: Sequence[str], extractor: Any) -> None:
         self.root, self.names = Path(root), list(names)
@@ -92,8 +136,8 @@ class _ImageDataset:
         name = self.names[i]
         try:
             rgb = read_image(self.root / name)
-        except RordError as e:
-            return {"name": name, "error": str(e)}
+        except Exception as e:  # noqa: BLE001 - any image that cannot be read is recorded
+            return {"name": name, "error": failure_reason(e)}
         if not self.dense:
             return {"name": name, "rgb": rgb, "error": None}
         c = self.input_conf
@@ -109,25 +153,37 @@ class _ImageDataset:
         }
 
 
-def _identity(x: Any) -> Any:
-    return x
-
-
-def _loader_init(_: int) -> None:
-    torch.set_num_threads(1)
-    cv2.setNumThreads(1)
-
-
 def default_loader_workers(n_images: int) -> int:
-    """Decoding processes: one on small machines, up to 4 on big ones (a GPU net outruns one).
-
-    None below 100 images: starting one takes 1-5 s (it imports torch; 2 shared cores) and saves
-    one decode per image (~10 ms for a 640×480 PNG, ~50 ms at 1600 px).
-    """
-    if n_images < 100:
+    """Decoding threads: one on small machines, up to 4 on big ones (a GPU net outruns one);
+    none for a single image. Threads, not processes: OpenCV's decoding and resizing release the
+    GIL, a thread starts at once (a process imports torch: 1-5 s here), and nothing outlives the
+    command when it is killed (a forkserver-started worker did, with the fork server and the
+    resource tracker, for minutes)."""
+    if n_images < 2:
         return 0
     ncpu = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     return 1 if (ncpu or 1) <= 4 else min(4, (ncpu or 1) // 4)
+
+
+def prefetch(fn: Callable[[Any], Any], items: Sequence[Any], workers: int, depth: int) -> Iterator:
+    """``map(fn, items)`` in order, with up to ``depth`` items computed ahead by ``workers``
+    threads (0: in the calling thread)."""
+    if workers <= 0:
+        yield from map(fn, items)
+        return
+    pool = ThreadPoolExecutor(workers, thread_name_prefix="rord-decode")
+    try:
+        queue: deque = deque()
+        it = iter(items)
+        for x in itertools.islice(it, max(1, depth)):
+            queue.append(pool.submit(fn, x))
+        while queue:
+            fut = queue.popleft()
+            for x in itertools.islice(it, 1):
+                queue.append(pool.submit(fn, x))
+            yield fut.result()
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def iter_extract(
@@ -140,8 +196,9 @@ def iter_extract(
     """Yield (name, {head: Features} or None, error or None) for every image, in any order.
 
     Dense single-scale nets run in fixed-size batches of same-shaped images (default 8 on GPU;
-    1 on CPU, where batching is no faster); everything else image by image. Results equal
-    ``extractor.extract(read_image(path))`` (tested); on CPU they are bit-identical.
+    1 on CPU, where batching is no faster); everything else image by image. Images are decoded
+    (and, for dense nets, resized and normalised) ahead in ``num_workers`` threads. Results
+    equal ``extractor.extract(read_image(path))`` (tested); on CPU they are bit-identical.
     """
     dense = _batchable(extractor)
     if batch_size is None:
@@ -149,17 +206,7 @@ def iter_extract(
     if num_workers is None:
         num_workers = default_loader_workers(len(names))
     ds = _ImageDataset(root, names, extractor)
-    loader = DataLoader(
-        ds,  # type: ignore[arg-type]
-        batch_size=None,
-        shuffle=False,
-        num_workers=num_workers,
-        collate_fn=_identity,
-        worker_init_fn=_loader_init if num_workers else None,
-        # not fork: a child forked after OpenCV's or OpenMP's thread pools ran can deadlock
-        multiprocessing_context="forkserver" if num_workers else None,
-        prefetch_factor=2 * batch_size if num_workers else None,
-    )
+    loader = prefetch(ds.__getitem__, range(len(ds)), num_workers, 2 * batch_size + num_workers)
     buckets: dict[tuple, list[dict]] = {}
     pending = 0
     for item in loader:
@@ -167,7 +214,12 @@ def iter_extract(
             yield item["name"], None, item["error"]
             continue
         if not dense:
-            yield item["name"], extractor.extract(item["rgb"]), None
+            try:
+                feats = extractor.extract(item["rgb"])
+            except Exception as e:  # noqa: BLE001 - one bad image must not lose the run
+                yield item["name"], None, failure_reason(e)
+                continue
+            yield item["name"], feats, None
             continue
         key = tuple(item["x"].shape)
         buckets.setdefault(key, []).append(item)
@@ -183,14 +235,34 @@ def iter_extract(
         yield from _run_batch(extractor, buckets.pop(key))
 
 
-def _run_batch(extractor: DenseExtractor, items: list[dict]) -> Iterator[tuple[str, dict, None]]:
-    """One forward pass for same-shaped images (``DenseExtractor.extract_batch``)."""
+def _run_batch(
+    extractor: DenseExtractor, items: list[dict]
+) -> Iterator[tuple[str, dict | None, str | None]]:
+    """One forward pass for same-shaped images (``DenseExtractor.extract_batch``); when it fails,
+    the images one by one, so only the ones that fail alone are recorded as failed."""
     x = np.stack([it["x"] for it in items])
-    feats = extractor.extract_batch(
-        x, [it["shape"] for it in items], [it["size"] for it in items], [it["f"] for it in items]
-    )
+    try:
+        feats = extractor.extract_batch(
+            x,
+            [it["shape"] for it in items],
+            [it["size"] for it in items],
+            [it["f"] for it in items],
+        )
+    except Exception as e:  # noqa: BLE001
+        if len(items) == 1:
+            yield items[0]["name"], None, failure_reason(e)
+            return
+        for it in items:
+            yield from _run_batch(extractor, [it])
+        return
     for it, f in zip(items, feats):
         yield it["name"], f, None
+
+
+def failure_reason(e: BaseException) -> str:
+    """One line for the failure record: rord's own message, else the exception's type and text."""
+    text = " ".join(str(e).split()) or "no message"
+    return text if isinstance(e, RordError) else f"{type(e).__name__}: {text}"
 
 
 def extract_names(
@@ -205,8 +277,9 @@ def extract_names(
     num_workers: int | None = None,
     progress: Callable[[int], None] | None = None,
     part: str | None = None,
-) -> tuple[int, list[str]]:
-    """Extract ``names`` into parts of ``out`` (whole parts only); returns (#done, errors).
+) -> tuple[int, dict[str, str]]:
+    """Extract ``names`` into parts of ``out`` (whole parts only); returns (#done, {name: reason}
+    of the images that failed, which the parts record too).
 
     A part is written every ``part_size`` images or ``FLUSH_SECONDS``, and on Ctrl-C, so an
     interrupted run loses at most the images since the last part. With ``part`` (a Dask shard)
@@ -217,9 +290,9 @@ def extract_names(
         part_size = None
     pd = parts_dir(out)
     fp16 = bool(meta["fp16"])
-    buf: list[tuple[str, dict]] = []
+    buf: list[tuple[str, dict | None, str | None]] = []
     index = {n: i for i, n in enumerate(names)}
-    errors: list[str] = []
+    failed: dict[str, str] = {}
     done = 0
     t_last = time.monotonic()
 
@@ -228,24 +301,33 @@ def extract_names(
         if not buf and part is None:
             return
         buf.sort(key=lambda nf: index[nf[0]])
-        items = [n for n, _ in buf]
-        chunk = buf
+        items = [n for n, _, _ in buf]
+        chunk = [(n, f) for n, f, err in buf if err is None]
+        bad = {n: err for n, _, err in buf if err is not None}
 
         def fill(f: h5py.File) -> None:
             for n, feats in chunk:
                 h5store.write_features(f, n, feats, fp16)
 
         name = part or part_name("features", first_index + index[items[0]], items)
-        write_part(pd, name, meta, fill)
+        write_part(pd, name, meta, fill, bad)
         buf, t_last = [], time.monotonic()
 
     try:
         for name, feats, err in iter_extract(extractor, root, names, batch_size, num_workers):
             if err is not None:
-                errors.append(err)
+                failed[name] = err
+                buf.append((name, None, err))
             else:
-                buf.append((name, feats))
-                done += 1
+                try:  # the one-keypoint-set form, checked here: a bad set fails its image only
+                    points = PointSet.from_heads(feats)
+                    _check_storable(points)
+                except Exception as e:  # noqa: BLE001
+                    failed[name] = failure_reason(e)
+                    buf.append((name, None, failed[name]))
+                else:
+                    buf.append((name, points, None))
+                    done += 1
             if progress is not None:
                 progress(1)
             full = part_size is not None and len(buf) >= part_size
@@ -256,7 +338,13 @@ def extract_names(
             flush()
         raise
     flush()
-    return done, errors
+    return done, failed
+
+
+def _check_storable(points: PointSet) -> None:
+    dims = {d.shape[1] for d in points.descriptors.values() if len(d)}
+    if len(dims) > 1:
+        raise RordError("the heads' descriptors differ in size; they cannot share one store")
 
 
 def extract_to_store(
@@ -269,18 +357,24 @@ def extract_to_store(
     batch_size: int | None = None,
     num_workers: int | None = None,
     show_progress: bool = True,
+    retry_failed: bool = False,
 ) -> dict:
-    """Single-process extraction into features.h5, resuming whatever an earlier run left."""
+    """Single-process extraction into features.h5, resuming whatever an earlier run left.
+
+    Returns counts and ``failed`` ({name: reason} of this list's images that failed, now or in an
+    earlier run: those are recorded in the store and skipped unless ``retry_failed``)."""
     out = Path(out)
     with store_lock(out):
-        done_before = scan_done(out, meta)
-        todo = [n for n in names if n not in done_before]
+        done_before, failed_before = scan(out, meta)
+        wanted = set(names)
+        old = {} if retry_failed else {n: r for n, r in failed_before.items() if n in wanted}
+        todo = [n for n in names if n not in done_before and n not in old]
         t0 = time.perf_counter()
-        errors: list[str] = []
+        failed: dict[str, str] = {}
         n_new = 0
         if todo:
-            with tqdm(total=len(todo), desc="extract", disable=not show_progress) as bar:
-                n_new, errors = extract_names(
+            with progress_bar(len(todo), "extract", "img", show_progress) as bar:
+                n_new, failed = extract_names(
                     extractor,
                     Path(root),
                     todo,
@@ -294,7 +388,14 @@ def extract_to_store(
                 )
         seconds = time.perf_counter() - t0
         merge_parts(out, meta)
-    return {"new": n_new, "skipped": len(names) - len(todo), "errors": errors, "seconds": seconds}
+    skipped = len(names) - len(todo)
+    return {
+        "new": n_new,
+        "skipped": skipped,
+        "failed": {**old, **failed},
+        "failed_now": len(failed),
+        "seconds": seconds,
+    }
 
 
 # -- matching ------------------------------------------------------------------------------
@@ -308,23 +409,26 @@ MATCH_DEFAULTS = {
 
 
 class FeatureCache:
-    """LRU of images' features, so matching many pairs reads each image once (``loads`` counts)."""
+    """LRU of images' features, so matching many pairs reads each image once (``loads`` counts).
+
+    ``get`` gives ``(PointSet, {head: Features})``: the stored keypoint set and the matcher's view
+    of it."""
 
     def __init__(self, store: FeatureStore, capacity: int = 4096) -> None:
         self.store, self.capacity = store, capacity
-        self.items: OrderedDict[str, dict[str, Features]] = OrderedDict()
+        self.items: OrderedDict[str, tuple[PointSet, dict[str, Features]]] = OrderedDict()
         self.loads = 0
 
-    def get(self, name: str) -> dict[str, Features]:
+    def get(self, name: str) -> tuple[PointSet, dict[str, Features]]:
         if name in self.items:
             self.items.move_to_end(name)
             return self.items[name]
-        feats = self.store.read(name)
+        points = self.store.read_points(name)
         self.loads += 1
-        self.items[name] = feats
+        self.items[name] = (points, points.to_heads())
         if len(self.items) > self.capacity:
             self.items.popitem(last=False)
-        return feats
+        return self.items[name]
 
 
 def plan_pairs(pairs: Sequence[tuple[str, str]], names: Iterable[str]) -> list[tuple[str, str]]:
@@ -350,10 +454,14 @@ def plan_pairs(pairs: Sequence[tuple[str, str]], names: Iterable[str]) -> list[t
     return out
 
 
-def match_pair(f0: dict, f1: dict, conf: dict) -> dict[str, Any]:
-    """One pair: MNN / correspondence ensemble, optional verification → hloc arrays."""
+def match_pair(
+    a: tuple[PointSet, dict[str, Features]], b: tuple[PointSet, dict[str, Features]], conf: dict
+) -> dict[str, Any]:
+    """One pair (each side ``FeatureCache.get``'s pair): MNN / correspondence ensemble, optional
+    verification → hloc arrays indexing the stored keypoints."""
+    (p0, f0), (p1, f1) = a, b
     m = match_heads(f0, f1, {"keep_fraction": conf["keep_fraction"], "rule": conf["rule"]})
-    n0 = sum(len(f) for f in f0.values())
+    m = point_matches(m, p0, p1)  # one match per keypoint, as matches0 needs
     raw = len(m)
     model = None
     if conf["geometry"] != "none":
@@ -362,8 +470,7 @@ def match_pair(f0: dict, f1: dict, conf: dict) -> dict[str, Any]:
         keep = m.inliers
     else:
         keep = np.ones(len(m), bool)
-    if len(np.unique(m.idx0)) != len(m.idx0):  # cannot happen with MNN; matches0 needs it
-        raise RuntimeError("a keypoint of image 0 is matched twice")
+    n0 = len(p0)
     m0 = np.full(n0, -1, np.int32)
     s0 = np.zeros(n0, np.float32)
     m0[m.idx0[keep]] = m.idx1[keep]
@@ -378,8 +485,19 @@ def match_pair(f0: dict, f1: dict, conf: dict) -> dict[str, Any]:
 
 
 def match_meta(store: FeatureStore, conf: dict) -> dict:
+    """What decides a match store's content: the feature store's own metadata, the matcher's
+    options (``conf``, every key), and the complete ensemble and verification options they
+    resolve to (``ENSEMBLE_CONF``, ``VERIFY_CONF``)."""
     feat = {k: v for k, v in store.meta.items() if k != "kind"}
-    return {"kind": "matches", "features": feat, **{k: conf[k] for k in MATCH_DEFAULTS}}
+    ens = ensemble_conf({"keep_fraction": conf["keep_fraction"], "rule": conf["rule"]})
+    ver = merge_conf(VERIFY_CONF, {"geometry": conf["geometry"], "threshold": conf["threshold"]})
+    return {
+        "kind": "matches",
+        "features": feat,
+        **conf,
+        "ensemble": {k: v for k, v in ens.items() if k not in conf},
+        "verify": {k: v for k, v in ver.items() if k not in conf},
+    }
 
 
 def match_names(
@@ -393,14 +511,16 @@ def match_names(
     progress: Callable[[int], None] | None = None,
     part: str | None = None,
 ) -> dict:
-    """Match ``pairs`` into parts of ``out``; returns counts (pairs, feature loads).
+    """Match ``pairs`` into parts of ``out``; returns counts (pairs, feature loads) and
+    ``failed`` ({pair key: reason} of the pairs that failed, which the parts record too).
 
     ``part``: write exactly one part of that name (a Dask shard), as ``extract_names``.
     """
     if part is not None:
         part_size = None
     pd = parts_dir(out)
-    buf: list[tuple[str, dict]] = []
+    buf: list[tuple[str, dict | None, str | None]] = []
+    failed: dict[str, str] = {}
     t_last = time.monotonic()
     start = first_index
 
@@ -409,13 +529,15 @@ def match_names(
         if not buf and part is None:
             return
         chunk = buf
-        items = [k for k, _ in chunk]
+        items = [k for k, _, _ in chunk]
+        bad = {k: err for k, _, err in chunk if err is not None}
 
         def fill(f: h5py.File) -> None:
-            for k, res in chunk:
-                write_match(f, k, res, conf["geometry"])
+            for k, res, err in chunk:
+                if err is None:
+                    write_match(f, k, res, conf["geometry"])
 
-        write_part(pd, part or part_name("matches", start, items), meta, fill)
+        write_part(pd, part or part_name("matches", start, items), meta, fill, bad)
         start += len(chunk)
         buf, t_last = [], time.monotonic()
 
@@ -423,8 +545,14 @@ def match_names(
         cache = FeatureCache(store)
         try:
             for a, b in pairs:
-                res = match_pair(cache.get(a), cache.get(b), conf)
-                buf.append((names_to_pair(a, b), res))
+                key = names_to_pair(a, b)
+                try:  # one bad pair (unreadable features, a matcher error) must not lose the run
+                    res = match_pair(cache.get(a), cache.get(b), conf)
+                except Exception as e:  # noqa: BLE001
+                    failed[key] = f"{a} {b}: {failure_reason(e)}"
+                    buf.append((key, None, failed[key]))
+                else:
+                    buf.append((key, res, None))
                 if progress is not None:
                     progress(1)
                 full = part_size is not None and len(buf) >= part_size
@@ -435,7 +563,7 @@ def match_names(
                 flush()
             raise
         flush()
-        return {"pairs": len(pairs), "loads": cache.loads}
+        return {"pairs": len(pairs) - len(failed), "loads": cache.loads, "failed": failed}
 
 
 def match_conf(conf: dict | None) -> dict:
@@ -449,15 +577,22 @@ def match_conf(conf: dict | None) -> dict:
 
 
 def plan_matching(
-    features: Path, pairs: Sequence[tuple[str, str]], out: Path, conf: dict
-) -> tuple[dict, list[tuple[str, str]], int]:
-    """(meta, pairs still to match, #already done) for a matching run."""
+    features: Path,
+    pairs: Sequence[tuple[str, str]],
+    out: Path,
+    conf: dict,
+    retry_failed: bool = False,
+) -> tuple[dict, list[tuple[str, str]], int, dict[str, str]]:
+    """(meta, pairs still to match, #skipped, {pair key: reason} of this list's pairs that failed
+    in an earlier run and are not retried) for a matching run."""
     with FeatureStore(features) as store:
         meta = match_meta(store, conf)
         plan = plan_pairs(pairs, store.names())
-    done = scan_done(out, meta)
-    todo = [(a, b) for a, b in plan if names_to_pair(a, b) not in done]
-    return meta, todo, len(plan) - len(todo)
+    done, failed = scan(out, meta)
+    keys = {names_to_pair(a, b) for a, b in plan}
+    old = {} if retry_failed else {k: r for k, r in failed.items() if k in keys}
+    todo = [(a, b) for a, b in plan if (k := names_to_pair(a, b)) not in done and k not in old]
+    return meta, todo, len(plan) - len(todo), old
 
 
 def match_to_store(
@@ -467,22 +602,33 @@ def match_to_store(
     conf: dict | None = None,
     part_size: int | None = 256,
     show_progress: bool = True,
+    retry_failed: bool = False,
 ) -> dict:
-    """Single-process matching of a pair list into matches.h5 (resumes like extraction)."""
+    """Single-process matching of a pair list into matches.h5 (resumes like extraction).
+
+    ``failed``: {pair key: reason} of the list's pairs that failed (now, or earlier and not
+    retried); they are recorded in the store."""
     features, out = Path(features), Path(out)
     conf = match_conf(conf)
     if not features.is_file():
         raise RordError(f"feature store not found: {features}")
     with store_lock(out):
-        meta, todo, skipped = plan_matching(features, pairs, out, conf)
+        meta, todo, skipped, old = plan_matching(features, pairs, out, conf, retry_failed)
         t0 = time.perf_counter()
-        stats = {"pairs": 0, "loads": 0}
+        stats: dict = {"pairs": 0, "loads": 0, "failed": {}}
         if todo:
-            with tqdm(total=len(todo), desc="match", disable=not show_progress) as bar:
+            with progress_bar(len(todo), "match", "pairs", show_progress) as bar:
                 stats = match_names(features, todo, out, meta, conf, 0, part_size, bar.update)
         seconds = time.perf_counter() - t0
         merge_parts(out, meta)
-    return {"new": stats["pairs"], "skipped": skipped, "loads": stats["loads"], "seconds": seconds}
+    return {
+        "new": stats["pairs"],
+        "skipped": skipped,
+        "loads": stats["loads"],
+        "failed": {**old, **stats["failed"]},
+        "failed_now": len(stats["failed"]),
+        "seconds": seconds,
+    }
 
 
 def set_threads() -> int:
