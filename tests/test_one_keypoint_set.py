@@ -197,3 +197,25 @@ def test_max_keypoints_caps_the_points_of_an_image(tmp_path, capsys, model):
     assert main([*argv, "--json", str(m)]) == 0
     res = json.loads(m.read_text())
     assert len(res["image0"]["keypoints"]) <= 500 and len(res["image1"]["keypoints"]) <= 500
+
+
+def test_legacy_concatenated_store_keeps_its_rows(tmp_path):
+    """A features.h5 of the earlier layout (heads' rows concatenated) is still read, and its
+    rows stay the keypoints, so new matches index the file's own `keypoints`."""
+    path = tmp_path / "old.h5"
+    kp = np.array([[1, 2], [3, 4], [1, 2]], np.float32)
+    with h5py.File(path, "w") as f:
+        f.attrs["heads"] = ["a", "b"]
+        g = f.create_group("x.png")
+        g["keypoints"] = kp
+        g["scales"] = np.ones(3, np.float32)
+        g["scores"] = np.ones(3, np.float32)
+        g["descriptors"] = np.eye(4, 3, dtype=np.float32)
+        g["image_size"] = np.array([8, 8], np.int32)
+        g["heads"] = np.array([0, 0, 1], np.int8)
+    with FeatureStore(path) as fs:
+        ps = fs.read_points("x.png")
+        heads = fs.read("x.png")
+    assert len(ps) == 3 and list(ps.rows) == [0, 1, 2]
+    np.testing.assert_array_equal(heads["b"].xy, kp[2:])
+    np.testing.assert_array_equal(heads["a"].descriptors, np.eye(4, 3)[:, :2].T)

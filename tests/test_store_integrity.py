@@ -4,6 +4,7 @@ in one line (issue 12, items 2, 4 and 7)."""
 from __future__ import annotations
 
 import json
+import re
 import shutil
 from pathlib import Path
 
@@ -198,7 +199,7 @@ def test_dask_records_failures_and_resumes(tmp_path):
     distributed = pytest.importorskip("distributed")
     import logging
 
-    from rord.pipelines.distributed import extract_distributed
+    from rord.pipelines.distributed import extract_distributed, match_distributed
 
     root = image_folder(tmp_path / "i", 3)
     (root / "zz_broken.png").write_bytes(b"\x89PNG broken")
@@ -214,9 +215,19 @@ def test_dask_records_failures_and_resumes(tmp_path):
         assert res["new"] == 3 and list(res["failed"]) == ["zz_broken.png"]
         again = extract_distributed(root, names, out, spec, client=c, shard=2)
         assert again["new"] == 0 and again["failed_now"] == 0 and len(again["failed"]) == 1
+        with h5py.File(out, "a") as f:  # one image's features damaged: its pairs fail
+            del f[names[0]]["scores"]
+        m = tmp_path / "m.h5"
+        res = match_distributed(out, exhaustive(names[:3]), m, client=c, shard=1)
+        assert res["new"] == 1 and len(res["failed"]) == 2
+        assert "'scores' dataset" in next(iter(res["failed"].values()))
+        again = match_distributed(out, exhaustive(names[:3]), m, client=c, shard=1)
+        assert again["new"] == 0 and again["failed_now"] == 0 and len(again["failed"]) == 2
     cluster.close()
     with h5py.File(out, "r") as f:
         assert list(read_failed(f)) == ["zz_broken.png"]
+    with h5py.File(m, "r") as f:
+        assert len(read_failed(f)) == 2
 
 
 # -- item 7: damaged stores are one line --------------------------------------------------------
@@ -343,3 +354,57 @@ def test_colliding_npz_stems_are_refused_before_writing(tmp_path, capsys):
     ok = [str(tmp_path / "s1" / "pic.png"), str(FRAMES[3])]
     assert main(["extract", *ok, "--model", "sift", "--out", str(out)]) == 0
     assert sorted(p.name for p in out.iterdir()) == sorted(["pic.npz", f"{FRAMES[3].stem}.npz"])
+
+
+# -- issue 14, item 2: one command for a folder -------------------------------------------------
+def test_match_images_folder_writes_the_three_files_and_resumes(tmp_path, capsys):
+    root = image_folder(tmp_path / "i", 4)
+    out = tmp_path / "out"
+    argv = ["match", "--images", str(root), "--out", str(out), "--model", "sift"]
+    argv += ["--max-keypoints", "256"]
+    assert main([*argv, "--pairs-mode", "sequential", "--window", "1"]) == 0
+    assert sorted(p.name for p in out.iterdir() if not p.name.startswith(".")) == [
+        "features.h5",
+        "matches.h5",
+        "pairs.txt",
+    ]
+    assert (out / "pairs.txt").read_text().splitlines() == [
+        "000.png 001.png",
+        "001.png 002.png",
+        "002.png 003.png",
+    ]
+    with h5py.File(out / "matches.h5", "r") as f:
+        g = f["000.png/001.png"]
+        assert g.attrs["geometry"] == "fundamental"  # the store default: verified pairs
+        assert g.attrs["num_inliers"] > 15
+    text = capsys.readouterr().out
+    assert "4 image(s) extracted" in text and "3 pair(s) matched" in text
+    assert main([*argv, "--pairs-mode", "sequential", "--window", "1"]) == 0  # nothing to redo
+    text = capsys.readouterr().out
+    assert "0 image(s) extracted" in text and "0 pair(s) matched, 3 already there" in text
+    assert main(argv) == 0  # exhaustive now: only the 3 new pairs are matched
+    assert re.search(
+        r"3 pair\(s\) matched \([\d.]+ pairs/s\), 3 already there", capsys.readouterr().out
+    )
+    pos = tmp_path / "pos.txt"
+    pos.write_text("000.png 0 0 0\n001.png 1 0 0\n002.png 5 0 0\n003.png 5.5 0 0\n")
+    radius = [*argv, "--pairs-mode", "radius", "--positions", str(pos), "--radius", "2"]
+    assert main(radius) == 0
+    assert (out / "pairs.txt").read_text().splitlines() == ["000.png 001.png", "002.png 003.png"]
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--out", "{t}/x.h5"], "--out must be a folder with --images"),
+        (["--out", "{t}/o", "--pairs-mode", "radius"], "needs --positions FILE and --radius R"),
+        (["--out", "{t}/o", "--window", "0"], "--window must be at least 1"),
+        (["--out", "{t}/o", "--pairs", "p.txt"], "--images takes no image files, --pairs"),
+    ],
+)
+def test_match_images_folder_bad_options(tmp_path, capsys, extra, message):
+    root = image_folder(tmp_path / "i", 2)
+    argv = ["match", "--images", str(root), "--model", "sift"]
+    assert main([*argv, *[a.format(t=tmp_path) for a in extra]]) == 2
+    assert message in one_error_line(capsys)
+    assert not (tmp_path / "o").exists() and not (tmp_path / "x.h5").exists()

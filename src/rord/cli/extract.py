@@ -107,7 +107,9 @@ def extract_store(args: argparse.Namespace, out: Path | None = None) -> int:
     rate = res["new"] / res["seconds"] if res["seconds"] > 0 and res["new"] else 0.0
     earlier = len(res["failed"]) - res["failed_now"]
     print(
-        f"{out}: {res['new']} image(s) extracted ({rate:.2f} img/s), "
+        f"{out}: {res['new']} image(s) extracted"
+        + (f" ({rate:.2f} img/s)" if res["new"] else "")
+        + ", "
         f"{res['skipped'] - earlier} already there, "
         + (f"{earlier} failed earlier, " if earlier else "")
         + f"{wall:.1f} s"

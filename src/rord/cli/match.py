@@ -161,7 +161,9 @@ def match_store(
     rate = res["new"] / res["seconds"] if res["seconds"] > 0 and res["new"] else 0.0
     earlier = len(res["failed"]) - res["failed_now"]
     print(
-        f"{out}: {res['new']} pair(s) matched ({rate:.1f} pairs/s), "
+        f"{out}: {res['new']} pair(s) matched"
+        + (f" ({rate:.1f} pairs/s)" if res["new"] else "")
+        + ", "
         f"{res['skipped'] - earlier} already there, "
         + (f"{earlier} failed earlier, " if earlier else "")
         + f"{time.perf_counter() - t0:.1f} s"

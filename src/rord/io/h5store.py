@@ -10,7 +10,8 @@ keypoint indices map one-to-one onto hloc's and COLMAP's:
     scales       N   float32   rord's third keypoint column (hloc ignores it)
     scores       N   float32
     descriptors  D×N float32 (float16 with --fp16), L2-normalised columns, as hloc stores them:
-                               the first head's (zero columns for keypoints it does not describe)
+                               the first head's (zero columns for keypoints it does not describe;
+                               then gzip-compressed, HDF5's standard filter)
     image_size   2   int32     (width, height)
   only for models with several heads or views (their names, in order: the file attribute
   ``heads``, e.g. vanilla, rord, vanilla@45, rord@45):
@@ -95,8 +96,12 @@ def write_features(
     g.create_dataset("scales", data=ps.keypoints[:, 2].astype(np.float32))
     g.create_dataset("scores", data=ps.scores.astype(np.float32))
     first = ps.features()
+    # where the first set misses keypoints (heads detecting separately, as with D2 detection) its
+    # D×N descriptors are mostly zero columns: gzip (HDF5's standard filter) stores them in ~1/5
+    sparse = len(names) > 1 and len(np.unique(ps.index[names[0]])) < len(ps)
+    packed = {"compression": "gzip", "compression_opts": 1, "shuffle": True} if sparse else {}
     d = g.create_dataset(
-        "descriptors", data=np.ascontiguousarray(first.descriptors.T.astype(dtype))
+        "descriptors", data=np.ascontiguousarray(first.descriptors.T.astype(dtype)), **packed
     )
     if first.group != 1:  # rows are C×group (cyclic orientation axis of equivariant nets)
         d.attrs["group"] = first.group
@@ -153,11 +158,17 @@ def read_points(g: h5py.Group, head_names: Sequence[str], where: str = "") -> Po
     names = list(head_names) or ["default"]
     if len(names) == 1:
         return PointSet.from_heads({names[0]: Features(kp3, scores, desc, size, group)})
-    if "heads" in g:  # the earlier layout: the sets' rows concatenated, ``heads`` per row
+    if "heads" in g:  # the earlier layout: the sets' rows concatenated, ``heads`` per row;
+        # its rows stay the keypoints (matches index the file's own ``keypoints``)
         head = _shape(_dataset(g, "heads", where), (n,), "heads", where)
-        allf = Features(kp3, scores, desc, size, group)
-        return PointSet.from_heads(
-            {h: allf.subset(np.flatnonzero(head == i)) for i, h in enumerate(names)}
+        index = {h: np.flatnonzero(head == i) for i, h in enumerate(names)}
+        return PointSet(
+            kp3,
+            scores,
+            size,
+            index,
+            {h: desc[i] for h, i in index.items()},
+            dict.fromkeys(names, group),
         )
     index, descs, groups = {}, {}, {}
     for i, h in enumerate(names):
@@ -577,7 +588,15 @@ def _copy_group(src: h5py.Group, dst: h5py.Group) -> None:
         if isinstance(obj, h5py.Group):
             _copy_group(obj, dst.create_group(k))
         else:
-            d = dst.create_dataset(k, data=obj[()])
+            filters = {}
+            if obj.compression is not None:  # keep a compressed dataset compressed
+                filters = {
+                    "compression": obj.compression,
+                    "compression_opts": obj.compression_opts,
+                    "shuffle": obj.shuffle,
+                    "chunks": obj.chunks,
+                }
+            d = dst.create_dataset(k, data=obj[()], **filters)
             for a, v in obj.attrs.items():
                 d.attrs[a] = v
 

@@ -48,6 +48,7 @@ from rord.pipelines.store import (
 )
 
 _EXTRACTORS: dict[str, Any] = {}  # per worker process: models are built once, not per shard
+_METAS: dict[str, dict] = {}
 
 
 def default_workers() -> int:
@@ -116,8 +117,12 @@ def _extractor(spec: dict) -> Any:
 
 
 def meta_task(spec: dict, fp16: bool) -> dict:
-    """The store's metadata as a worker's extractor sees it (its device decides the precision)."""
-    return extractor_meta(_extractor(spec), spec["model"], spec["weights"], fp16)
+    """The store's metadata as a worker's extractor sees it (its device decides the precision);
+    computed once per worker and spec (it hashes the weights and parameters)."""
+    key = json.dumps([spec, bool(fp16)], sort_keys=True)
+    if key not in _METAS:
+        _METAS[key] = extractor_meta(_extractor(spec), spec["model"], spec["weights"], fp16)
+    return _METAS[key]
 
 
 def _items_of_part(out: Path, part: str, kind: str) -> tuple[set[str], dict[str, str]] | None:
@@ -148,7 +153,7 @@ def extract_task(task: dict) -> dict:
         return {"part": task["part"], "n": len(done), "failed": failed, "seconds": 0.0}
     torch.set_num_threads(_worker_threads())
     ex = _extractor(task["spec"])
-    meta = extractor_meta(ex, task["spec"]["model"], task["spec"]["weights"], task["meta"]["fp16"])
+    meta = meta_task(task["spec"], task["meta"]["fp16"])
     if json.dumps(meta, sort_keys=True) != json.dumps(task["meta"], sort_keys=True):
         raise RordError("a worker builds a different extractor than the first one (device?)")
     n, failed = extract_names(

@@ -11,6 +11,7 @@ and writes hloc ``matches0`` per pair. Both resume whatever an earlier, killed r
 from __future__ import annotations
 
 import hashlib
+import importlib.metadata
 import itertools
 import json
 import os
@@ -73,6 +74,8 @@ def extractor_meta(extractor: Any, model: str, weights: Sequence[str] | None, fp
         "extractor": describe_extractor(extractor),
         "fp16": bool(fp16),
     }
+    if spec is not None and spec.requires:  # peers: their weights ship inside these packages
+        meta["packages"] = {m: _package_version(m) for m in spec.requires}
     nets = _nets(extractor)
     if nets:
         h = hashlib.sha256()
@@ -82,6 +85,14 @@ def extractor_meta(extractor: Any, model: str, weights: Sequence[str] | None, fp
                 h.update(v.detach().float().cpu().numpy().tobytes())
         meta["parameters_sha256"] = h.hexdigest()
     return meta
+
+
+def _package_version(module: str) -> str | None:
+    dists = importlib.metadata.packages_distributions().get(module, [module])
+    try:
+        return importlib.metadata.version(dists[0])
+    except importlib.metadata.PackageNotFoundError:
+        return None
 
 
 def describe_extractor(ex: Any) -> dict:
