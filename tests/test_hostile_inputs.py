@@ -692,8 +692,10 @@ def test_good_weights_still_load(F):
     assert feats.descriptors.shape[1] == 512 and np.isfinite(feats.descriptors).all()
 
 
-# the one allowed exception until helper T's fix of issue 12 item 1 is merged (remove it then)
-UNPICKLING_ALLOWED = {"rord/train/megadepth.py"}
+# the one allowed exception: `rord convert-megadepth`, the explicit one-time conversion of D2-Net's
+# pickled scene-info files, which unpickles through a restricted Unpickler that accepts only the
+# numpy array constructors (tests/test_megadepth.py: a crafted file runs no code)
+UNPICKLING_ALLOWED = {"rord/train/scene_info.py"}
 
 
 def test_no_unpickling_anywhere_in_the_package():
@@ -706,7 +708,10 @@ def test_no_unpickling_anywhere_in_the_package():
         for node in ast.walk(tree):
             if isinstance(node, ast.Import | ast.ImportFrom):
                 names = [a.name for a in node.names] + [getattr(node, "module", None) or ""]
-                if any(n.split(".")[0] in ("pickle", "cPickle", "dill", "joblib") for n in names):
+                pickled = any(
+                    n.split(".")[0] in ("pickle", "cPickle", "dill", "joblib") for n in names
+                )
+                if pickled and rel not in UNPICKLING_ALLOWED:
                     problems.append(f"{rel}:{node.lineno} imports a pickle module")
             if not isinstance(node, ast.Call):
                 continue
