@@ -17,6 +17,7 @@ from rord.cli.common import (
     report,
 )
 from rord.cli.extract import check_h5
+from rord.conf import atomic_write_json
 from rord.errors import RordError
 from rord.io.camera import check_depth_shape, read_camera, read_depth
 from rord.io.homography import load_homography
@@ -26,6 +27,7 @@ from rord.ortho.rectify import rectify_rgbd
 from rord.pipelines.distributed import match_distributed
 from rord.pipelines.pair import match_images, match_ortho
 from rord.pipelines.store import match_conf, match_to_store, set_threads
+from rord.pipelines.upright import match_upright
 from rord.viz import draw_matches, stack_panels
 
 
@@ -39,6 +41,10 @@ def cmd_match(args: argparse.Namespace) -> int:
     ensemble = get_ensemble_conf(args)
     if args.ortho_a or args.ortho_b or args.ortho:
         return match_orthographic(args, ensemble)
+    if args.upright_matcher:
+        return match_upright_pair(args)
+    if args.quarter_turns:
+        raise RordError("--quarter-turns needs --upright-matcher")
     img0, img1 = read_image(args.image0), read_image(args.image1)
     ex = get_extractor(args)
     res = match_images(
@@ -126,6 +132,72 @@ def match_orthographic(args: argparse.Namespace, ensemble: dict) -> int:
     return 0
 
 
+def match_upright_pair(args: argparse.Namespace) -> int:
+    """``rord match A B --upright-matcher NAME``: one line of results, optional JSON / picture."""
+    img0, img1 = read_image(args.image0), read_image(args.image1)
+    est_conf: dict = {"device": args.device if args.device != "auto" else "cpu"}
+    if args.model != "rord-ce":
+        est_conf["model"] = args.model
+    if args.min_confidence is not None:
+        est_conf["min_confidence"] = args.min_confidence
+    matcher_conf: dict = {"device": est_conf["device"]}
+    if args.max_keypoints is not None:
+        matcher_conf["max_keypoints"] = args.max_keypoints
+    if args.upright_matcher == "sift":
+        matcher_conf.pop("device")
+    t0 = time.perf_counter()
+    m = match_upright(
+        img0,
+        img1,
+        args.upright_matcher,
+        geometry=args.geometry,
+        threshold=args.threshold,
+        quarter_turns=args.quarter_turns,
+        conf={"estimate": est_conf},
+        matcher_conf=matcher_conf,
+    )
+    seconds = time.perf_counter() - t0
+    info = m.info
+    how = info["path"]
+    if how == "estimate":
+        how += f", confidence {info['confidence']:.2f}"
+    line = f"rotation {info['rotation_deg']:.1f}° ({how}): {len(m)} matches"
+    if m.geometry != "none":
+        line += f", {m.num_inliers} {m.geometry} inliers"
+    if "verify" in info:
+        line += f" ({info['verify']})"
+    print(line + f" [{args.upright_matcher}, {seconds:.2f} s]")
+    if args.json:
+        data = {
+            "matcher": f"{'quarter-turns' if args.quarter_turns else 'upright'}:"
+            f"{args.upright_matcher}",
+            "rotation_deg": info["rotation_deg"],
+            "path": info["path"],
+            "estimate_deg": info.get("estimate_deg"),
+            "confidence": info.get("confidence"),
+            "quarter_turn_inliers": info.get("quarter_turn_inliers"),
+            "image0": {"size": [img0.shape[1], img0.shape[0]]},
+            "image1": {"size": [img1.shape[1], img1.shape[0]]},
+            "points0": m.pts0.round(2).tolist(),
+            "points1": m.pts1.round(2).tolist(),
+            "inliers": m.inliers.tolist() if m.inliers is not None else [],
+            "num_matches": len(m),
+            "num_inliers": m.num_inliers,
+            "geometry": m.geometry,
+            m.geometry if m.geometry != "none" else "model": (
+                np.asarray(m.model).tolist() if m.model is not None else None
+            ),
+            "seconds": round(seconds, 3),
+        }
+        atomic_write_json(args.json, data)
+        print(f"wrote {args.json}")
+    if args.viz:
+        title = f"{args.upright_matcher} @ {info['rotation_deg']:.0f}°: {m.num_inliers}/{len(m)}"
+        write_image(args.viz, draw_matches(img0, img1, m.pts0, m.pts1, m.inliers, title=title))
+        print(f"wrote {args.viz}")
+    return 0
+
+
 def match_store(args: argparse.Namespace) -> int:
     """``rord match --pairs pairs.txt --features features.h5 --out matches.h5``."""
     features = check_h5(args.features, "--features")
@@ -180,6 +252,27 @@ def register_cli(sub: argparse._SubParsersAction) -> None:
     m.add_argument("--camera", default=None, help="camera file: fx fy cx cy [depth_scale]")
     m.add_argument(
         "--ortho-size", type=int, default=400, help="size of the orthographic views (px)"
+    )
+    m.add_argument(
+        "--upright-matcher",
+        default=None,
+        metavar="NAME",
+        help="match with an upright matcher (aliked+lightglue, disk+lightglue, xfeat+lighterglue, "
+        "sift, xfeat …) behind rord's rotation front-end: image B is turned upright by the "
+        "rotation --model estimates, matched, and mapped back",
+    )
+    m.add_argument(
+        "--quarter-turns",
+        action="store_true",
+        help="with --upright-matcher: try all 4 quarter turns of B and keep the one with most "
+        "inliers, instead of estimating the rotation (brute force, ~4x the matcher's time)",
+    )
+    m.add_argument(
+        "--min-confidence",
+        type=float,
+        default=None,
+        help="with --upright-matcher: below this vote margin (0-1, default 0.5) the rotation "
+        "estimate is not trusted and the 4 quarter turns are tried",
     )
     m.add_argument("--pairs", default=None, help="pair list (store mode)")
     m.add_argument("--features", default=None, help="features.h5 (store mode)")

@@ -1,0 +1,551 @@
+"""Rotation front-end: any upright matcher, at any angle.
+
+Upright learned matchers (ALIKED + LightGlue, DISK + LightGlue, XFeat + LighterGlue) are the
+strongest on real pairs and collapse when one image is turned. rord's default network knows the
+rotation between two images cheaply: its descriptors are 90°-equivariant (a cyclic orientation
+axis of 4, see ``rord.matching.cyclic_shift``) and it has a 45° view (``rord.extractors.views.RotatedViews``).
+
+``estimate_rotation(img0, img1)`` runs that network on a low-resolution pass, matches under every
+relative orientation (4 quarter turns × the 45° view pairings), pools the matches and fits one
+similarity transform with RANSAC (2-point samples: the right orientation's matches agree
+geometrically, the others do not). The fit gives the angle; the confidence is the vote margin
+against the best *different* rotation found in the rest of the matches.
+
+``UprightFrontEnd(matcher)`` turns image B upright by the estimate on an enlarged canvas (nothing
+cropped), runs the upright matcher, and maps its keypoints back to B's pixels. When the estimate is
+not confident it tries the 4 quarter turns and keeps the one whose matches have most inliers under a
+quick verification. ``QuarterTurns(matcher)`` always does that (the brute-force reference).
+
+Angles are in degrees, counter-clockwise on screen (the convention of
+``rord.geometry.homography.rotation_homography``): ``angle`` means image 1 shows image 0's content
+turned by ``angle``.
+
+The upright matcher is a *pair matcher* (``rord.pipelines.matchers.PairMatcher``): any object with
+``match(img0, img1) -> Matches`` (points in the given images' pixels) and, optionally, ``name``
+— a user's own matcher plugs in as it is. Matchers that also split the work (``extract(img)`` and
+``match_features(f0, f1)``, as rord's own do) let the front-end describe image A once for all 4
+quarter turns. ``load_upright_matcher(name)`` builds the named ones: ``aliked+lightglue``,
+``disk+lightglue``, ``xfeat+lighterglue``, ``sift``, ``xfeat`` …
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import cv2
+import numpy as np
+
+from rord.conf import merge_conf
+from rord.errors import RordError
+from rord.extractors.registry import PEERS, REGISTRY, load_model
+from rord.geometry.homography import rotation_homography, warp_points
+from rord.io.images import to_rgb_uint8
+from rord.matching import cyclic_shift, mutual_nn, verify
+from rord.pipelines.lighterglue import LighterGlueMatcher
+from rord.pipelines.matchers import LIGHTGLUE_NAMES, load_pair_matcher
+from rord.types import Matches
+
+# -- rotation estimate ---------------------------------------------------------------------------
+ESTIMATE_CONF: dict[str, Any] = {
+    "model": "rord-ce",  # any rord model; 90°-equivariant ones vote over 4 orientations
+    "max_edge": 480,  # the low-resolution pass: longer image edge (px)
+    "max_keypoints": 1024,
+    "views": [45],  # extra views of each image (RotatedViews); [] for none
+    "device": "cpu",
+    "threshold": 0.02,  # similarity RANSAC inlier threshold, as a fraction of image 1's longer edge
+    "ransac_iters": 2000,
+    "ratio": None,  # Lowe ratio test on the candidate matches (None: mutual NN only)
+    "distinct_deg": 20.0,  # a competing rotation must differ from the winner by more than this
+    "hypotheses": 4,  # rotations looked for (sequential RANSAC)
+    "refine": "affine",  # 'affine': the angle from a full affine fit near the winner; 'none'
+    # when to trust the estimate: at least this many similarity inliers and this vote margin
+    "min_inliers": 12,
+    "min_confidence": 0.5,
+    # not confident at max_edge: estimate again at this longer edge (None: don't)
+    "retry_max_edge": 960,
+}
+
+
+def _rot_angle(M: np.ndarray) -> float:
+    """Counter-clockwise (on screen) angle of the rotation closest to a 2×2 linear map."""
+    return float(-np.degrees(np.arctan2(M[1, 0] - M[0, 1], M[0, 0] + M[1, 1])))
+
+
+def wrap_deg(a: float | np.ndarray) -> float | np.ndarray:
+    """Angle(s) in (-180, 180]."""
+    out = -((-np.asarray(a, np.float64) + 180.0) % 360.0 - 180.0)
+    return float(out) if np.ndim(out) == 0 else out
+
+
+def homography_rotation(H: np.ndarray, x: float, y: float) -> float:
+    """The in-plane rotation (counter-clockwise degrees) that homography H applies at point (x, y):
+    the rotation closest to its Jacobian there."""
+    H = np.asarray(H, np.float64)
+    q = H @ np.array([x, y, 1.0])
+    J = (H[:2, :2] - np.outer(q[:2] / q[2], H[2, :2])) / q[2]
+    return _rot_angle(J)
+
+
+class RotationEstimator:
+    """Relative in-plane rotation of two images from a rord network (see module docstring).
+
+    The extractor is built once; ``estimate`` takes images, ``estimate_features`` takes the output
+    of ``features`` (so a caller matching one image against many can describe it once).
+    """
+
+    def __init__(self, conf: dict | None = None, extractor: Any = None) -> None:
+        self.conf = merge_conf(ESTIMATE_CONF, conf)
+        if extractor is None:
+            c = self.conf
+            ex_conf = {"device": c["device"], "max_keypoints": c["max_keypoints"]}
+            ex_conf["max_edge"] = c["max_edge"]
+            spec = REGISTRY.get(c["model"])
+            if spec is not None and spec.source == "bundled":
+                ex_conf["views"] = list(c["views"])
+            extractor = load_model(c["model"], None, ex_conf)
+        self.extractor = extractor
+        self._retry: RotationEstimator | None = None
+        self.timings: dict[str, float] = {}
+
+    def features(self, image: np.ndarray) -> dict:
+        return self.extractor.extract(to_rgb_uint8(image))
+
+    def estimate(self, img0: np.ndarray, img1: np.ndarray) -> tuple[float, float, dict]:
+        t0 = time.perf_counter()
+        f0, f1 = self.features(img0), self.features(img1)
+        t1 = time.perf_counter()
+        out = self.estimate_features(f0, f1)
+        out[2]["timings"] = {"extract": t1 - t0, "fit": time.perf_counter() - t1}
+        out[2]["max_edge"] = self.conf["max_edge"]
+        retry = self.conf["retry_max_edge"]
+        if not out[2]["confident"] and retry and retry > self.conf["max_edge"]:
+            if self._retry is None:
+                self._retry = RotationEstimator(
+                    self.conf | {"max_edge": retry, "retry_max_edge": None}
+                )
+            again = self._retry.estimate(img0, img1)
+            again[2]["timings"] = {
+                k: v + out[2]["timings"][k] for k, v in again[2]["timings"].items()
+            }
+            again[2]["first_pass"] = {k: out[2][k] for k in ("inliers", "second", "confident")}
+            first, second = out[2], again[2]
+            if second["confident"] or (not first["confident"] and again[1] > out[1]):
+                return again
+            out[2]["timings"] = again[2]["timings"]
+        return out
+
+    def candidates(self, f0: dict, f1: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Pooled mutual-NN matches under every relative orientation and view pairing:
+        (pts0 M×2, pts1 M×2, hypothesis id M)."""
+        p0, p1, hyp = [], [], []
+        h_id = 0
+        for sets0, sets1 in _view_pairings(f0, f1):
+            d0, xy0, g = _joint(f0, sets0)
+            d1, xy1, g1 = _joint(f1, sets1)
+            if d0 is None or d1 is None or g != g1 or d0.shape[1] != d1.shape[1]:
+                continue
+            for k in range(g):
+                i0, i1, _ = mutual_nn(
+                    d0, cyclic_shift(d1, k, g) if g > 1 else d1, self.conf["ratio"]
+                )
+                p0.append(xy0[i0])
+                p1.append(xy1[i1])
+                hyp.append(np.full(len(i0), h_id))
+                h_id += 1
+        if not p0:
+            z = np.zeros((0, 2), np.float32)
+            return z, z.copy(), np.zeros(0, np.int64)
+        p0, p1, hyp = np.concatenate(p0), np.concatenate(p1), np.concatenate(hyp)
+        # the same point pair found under two hypotheses counts once
+        key = np.round(np.concatenate([p0, p1], 1), 1)
+        _, first = np.unique(key, axis=0, return_index=True)
+        first = np.sort(first)
+        return p0[first], p1[first], hyp[first]
+
+    def estimate_features(self, f0: dict, f1: dict) -> tuple[float, float, dict]:
+        c = self.conf
+        p0, p1, _ = self.candidates(f0, f1)
+        size1 = next(iter(f1.values())).image_size
+        thr = c["threshold"] * max(size1)
+        info: dict[str, Any] = {"candidates": len(p0), "inliers": 0, "second": 0}
+        # sequential RANSAC: the rotations that explain most matches, best first
+        hyps = []
+        rest = np.ones(len(p0), bool)
+        for _ in range(c["hypotheses"]):
+            fit = _fit_similarity(p0[rest], p1[rest], thr, c["ransac_iters"])
+            if fit is None:
+                break
+            M, inl = fit
+            mask = np.zeros(len(p0), bool)
+            mask[np.flatnonzero(rest)[inl]] = True
+            hyps.append((int(inl.sum()), _rot_angle(M[:, :2]), M, mask))
+            rest &= ~mask
+        if not hyps:
+            info["reason"] = "too few matches for a rotation estimate"
+            info["confident"] = False
+            return 0.0, 0.0, info
+        n_best, a_best, M_best, _ = max(hyps, key=lambda h: h[0])
+        # hypotheses of (nearly) the same rotation (other planes of a 3-D scene) support the
+        # winner; the best of the others is the competitor
+        same = [h for h in hyps if abs(wrap_deg(h[1] - a_best)) <= c["distinct_deg"]]
+        other = [h for h in hyps if abs(wrap_deg(h[1] - a_best)) > c["distinct_deg"]]
+        n1 = sum(h[0] for h in same)
+        n2 = max((h[0] for h in other), default=0)
+        w = np.array([h[0] for h in same], float)
+        ang = np.radians([h[1] for h in same])
+        angle = float(np.degrees(np.arctan2((w * np.sin(ang)).sum(), (w * np.cos(ang)).sum())))
+        inl = np.any([h[3] for h in same], axis=0)
+        confidence = 1.0 - n2 / n1
+        angle_sim = angle
+        if c["refine"] == "affine":
+            # a similarity cannot follow foreshortening: the rotation part of a full affine fit
+            # of the matches near the winning similarity follows the scene better (3-D pairs)
+            pred = p0 @ M_best[:, :2].T + M_best[:, 2]
+            near = np.linalg.norm(pred - p1, axis=1) < 3 * thr
+            if near.sum() >= 6:
+                A, am = cv2.estimateAffine2D(
+                    p0[near].astype(np.float64),
+                    p1[near].astype(np.float64),
+                    method=cv2.RANSAC,
+                    ransacReprojThreshold=thr,
+                    maxIters=c["ransac_iters"],
+                    confidence=0.999,
+                    refineIters=10,
+                )
+                if A is not None and am is not None and am.sum() >= max(6, n_best // 2):
+                    a_aff = _rot_angle(A[:, :2])
+                    if abs(wrap_deg(a_aff - angle)) <= c["distinct_deg"]:
+                        angle = a_aff
+        info |= {
+            "inliers": n1,
+            "second": n2,
+            "second_angle_deg": max(other, key=lambda h: h[0])[1] if other else None,
+            "similarity_deg": float(wrap_deg(angle_sim)),
+            "scale": float(np.sqrt(abs(np.linalg.det(M_best[:, :2])))),
+            "similarity": M_best,
+            "inlier_pts0": p0[inl],
+            "inlier_pts1": p1[inl],
+            "confident": n1 >= c["min_inliers"] and confidence >= c["min_confidence"],
+        }
+        return float(wrap_deg(angle)), float(confidence), info
+
+
+def _view_pairings(f0: dict, f1: dict) -> list[tuple[list[str], list[str]]]:
+    """Which sets of image 0 meet which sets of image 1: the upright sets with each other and with
+    the other image's turned views (``head@angle``, see RotatedViews)."""
+    base0 = [n for n in f0 if "@" not in n]
+    base1 = [n for n in f1 if "@" not in n]
+    views1 = sorted({n.split("@")[1] for n in f1 if "@" in n})
+    views0 = sorted({n.split("@")[1] for n in f0 if "@" in n})
+    out = [(base0, base1)]
+    out += [(base0, [f"{h}@{v}" for h in base1]) for v in views1]
+    out += [([f"{h}@{v}" for h in base0], base1) for v in views0]
+    return out
+
+
+def _joint(feats: dict, names: list[str]):
+    """One descriptor per keypoint from several heads that describe the same points (the default
+    model's DoG detector): the heads' descriptors side by side, orientation axis kept last.
+    Heads with different keypoints: the first head only."""
+    sets = [feats[n] for n in names if n in feats]
+    if not sets or len(sets[0]) == 0:
+        return None, None, 1
+    ref = sets[0]
+    same = [s for s in sets if np.array_equal(s.keypoints, ref.keypoints) and s.group == ref.group]
+    g = ref.group
+    n = len(ref)
+    if len(same) == 1:
+        return ref.descriptors, ref.xy, g
+    parts = [s.descriptors.reshape(n, -1, g) for s in same]
+    d = np.concatenate(parts, axis=1).reshape(n, -1) / np.sqrt(len(parts))
+    return np.ascontiguousarray(d, np.float32), ref.xy, g
+
+
+def _fit_similarity(p0: np.ndarray, p1: np.ndarray, thr: float, iters: int):
+    if len(p0) < 3:
+        return None
+    M, mask = cv2.estimateAffinePartial2D(
+        p0.astype(np.float64),
+        p1.astype(np.float64),
+        method=cv2.RANSAC,
+        ransacReprojThreshold=thr,
+        maxIters=iters,
+        confidence=0.999,
+        refineIters=10,
+    )
+    if M is None or mask is None:
+        return None
+    inl = mask.ravel().astype(bool)
+    if inl.sum() < 2:
+        return None
+    return M, inl
+
+
+_ESTIMATORS: dict[str, RotationEstimator] = {}
+
+
+def estimate_rotation(
+    img0: np.ndarray,
+    img1: np.ndarray,
+    estimator: RotationEstimator | None = None,
+    conf: dict | None = None,
+) -> tuple[float, float, dict]:
+    """Relative in-plane rotation of image 1 w.r.t. image 0: (angle_deg, confidence, info).
+
+    ``angle_deg`` in (-180, 180], counter-clockwise on screen: image 1 shows image 0's content
+    turned by that angle (turn image 1 by ``-angle_deg`` to make it upright). ``confidence`` in
+    [0, 1] is the vote margin 1 − n₂/n₁ between the similarity inliers of the winning rotation (n₁,
+    ``info["inliers"]``) and of the best rotation differing by more than 20° (n₂,
+    ``info["second"]``). Built estimators are cached per configuration.
+    """
+    if estimator is None:
+        key = repr(sorted((conf or {}).items()))
+        if key not in _ESTIMATORS:
+            _ESTIMATORS[key] = RotationEstimator(conf)
+        estimator = _ESTIMATORS[key]
+    elif conf:
+        raise RordError("give either an estimator or a conf, not both")
+    return estimator.estimate(img0, img1)
+
+
+# -- turning an image upright ------------------------------------------------------------------
+def turn_homography(
+    angle_deg: float, width: int, height: int
+) -> tuple[np.ndarray, tuple[int, int]]:
+    """H (image → turned canvas) and the canvas (width, height) for a counter-clockwise turn by
+    ``angle_deg`` about the centre on a canvas that holds the whole image. Quarter turns are exact
+    (integer matrices, the canvas is the image with its sides swapped)."""
+    q = angle_deg / 90.0
+    if abs(q - round(q)) < 1e-9:
+        k = int(round(q)) % 4
+        w1, h1 = width - 1, height - 1
+        H = [
+            np.eye(3),
+            np.array([[0, 1, 0], [-1, 0, w1], [0, 0, 1.0]]),
+            np.array([[-1, 0, w1], [0, -1, h1], [0, 0, 1.0]]),
+            np.array([[0, -1, h1], [1, 0, 0], [0, 0, 1.0]]),
+        ][k]
+        return H, ((width, height) if k % 2 == 0 else (height, width))
+    return rotation_homography(angle_deg, width, height)
+
+
+def turn_image(image: np.ndarray, angle_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """The image turned counter-clockwise by ``angle_deg`` on an enlarged canvas (black corners),
+    and H (image pixels → turned pixels). Quarter turns are lossless (np.rot90)."""
+    h, w = image.shape[:2]
+    H, (nw, nh) = turn_homography(angle_deg, w, h)
+    q = angle_deg / 90.0
+    if abs(q - round(q)) < 1e-9:
+        return np.ascontiguousarray(np.rot90(image, int(round(q)) % 4)), H
+    turned = cv2.warpAffine(image, H[:2], (nw, nh), flags=cv2.INTER_LINEAR)
+    return turned, H
+
+
+# -- the front-end -----------------------------------------------------------------------------
+FRONTEND_CONF: dict[str, Any] = {
+    "snap_deg": 5.0,  # estimates within this of a quarter turn use the (lossless) quarter turn
+    "border": 2.0,  # matches mapped within this of image B's edge (or outside) are dropped
+    # the quick verification that ranks the quarter turns (inliers of a fundamental matrix)
+    "verify_threshold": 2.0,
+    "verify_iters": 2000,
+    "estimate": dict(ESTIMATE_CONF),  # RotationEstimator options
+}
+
+
+def _quick_inliers(m: Matches, threshold: float, iters: int) -> int:
+    if len(m) < 8:
+        return 0
+    F, mask = cv2.findFundamentalMat(
+        m.pts0.astype(np.float64),
+        m.pts1.astype(np.float64),
+        cv2.USAC_MAGSAC,
+        threshold,
+        0.999,
+        iters,
+    )
+    return int(mask.sum()) if F is not None and mask is not None else 0
+
+
+class _Matched:
+    """The upright matcher's result on one turn of image B, already mapped back to B's pixels."""
+
+    def __init__(self, m: Matches, angle: float) -> None:
+        self.m, self.angle = m, angle
+
+
+class UprightFrontEnd:
+    """Makes any upright pair matcher rotation-robust (see module docstring).
+
+    ``match(img0, img1)`` returns the upright matcher's correspondences with ``pts1`` in image 1's
+    own pixels and ``info`` = {"rotation_deg": the rotation of image 1 w.r.t. image 0 that was undone (image 1 was
+    turned by its negative), "estimate_deg", "confidence", "path": "estimate" | "quarter-turns",
+    "quarter_turn_inliers" (quarter-turns path: rotation → quick-verification inliers), ...}.
+    """
+
+    def __init__(
+        self,
+        matcher: Any,
+        conf: dict | None = None,
+        estimator: RotationEstimator | None = None,
+        always_quarter_turns: bool = False,
+    ) -> None:
+        if not callable(getattr(matcher, "match", None)):
+            raise RordError("an upright matcher needs a .match(img0, img1) -> Matches method")
+        self.matcher = matcher
+        self.conf = merge_conf(FRONTEND_CONF, conf)
+        self.always_quarter_turns = always_quarter_turns
+        base = getattr(matcher, "name", type(matcher).__name__)
+        self.name = f"{'quarter-turns' if always_quarter_turns else 'upright'}:{base}"
+        self._estimator = estimator
+        self.timings: dict[str, float] = {}
+
+    @property
+    def estimator(self) -> RotationEstimator:
+        if self._estimator is None:
+            self._estimator = RotationEstimator(self.conf["estimate"])
+        return self._estimator
+
+    # the upright matcher on image B turned by `turn` (counter-clockwise degrees)
+    def _run(self, img0, img1, turn: float, cache: dict) -> _Matched:
+        turned, H = turn_image(img1, turn)
+        mt = self.matcher
+        if hasattr(mt, "extract") and hasattr(mt, "match_features"):
+            if "f0" not in cache:
+                cache["f0"] = mt.extract(img0)
+            m = mt.match_features(cache["f0"], mt.extract(turned))
+        else:
+            m = mt.match(img0, turned)
+        return _Matched(self._map_back(m, H, img1.shape[1], img1.shape[0]), turn)
+
+    def _map_back(self, m: Matches, H: np.ndarray, w: int, h: int) -> Matches:
+        if len(m) == 0:
+            return m
+        info = dict(m.info)
+        pts1 = warp_points(np.linalg.inv(H), m.pts1).astype(np.float32)
+        b = self.conf["border"]
+        ok = np.all(np.isfinite(pts1), 1)
+        ok &= (pts1[:, 0] >= b - 0.5) & (pts1[:, 0] <= w - 0.5 - b)
+        ok &= (pts1[:, 1] >= b - 0.5) & (pts1[:, 1] <= h - 0.5 - b)
+        out = Matches(m.pts0, pts1, m.idx0, m.idx1, m.distance, m.head)
+        if not ok.all():
+            out = out.subset(ok)
+            # per-match extras (e.g. LightGlue's scores) follow the matches
+            for k, v in info.items():
+                if isinstance(v, np.ndarray) and v.ndim >= 1 and len(v) == len(m):
+                    info[k] = v[ok]
+            info["dropped_at_border"] = int((~ok).sum())
+        out.info = info
+        return out
+
+    def match(self, img0: np.ndarray, img1: np.ndarray) -> Matches:
+        img0, img1 = to_rgb_uint8(img0), to_rgb_uint8(img1)
+        c = self.conf
+        t0 = time.perf_counter()
+        info: dict[str, Any] = {}
+        cache: dict = {}
+        if self.always_quarter_turns:
+            angle, conf, est = None, None, {}
+            confident = False
+        else:
+            angle, conf, est = self.estimator.estimate(img0, img1)
+            confident = est["confident"]
+            info |= {
+                "estimate_deg": angle,
+                "confidence": conf,
+                "estimate_inliers": est["inliers"],
+            }
+        t1 = time.perf_counter()
+        if confident:
+            turn = -angle
+            q = round(turn / 90.0) * 90.0
+            if abs(turn - q) <= c["snap_deg"]:
+                turn = q
+            res = self._run(img0, img1, turn, cache)
+            path = "estimate"
+            tried = None
+        else:
+            tried = {}
+            best = None
+            for k in range(4):
+                r = self._run(img0, img1, -90.0 * k, cache)
+                n = _quick_inliers(r.m, c["verify_threshold"], c["verify_iters"])
+                tried[90 * k] = n
+                if best is None or n > best[0]:
+                    best = (n, r)
+            res = best[1]
+            path = "quarter-turns"
+        t2 = time.perf_counter()
+        m = res.m
+        m.info = dict(m.info) | info
+        m.info |= {
+            "rotation_deg": float(wrap_deg(-res.angle)),
+            "path": path,
+            "upright_matcher": getattr(self.matcher, "name", type(self.matcher).__name__),
+        }
+        if tried is not None:
+            m.info["quarter_turn_inliers"] = tried
+        self.timings = {"estimate": t1 - t0, "match": t2 - t1}
+        m.info["timings"] = dict(self.timings)
+        return m
+
+
+def QuarterTurns(matcher: Any, conf: dict | None = None) -> UprightFrontEnd:
+    """The brute-force reference: the upright matcher on all 4 quarter turns of image B, keeping
+    the turn whose matches have most fundamental-matrix inliers (name "quarter-turns:<matcher>")."""
+    return UprightFrontEnd(matcher, conf, always_quarter_turns=True)
+
+
+UPRIGHT_MATCHERS = ("aliked+lightglue", "disk+lightglue", "xfeat+lighterglue", "sift", "xfeat")
+
+
+def load_upright_matcher(spec: str, conf: dict | None = None) -> Any:
+    """A pair matcher by name: ``xfeat+lighterglue`` (``rord.pipelines.lighterglue``) or anything
+    ``rord.pipelines.matchers.load_pair_matcher`` builds (``aliked+lightglue``, ``disk+lightglue``, ``sift``,
+    ``xfeat``, ``aliked-n16`` …). ``conf``: extractor options (``max_keypoints``, ``max_edge``,
+    ``device``)."""
+    if spec == "xfeat+lighterglue":
+        return LighterGlueMatcher(conf)
+    base = spec.split(",")[0].split(":")[0]
+    if base not in (*LIGHTGLUE_NAMES, *REGISTRY, *PEERS):
+        known = ", ".join([*LIGHTGLUE_NAMES, "xfeat+lighterglue", *REGISTRY, *PEERS])
+        raise RordError(f"unknown upright matcher '{spec}' (known: {known})")
+
+    return load_pair_matcher(spec, conf)
+
+
+# -- API and command line -------------------------------------------------------------------------
+_FRONTENDS: dict[tuple, UprightFrontEnd] = {}
+
+
+def match_upright(
+    img0: np.ndarray,
+    img1: np.ndarray,
+    matcher: str | Any = "aliked+lightglue",
+    geometry: str = "homography",
+    threshold: float = 3.0,
+    quarter_turns: bool = False,
+    conf: dict | None = None,
+    matcher_conf: dict | None = None,
+) -> Matches:
+    """Match two images with an upright matcher behind the rotation front-end, then verify.
+
+    ``matcher``: a name for ``load_upright_matcher`` or any object with ``.match(img0, img1)``.
+    ``quarter_turns``: always try the 4 quarter turns (brute force) instead of estimating.
+    ``conf``: front-end options (``FRONTEND_CONF``, with the estimator's under ``"estimate"``).
+    Returns verified ``Matches`` (``inliers``, ``model``) with ``info["rotation_deg"]``,
+    ``info["path"]`` etc. Front-ends built from names are cached.
+    """
+    if isinstance(matcher, str):
+        key = (matcher, quarter_turns, repr(conf), repr(matcher_conf))
+        if key not in _FRONTENDS:
+            _FRONTENDS[key] = UprightFrontEnd(
+                load_upright_matcher(matcher, matcher_conf),
+                conf,
+                always_quarter_turns=quarter_turns,
+            )
+        fe = _FRONTENDS[key]
+    else:
+        fe = UprightFrontEnd(matcher, conf, always_quarter_turns=quarter_turns)
+    m = fe.match(img0, img1)
+    return verify(m, {"geometry": geometry, "threshold": threshold})
