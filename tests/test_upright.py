@@ -234,3 +234,26 @@ def test_cli_upright_matcher(tmp_path, photo, capsys):
     assert main(["match", str(a), str(b), "--upright-matcher", "nope"]) == 2
     assert main(["match", str(a), str(b), "--quarter-turns"]) == 2
     assert "unknown upright matcher 'nope'" in capsys.readouterr().err
+
+
+def test_turning_back_a_turned_image_trims_its_old_corners(photo):
+    """Image 1 was itself turned (black corners): turned upright again, its black margins are
+    trimmed, so the upright matcher sees the photo at its own size and nothing else."""
+    img1, _ = turn_image(photo, 37.0)
+    seen = []
+
+    class Spy(UprightSIFT):
+        def match(self, img0, canvas):
+            seen.append(canvas.shape[:2])
+            return super().match(img0, canvas)
+
+    m = UprightFrontEnd(Spy()).match(photo, img1)
+    assert m.info["path"] == "estimate" and abs(m.info["rotation_deg"] - 37.0) < 1
+    h, w = photo.shape[:2]
+    assert abs(seen[0][0] - h) <= 6 and abs(seen[0][1] - w) <= 6, seen  # interpolated edges
+    untrimmed = []
+    fe = UprightFrontEnd(Spy(), conf={"trim_black": False})
+    seen.clear()
+    fe.match(photo, img1)
+    untrimmed = seen[0]
+    assert untrimmed[0] > h + 100 and untrimmed[1] > w + 100

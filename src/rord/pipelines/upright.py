@@ -342,10 +342,26 @@ def turn_image(image: np.ndarray, angle_deg: float) -> tuple[np.ndarray, np.ndar
     return turned, H
 
 
+def trim_black(image: np.ndarray, H: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Drop the all-black rows and columns at the edges of a turned canvas (e.g. an image that
+    was itself turned before: turning it back leaves its old corners as black margins), with H
+    updated. Nothing that is not pure black is removed."""
+    lit = image.reshape(image.shape[0], image.shape[1], -1).any(axis=2)
+    rows, cols = np.flatnonzero(lit.any(axis=1)), np.flatnonzero(lit.any(axis=0))
+    if len(rows) == 0:
+        return image, H
+    y0, y1, x0, x1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+    if (y0, x0, y1, x1) == (0, 0, image.shape[0], image.shape[1]):
+        return image, H
+    shift = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1.0]])
+    return np.ascontiguousarray(image[y0:y1, x0:x1]), shift @ H
+
+
 # -- the front-end -----------------------------------------------------------------------------
 FRONTEND_CONF: dict[str, Any] = {
     "snap_deg": 5.0,  # estimates within this of a quarter turn use the (lossless) quarter turn
     "border": 2.0,  # matches mapped within this of image B's edge (or outside) are dropped
+    "trim_black": True,  # drop all-black margins of the turned canvas (see trim_black)
     # the quick verification that ranks the quarter turns (inliers of a fundamental matrix)
     "verify_threshold": 2.0,
     "verify_iters": 2000,
@@ -409,6 +425,8 @@ class UprightFrontEnd:
     # the upright matcher on image B turned by `turn` (counter-clockwise degrees)
     def _run(self, img0, img1, turn: float, cache: dict) -> _Matched:
         turned, H = turn_image(img1, turn)
+        if self.conf["trim_black"]:
+            turned, H = trim_black(turned, H)
         mt = self.matcher
         if hasattr(mt, "extract") and hasattr(mt, "match_features"):
             if "f0" not in cache:
@@ -438,12 +456,14 @@ class UprightFrontEnd:
         out.info = info
         return out
 
-    def match(self, img0: np.ndarray, img1: np.ndarray) -> Matches:
+    def match(self, img0: np.ndarray, img1: np.ndarray, features0: Any = None) -> Matches:
+        """``features0``: the upright matcher's ``extract(img0)``, when the caller has it (image 0
+        matched against many); needs a matcher with ``extract`` / ``match_features``."""
         img0, img1 = to_rgb_uint8(img0), to_rgb_uint8(img1)
         c = self.conf
         t0 = time.perf_counter()
         info: dict[str, Any] = {}
-        cache: dict = {}
+        cache: dict = {} if features0 is None else {"f0": features0}
         if self.always_quarter_turns:
             angle, conf, est = None, None, {}
             confident = False
