@@ -143,8 +143,6 @@ def match_upright_pair(args: argparse.Namespace) -> int:
     matcher_conf: dict = {"device": est_conf["device"]}
     if args.max_keypoints is not None:
         matcher_conf["max_keypoints"] = args.max_keypoints
-    if args.upright_matcher == "sift":
-        matcher_conf.pop("device")
     t0 = time.perf_counter()
     m = match_upright(
         img0,

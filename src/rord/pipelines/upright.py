@@ -38,7 +38,7 @@ import numpy as np
 
 from rord.conf import merge_conf
 from rord.errors import RordError
-from rord.extractors.registry import PEERS, REGISTRY, load_model
+from rord.extractors.registry import REGISTRY, extraction_conf, load_model
 from rord.geometry.homography import rotation_homography, warp_points
 from rord.io.images import to_rgb_uint8
 from rord.matching import cyclic_shift, mutual_nn, verify
@@ -521,17 +521,21 @@ UPRIGHT_MATCHERS = ("aliked+lightglue", "disk+lightglue", "xfeat+lighterglue", "
 
 def load_upright_matcher(spec: str, conf: dict | None = None) -> Any:
     """A pair matcher by name: ``xfeat+lighterglue`` (``rord.pipelines.lighterglue``) or anything
-    ``rord.pipelines.matchers.load_pair_matcher`` builds (``aliked+lightglue``, ``disk+lightglue``, ``sift``,
-    ``xfeat``, ``aliked-n16`` …). ``conf``: extractor options (``max_keypoints``, ``max_edge``,
-    ``device``)."""
+    ``rord.pipelines.matchers.load_pair_matcher`` builds (``aliked+lightglue``,
+    ``disk+lightglue``, ``sift``, ``xfeat``, ``aliked-n16`` …). ``conf``: ``device``,
+    ``max_keypoints``, ``max_edge`` (left out for models that do not take it, e.g. SIFT)."""
     if spec == "xfeat+lighterglue":
         return LighterGlueMatcher(conf)
     base = spec.split(",")[0].split(":")[0]
-    if base not in (*LIGHTGLUE_NAMES, *REGISTRY, *PEERS):
-        known = ", ".join([*LIGHTGLUE_NAMES, "xfeat+lighterglue", *REGISTRY, *PEERS])
+    if base not in (*LIGHTGLUE_NAMES, *REGISTRY):
+        known = ", ".join([*LIGHTGLUE_NAMES, "xfeat+lighterglue", *REGISTRY])
         raise RordError(f"unknown upright matcher '{spec}' (known: {known})")
-
+    if base in REGISTRY and conf:
+        conf = extraction_conf(base, **{k: v for k, v in conf.items() if k in SHARED_FLAGS})
     return load_pair_matcher(spec, conf)
+
+
+SHARED_FLAGS = ("device", "max_keypoints", "max_edge", "multiscale")
 
 
 # -- API and command line -------------------------------------------------------------------------
