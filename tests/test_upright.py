@@ -257,3 +257,64 @@ def test_turning_back_a_turned_image_trims_its_old_corners(photo):
     fe.match(photo, img1)
     untrimmed = seen[0]
     assert untrimmed[0] > h + 100 and untrimmed[1] > w + 100
+
+
+def test_store_mode_records_rotation_and_path(tmp_path, photo, capsys):
+    import h5py
+
+    from rord.cli import main
+    from rord.pipelines.upright_store import match_upright_to_store, read_upright_match
+
+    imgs = tmp_path / "imgs"
+    (imgs / "sub").mkdir(parents=True)
+    b100, H100 = turned_pair(photo, 100.0)
+    b180, H180 = turned_pair(photo, 180.0)
+    for name, img in (("a.png", photo), ("sub/b100.png", b100), ("b180.png", b180)):
+        cv2.imwrite(str(imgs / name), img[:, :, ::-1])
+    pairs = tmp_path / "pairs.txt"
+    pairs.write_text("a.png sub/b100.png\na.png b180.png\nsub/b100.png a.png\n")
+    out = tmp_path / "matches.h5"
+    argv = ["match", "--pairs", str(pairs), "--images", str(imgs), "--out", str(out)]
+    argv += ["--upright-matcher", "sift", "--geometry", "homography"]
+    assert main(argv) == 0
+    assert "2 pair(s) matched" in capsys.readouterr().out  # the reversed repeat is dropped
+    for name, H, angle in (("sub/b100.png", H100, 100.0), ("b180.png", H180, 180.0)):
+        r = read_upright_match(out, "a.png", name)
+        assert r["path"] == "estimate" and r["geometry"] == "homography"
+        assert abs(wrap_deg(r["rotation_deg"] - angle)) < 3 and r["confidence"] > 0.5
+        err = np.linalg.norm(warp_points(H, r["keypoints0"]) - r["keypoints1"], axis=1)
+        assert r["num_inliers"] == len(err) > 100 and np.median(err) < 1.0
+        assert r["model"].shape == (3, 3)
+        back = read_upright_match(out, name, "a.png")  # the other order
+        np.testing.assert_array_equal(back["keypoints0"], r["keypoints1"])
+        assert back["rotation_deg"] == -r["rotation_deg"]
+    with h5py.File(out) as f:
+        assert f.attrs["rord_kind"] == "upright-matches"
+    # resume: nothing new; other options: refused
+    assert main(argv) == 0
+    assert "0 pair(s) matched" in capsys.readouterr().out
+    assert main([*argv, "--min-confidence", "1.5"]) == 2
+    assert "other options" in capsys.readouterr().err
+    # the fallback path is recorded, and a user's own matcher works in store mode
+    res = match_upright_to_store(
+        imgs,
+        [("a.png", "b180.png")],
+        tmp_path / "fallback.h5",
+        UprightFrontEnd(UprightSIFT(), {"estimate": {"min_confidence": 1.01}}),
+        geometry="homography",
+    )
+    assert res["new"] == 1 and res["quarter-turns"] == 1
+    r = read_upright_match(tmp_path / "fallback.h5", "a.png", "b180.png")
+    assert r["path"] == "quarter-turns" and r["rotation_deg"] == 180.0
+    assert r["upright_matcher"] == "upright-sift"
+    err = np.linalg.norm(warp_points(H180, r["keypoints0"]) - r["keypoints1"], axis=1)
+    assert np.median(err) < 1.0
+    # errors: no --images, --features with the upright matcher, a missing image
+    base = ["match", "--pairs", str(pairs), "--upright-matcher", "sift"]
+    assert main([*base, "--out", str(tmp_path / "x.h5")]) == 2
+    assert "--images" in capsys.readouterr().err
+    assert main([*base, "--images", str(imgs), "--features", str(out), "--out", "y.h5"]) == 2
+    assert "drop --features" in capsys.readouterr().err
+    pairs.write_text("a.png missing.png\n")
+    assert main([*base, "--images", str(imgs), "--out", str(tmp_path / "z.h5")]) == 2
+    assert "missing.png" in capsys.readouterr().err

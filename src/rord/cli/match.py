@@ -27,7 +27,8 @@ from rord.ortho.rectify import rectify_rgbd
 from rord.pipelines.distributed import match_distributed
 from rord.pipelines.pair import match_images, match_ortho
 from rord.pipelines.store import match_conf, match_to_store, set_threads
-from rord.pipelines.upright import match_upright
+from rord.pipelines.upright import UprightFrontEnd, load_upright_matcher, match_upright
+from rord.pipelines.upright_store import match_upright_to_store
 from rord.viz import draw_matches, stack_panels
 
 
@@ -35,6 +36,10 @@ def cmd_match(args: argparse.Namespace) -> int:
     if args.geometry is None:
         args.geometry = "fundamental" if args.pairs else "homography"
     if args.pairs:
+        if args.upright_matcher:
+            return match_store_upright(args)
+        if args.images:
+            raise RordError("--images is for --upright-matcher with --pairs (else --features)")
         return match_store(args)
     if args.image0 is None or args.image1 is None:
         raise RordError("give two images: rord match A.jpg B.jpg")
@@ -135,24 +140,9 @@ def match_orthographic(args: argparse.Namespace, ensemble: dict) -> int:
 def match_upright_pair(args: argparse.Namespace) -> int:
     """``rord match A B --upright-matcher NAME``: one line of results, optional JSON / picture."""
     img0, img1 = read_image(args.image0), read_image(args.image1)
-    est_conf: dict = {"device": args.device if args.device != "auto" else "cpu"}
-    if args.model != "rord-ce":
-        est_conf["model"] = args.model
-    if args.min_confidence is not None:
-        est_conf["min_confidence"] = args.min_confidence
-    matcher_conf: dict = {"device": est_conf["device"]}
-    if args.max_keypoints is not None:
-        matcher_conf["max_keypoints"] = args.max_keypoints
     t0 = time.perf_counter()
     m = match_upright(
-        img0,
-        img1,
-        args.upright_matcher,
-        geometry=args.geometry,
-        threshold=args.threshold,
-        quarter_turns=args.quarter_turns,
-        conf={"estimate": est_conf},
-        matcher_conf=matcher_conf,
+        img0, img1, upright_frontend(args), geometry=args.geometry, threshold=args.threshold
     )
     seconds = time.perf_counter() - t0
     info = m.info
@@ -193,6 +183,51 @@ def match_upright_pair(args: argparse.Namespace) -> int:
         title = f"{args.upright_matcher} @ {info['rotation_deg']:.0f}°: {m.num_inliers}/{len(m)}"
         write_image(args.viz, draw_matches(img0, img1, m.pts0, m.pts1, m.inliers, title=title))
         print(f"wrote {args.viz}")
+    return 0
+
+
+def upright_frontend(args: argparse.Namespace) -> UprightFrontEnd:
+    """The front-end the --upright-matcher flags describe (matcher, estimator, fallback)."""
+    est_conf: dict = {"device": args.device if args.device != "auto" else "cpu"}
+    if args.model != "rord-ce":
+        est_conf["model"] = args.model
+    if args.min_confidence is not None:
+        est_conf["min_confidence"] = args.min_confidence
+    matcher_conf: dict = {"device": est_conf["device"]}
+    if args.max_keypoints is not None:
+        matcher_conf["max_keypoints"] = args.max_keypoints
+    matcher = load_upright_matcher(args.upright_matcher, matcher_conf)
+    return UprightFrontEnd(matcher, {"estimate": est_conf}, always_quarter_turns=args.quarter_turns)
+
+
+def match_store_upright(args: argparse.Namespace) -> int:
+    """``rord match --pairs pairs.txt --images DIR --out matches.h5 --upright-matcher NAME``."""
+    if not args.images:
+        raise RordError("--upright-matcher with --pairs reads the images: give --images DIR")
+    if args.features:
+        raise RordError("--upright-matcher describes the images itself: drop --features")
+    if args.scheduler is not None or args.workers is not None:
+        raise RordError(
+            "--upright-matcher store mode runs in one process (no --scheduler/--workers)"
+        )
+    out = check_h5(args.out, "--out")
+    pairs = read_pairs(args.pairs)
+    set_threads()
+    res = match_upright_to_store(
+        args.images,
+        pairs,
+        out,
+        upright_frontend(args),
+        args.geometry,
+        args.threshold,
+        show_progress=sys.stderr.isatty(),
+    )
+    rate = res["new"] / res["seconds"] if res["seconds"] > 0 and res["new"] else 0.0
+    print(
+        f"{out}: {res['new']} pair(s) matched ({rate:.2f} pairs/s; rotation from the estimate "
+        f"{res['estimate']}, from quarter turns {res['quarter-turns']}), {res['skipped']} "
+        "already there"
+    )
     return 0
 
 
@@ -274,6 +309,11 @@ def register_cli(sub: argparse._SubParsersAction) -> None:
     )
     m.add_argument("--pairs", default=None, help="pair list (store mode)")
     m.add_argument("--features", default=None, help="features.h5 (store mode)")
+    m.add_argument(
+        "--images",
+        default=None,
+        help="image folder the pair names are relative to (store mode with --upright-matcher)",
+    )
     m.add_argument("--out", default=None, help="matches.h5 (store mode)")
     m.add_argument(
         "--scheduler", default=None, help="Dask scheduler address, or 'local' (store mode)"

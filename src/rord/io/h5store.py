@@ -21,6 +21,8 @@ matches.h5, one group ``name0/name1`` per pair (names with '/' replaced by '-', 
 ``matching_scores0`` (N0 float32, cosine similarity of the matched descriptors, 0 elsewhere).
 With geometric verification only the inliers are kept; attributes ``num_matches`` (before
 verification), ``num_inliers`` and ``geometry``, and a ``model`` dataset when one was estimated.
+Stores of upright matchers behind the rotation front-end (kind ``upright-matches``) hold each
+pair's matched points instead (``rord.pipelines.upright_store``).
 
 Crash safety: results are written in small *parts* (``out.parts/*.h5``), each built under a
 temporary name and renamed into place once complete, so a part is either whole or absent. The
@@ -51,7 +53,7 @@ from rord.errors import RordError
 from rord.types import Features, concat_heads
 
 KEYPOINT_ORIGIN = "pixel-centre-at-integer (OpenCV/hloc-h5); COLMAP = this + 0.5"
-LEAF = {"features": "keypoints", "matches": "matches0"}
+LEAF = {"features": "keypoints", "matches": "matches0", "upright-matches": "keypoints0"}
 
 
 def names_to_pair(name0: str, name1: str) -> str:

@@ -31,6 +31,7 @@ quarter turns. ``load_upright_matcher(name)`` builds the named ones: ``aliked+li
 from __future__ import annotations
 
 import time
+from collections import OrderedDict
 from typing import Any
 
 import cv2
@@ -106,14 +107,30 @@ class RotationEstimator:
             extractor = load_model(c["model"], None, ex_conf)
         self.extractor = extractor
         self._retry: RotationEstimator | None = None
+        self._cache: OrderedDict[str, dict] = OrderedDict()
+        self.cache_size = 16
         self.timings: dict[str, float] = {}
 
-    def features(self, image: np.ndarray) -> dict:
-        return self.extractor.extract(to_rgb_uint8(image))
+    def features(self, image: np.ndarray, key: str | None = None) -> dict:
+        """The low-resolution features of an image; with ``key`` (a name for the image) they are
+        kept in a small cache, for callers that match one image in many pairs."""
+        if key is not None and key in self._cache:
+            self._cache.move_to_end(key)
+            return self._cache[key]
+        feats = self.extractor.extract(to_rgb_uint8(image))
+        if key is not None:
+            self._cache[key] = feats
+            while len(self._cache) > self.cache_size:
+                self._cache.popitem(last=False)
+        return feats
 
-    def estimate(self, img0: np.ndarray, img1: np.ndarray) -> tuple[float, float, dict]:
+    def estimate(
+        self, img0: np.ndarray, img1: np.ndarray, keys: tuple[str, str] | None = None
+    ) -> tuple[float, float, dict]:
+        """``keys``: names of the two images, to reuse their features (see ``features``)."""
         t0 = time.perf_counter()
-        f0, f1 = self.features(img0), self.features(img1)
+        k0, k1 = keys if keys is not None else (None, None)
+        f0, f1 = self.features(img0, k0), self.features(img1, k1)
         t1 = time.perf_counter()
         out = self.estimate_features(f0, f1)
         out[2]["timings"] = {"extract": t1 - t0, "fit": time.perf_counter() - t1}
@@ -124,7 +141,7 @@ class RotationEstimator:
                 self._retry = RotationEstimator(
                     self.conf | {"max_edge": retry, "retry_max_edge": None}
                 )
-            again = self._retry.estimate(img0, img1)
+            again = self._retry.estimate(img0, img1, keys)
             again[2]["timings"] = {
                 k: v + out[2]["timings"][k] for k, v in again[2]["timings"].items()
             }
@@ -414,6 +431,7 @@ class UprightFrontEnd:
         base = getattr(matcher, "name", type(matcher).__name__)
         self.name = f"{'quarter-turns' if always_quarter_turns else 'upright'}:{base}"
         self._estimator = estimator
+        self._f0_cache: dict[str, Any] = {}
         self.timings: dict[str, float] = {}
 
     @property
@@ -456,19 +474,29 @@ class UprightFrontEnd:
         out.info = info
         return out
 
-    def match(self, img0: np.ndarray, img1: np.ndarray, features0: Any = None) -> Matches:
+    def match(
+        self,
+        img0: np.ndarray,
+        img1: np.ndarray,
+        features0: Any = None,
+        keys: tuple[str, str] | None = None,
+    ) -> Matches:
         """``features0``: the upright matcher's ``extract(img0)``, when the caller has it (image 0
-        matched against many); needs a matcher with ``extract`` / ``match_features``."""
+        matched against many; needs a matcher with ``extract`` / ``match_features``). ``keys``:
+        names of the two images; the estimator's features and the matcher's features of image 0
+        are then cached by name (a caller going through many pairs)."""
         img0, img1 = to_rgb_uint8(img0), to_rgb_uint8(img1)
         c = self.conf
         t0 = time.perf_counter()
         info: dict[str, Any] = {}
+        if features0 is None and keys is not None and keys[0] in self._f0_cache:
+            features0 = self._f0_cache[keys[0]]
         cache: dict = {} if features0 is None else {"f0": features0}
         if self.always_quarter_turns:
             angle, conf, est = None, None, {}
             confident = False
         else:
-            angle, conf, est = self.estimator.estimate(img0, img1)
+            angle, conf, est = self.estimator.estimate(img0, img1, keys)
             confident = est["confident"]
             info |= {
                 "estimate_deg": angle,
@@ -496,6 +524,8 @@ class UprightFrontEnd:
             res = best[1]
             path = "quarter-turns"
         t2 = time.perf_counter()
+        if keys is not None and "f0" in cache:
+            self._f0_cache = {keys[0]: cache["f0"]}  # the last image 0 (pair lists repeat it)
         m = res.m
         m.info = dict(m.info) | info
         m.info |= {
@@ -554,13 +584,16 @@ def match_upright(
 ) -> Matches:
     """Match two images with an upright matcher behind the rotation front-end, then verify.
 
-    ``matcher``: a name for ``load_upright_matcher`` or any object with ``.match(img0, img1)``.
+    ``matcher``: a name for ``load_upright_matcher``, any object with ``.match(img0, img1)``, or
+    an ``UprightFrontEnd`` (then ``quarter_turns`` and ``conf`` are its own).
     ``quarter_turns``: always try the 4 quarter turns (brute force) instead of estimating.
     ``conf``: front-end options (``FRONTEND_CONF``, with the estimator's under ``"estimate"``).
     Returns verified ``Matches`` (``inliers``, ``model``) with ``info["rotation_deg"]``,
     ``info["path"]`` etc. Front-ends built from names are cached.
     """
-    if isinstance(matcher, str):
+    if isinstance(matcher, UprightFrontEnd):
+        fe = matcher
+    elif isinstance(matcher, str):
         key = (matcher, quarter_turns, repr(conf), repr(matcher_conf))
         if key not in _FRONTENDS:
             _FRONTENDS[key] = UprightFrontEnd(
