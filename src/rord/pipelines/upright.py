@@ -3,13 +3,16 @@
 Upright learned matchers (ALIKED + LightGlue, DISK + LightGlue, XFeat + LighterGlue) are the
 strongest on real pairs and collapse when one image is turned. rord's default network knows the
 rotation between two images cheaply: its descriptors are 90°-equivariant (a cyclic orientation
-axis of 4, see ``rord.matching.cyclic_shift``) and it has a 45° view (``rord.extractors.views.RotatedViews``).
+axis of 4, see ``rord.matching.cyclic_shift``) and it has a 45° view
+(``rord.extractors.views.RotatedViews``).
 
-``estimate_rotation(img0, img1)`` runs that network on a low-resolution pass, matches under every
-relative orientation (4 quarter turns × the 45° view pairings), pools the matches and fits one
-similarity transform with RANSAC (2-point samples: the right orientation's matches agree
-geometrically, the others do not). The fit gives the angle; the confidence is the vote margin
-against the best *different* rotation found in the rest of the matches.
+``estimate_rotation(img0, img1)`` runs that network on a low-resolution pass (480 px), matches
+under every relative orientation (4 quarter turns × the 45° view pairings; both heads' descriptors
+side by side), pools the matches and fits one similarity transform with RANSAC (2-point samples:
+the right orientation's matches agree geometrically, the others do not). The angle is the rotation
+part of a full affine fit of the matches near that similarity (a similarity cannot follow the
+foreshortening of a 3-D scene); the confidence is the vote margin against the best *different*
+rotation found in the remaining matches. Not confident at 480 px, it tries again at 960 px.
 
 ``UprightFrontEnd(matcher)`` turns image B upright by the estimate on an enlarged canvas (nothing
 cropped), runs the upright matcher, and maps its keypoints back to B's pixels. When the estimate is
@@ -99,10 +102,8 @@ class RotationEstimator:
         self.conf = merge_conf(ESTIMATE_CONF, conf)
         if extractor is None:
             c = self.conf
-            ex_conf = {"device": c["device"], "max_keypoints": c["max_keypoints"]}
-            ex_conf["max_edge"] = c["max_edge"]
-            spec = REGISTRY.get(c["model"])
-            if spec is not None and spec.source == "bundled":
+            ex_conf = extraction_conf(c["model"], c["device"], c["max_keypoints"], c["max_edge"])
+            if REGISTRY[c["model"]].source == "bundled":
                 ex_conf["views"] = list(c["views"])
             extractor = load_model(c["model"], None, ex_conf)
         self.extractor = extractor
