@@ -62,12 +62,14 @@ ESTIMATE_CONF: dict[str, Any] = {
     "ratio": None,  # Lowe ratio test on the candidate matches (None: mutual NN only)
     "distinct_deg": 20.0,  # a competing rotation must differ from the winner by more than this
     "hypotheses": 4,  # rotations looked for (sequential RANSAC)
+    "max_scale": 6.0,  # fits that scale by more than this (or less than its inverse) are junk
     "refine": "affine",  # 'affine': the angle from a full affine fit near the winner; 'none'
     # when to trust the estimate: at least this many similarity inliers and this vote margin
     "min_inliers": 12,
     "min_confidence": 0.5,
     # not confident at max_edge: estimate again at this longer edge (None: don't)
     "retry_max_edge": 960,
+    "retry_max_keypoints": 2048,
 }
 
 
@@ -140,7 +142,12 @@ class RotationEstimator:
         if not out[2]["confident"] and retry and retry > self.conf["max_edge"]:
             if self._retry is None:
                 self._retry = RotationEstimator(
-                    self.conf | {"max_edge": retry, "retry_max_edge": None}
+                    self.conf
+                    | {
+                        "max_edge": retry,
+                        "max_keypoints": self.conf["retry_max_keypoints"],
+                        "retry_max_edge": None,
+                    }
                 )
             again = self._retry.estimate(img0, img1, keys)
             again[2]["timings"] = {
@@ -190,15 +197,25 @@ class RotationEstimator:
         # sequential RANSAC: the rotations that explain most matches, best first
         hyps = []
         rest = np.ones(len(p0), bool)
-        for _ in range(c["hypotheses"]):
+        degenerate = 0
+        for _ in range(c["hypotheses"] + 4):
+            if len(hyps) == c["hypotheses"]:
+                break
             fit = _fit_similarity(p0[rest], p1[rest], thr, c["ransac_iters"])
             if fit is None:
                 break
             M, inl = fit
             mask = np.zeros(len(p0), bool)
             mask[np.flatnonzero(rest)[inl]] = True
-            hyps.append((int(inl.sum()), _rot_angle(M[:, :2]), M, mask))
             rest &= ~mask
+            scale = np.sqrt(abs(np.linalg.det(M[:, :2])))
+            if not 1 / c["max_scale"] <= scale <= c["max_scale"]:
+                # a near-zero scale maps everything onto one spot: any cluster of points in
+                # image 1 within the threshold "agrees" with it (seen at 960 px on strecha)
+                degenerate = max(degenerate, int(inl.sum()))
+                continue
+            hyps.append((int(inl.sum()), _rot_angle(M[:, :2]), M, mask))
+        info["degenerate_inliers"] = degenerate
         if not hyps:
             info["reason"] = "too few matches for a rotation estimate"
             info["confident"] = False
@@ -209,12 +226,14 @@ class RotationEstimator:
         same = [h for h in hyps if abs(wrap_deg(h[1] - a_best)) <= c["distinct_deg"]]
         other = [h for h in hyps if abs(wrap_deg(h[1] - a_best)) > c["distinct_deg"]]
         n1 = sum(h[0] for h in same)
-        n2 = max((h[0] for h in other), default=0)
+        # the competitor: the best other rotation, or a degenerate fit (matches that pile up in
+        # one spot of image 1), whichever explains more matches
+        n2 = max([h[0] for h in other] + [degenerate])
         w = np.array([h[0] for h in same], float)
         ang = np.radians([h[1] for h in same])
         angle = float(np.degrees(np.arctan2((w * np.sin(ang)).sum(), (w * np.cos(ang)).sum())))
         inl = np.any([h[3] for h in same], axis=0)
-        confidence = 1.0 - n2 / n1
+        confidence = max(0.0, 1.0 - n2 / n1)
         angle_sim = angle
         if c["refine"] == "affine":
             # a similarity cannot follow foreshortening: the rotation part of a full affine fit
