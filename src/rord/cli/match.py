@@ -188,7 +188,7 @@ def match_upright_pair(args: argparse.Namespace) -> int:
 
 def upright_frontend(args: argparse.Namespace) -> UprightFrontEnd:
     """The front-end the --upright-matcher flags describe (matcher, estimator, fallback)."""
-    est_conf: dict = {"device": args.device if args.device != "auto" else "cpu"}
+    est_conf: dict = {"device": args.device}
     if args.model != "rord-ce":
         est_conf["model"] = args.model
     if args.min_confidence is not None:
