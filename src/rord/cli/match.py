@@ -21,6 +21,7 @@ from rord.cli.common import (
     viz_conf,
 )
 from rord.cli.extract import check_h5, extract_store, report_failures
+from rord.conf import atomic_write_json
 from rord.errors import RordError
 from rord.io.camera import check_depth_shape, read_camera, read_depth
 from rord.io.h5store import FeatureStore
@@ -32,13 +33,21 @@ from rord.pipelines.distributed import match_distributed
 from rord.pipelines.pair import match_images, match_ortho
 from rord.pipelines.pairs import by_radius, exhaustive, sequential
 from rord.pipelines.store import match_conf, match_to_store, set_threads
+from rord.pipelines.upright import UprightFrontEnd, load_upright_matcher, match_upright
+from rord.pipelines.upright_store import match_upright_to_store
 from rord.viz import draw_matches, fit_size, stack_panels
 
 
 def cmd_match(args: argparse.Namespace) -> int:
     if args.geometry is None:
         args.geometry = "fundamental" if args.pairs or args.images else "homography"
+    if args.upright_matcher and args.pairs:
+        return match_store_upright(args)
     if args.images:
+        if args.upright_matcher:
+            raise RordError(
+                "--upright-matcher with --images needs --pairs LIST and --out matches.h5"
+            )
         return match_folder(args)
     if args.pairs:
         return match_store(args)
@@ -49,6 +58,10 @@ def cmd_match(args: argparse.Namespace) -> int:
     viz_conf(args)  # bad picture options fail before any work
     if args.ortho_a or args.ortho_b or args.ortho:
         return match_orthographic(args, ensemble)
+    if args.upright_matcher:
+        return match_upright_pair(args)
+    if args.quarter_turns:
+        raise RordError("--quarter-turns needs --upright-matcher")
     img0, img1 = read_image(args.image0), read_image(args.image1)
     ex = get_extractor(args)
     res = match_images(
@@ -153,6 +166,104 @@ def match_orthographic(args: argparse.Namespace, ensemble: dict) -> int:
         write_image(args.viz, fit_size(stack_panels(top, bottom), vconf["max_size"]))
         print(f"wrote {args.viz}", file=human_out(args))
     return 0
+
+
+def match_upright_pair(args: argparse.Namespace) -> int:
+    """``rord match A B --upright-matcher NAME``: one line of results, optional JSON / picture."""
+    img0, img1 = read_image(args.image0), read_image(args.image1)
+    t0 = time.perf_counter()
+    m = match_upright(
+        img0, img1, upright_frontend(args), geometry=args.geometry, threshold=args.threshold
+    )
+    seconds = time.perf_counter() - t0
+    info = m.info
+    how = info["path"]
+    if how == "estimate":
+        how += f", confidence {info['confidence']:.2f}"
+    line = f"rotation {info['rotation_deg']:.1f}° ({how}): {len(m)} matches"
+    if m.geometry != "none":
+        line += f", {m.num_inliers} {m.geometry} inliers"
+    if "verify" in info:
+        line += f" ({info['verify']})"
+    print(line + f" [{args.upright_matcher}, {seconds:.2f} s]")
+    if args.json:
+        data = {
+            "matcher": f"{'quarter-turns' if args.quarter_turns else 'upright'}:"
+            f"{args.upright_matcher}",
+            "rotation_deg": info["rotation_deg"],
+            "path": info["path"],
+            "estimate_deg": info.get("estimate_deg"),
+            "confidence": info.get("confidence"),
+            "quarter_turn_inliers": info.get("quarter_turn_inliers"),
+            "image0": {"size": [img0.shape[1], img0.shape[0]]},
+            "image1": {"size": [img1.shape[1], img1.shape[0]]},
+            "points0": m.pts0.round(2).tolist(),
+            "points1": m.pts1.round(2).tolist(),
+            "inliers": m.inliers.tolist() if m.inliers is not None else [],
+            "num_matches": len(m),
+            "num_inliers": m.num_inliers,
+            "geometry": m.geometry,
+            m.geometry if m.geometry != "none" else "model": (
+                np.asarray(m.model).tolist() if m.model is not None else None
+            ),
+            "seconds": round(seconds, 3),
+        }
+        atomic_write_json(args.json, data)
+        print(f"wrote {args.json}")
+    if args.viz:
+        title = f"{args.upright_matcher} @ {info['rotation_deg']:.0f}°: {m.num_inliers}/{len(m)}"
+        write_image(args.viz, draw_matches(img0, img1, m.pts0, m.pts1, m.inliers, title=title))
+        print(f"wrote {args.viz}")
+    return 0
+
+
+def upright_frontend(args: argparse.Namespace) -> UprightFrontEnd:
+    """The front-end the --upright-matcher flags describe (matcher, estimator, fallback)."""
+    est_conf: dict = {"device": args.device}
+    if args.model != "rord-ce":
+        est_conf["model"] = args.model
+    if args.min_confidence is not None:
+        est_conf["min_confidence"] = args.min_confidence
+    matcher_conf: dict = {"device": est_conf["device"]}
+    if args.max_keypoints is not None:
+        matcher_conf["max_keypoints"] = args.max_keypoints
+    matcher = load_upright_matcher(args.upright_matcher, matcher_conf)
+    return UprightFrontEnd(matcher, {"estimate": est_conf}, always_quarter_turns=args.quarter_turns)
+
+
+def match_store_upright(args: argparse.Namespace) -> int:
+    """``rord match --pairs pairs.txt --images DIR --out matches.h5 --upright-matcher NAME``."""
+    if not args.images:
+        raise RordError("--upright-matcher with --pairs reads the images: give --images DIR")
+    if args.features:
+        raise RordError("--upright-matcher describes the images itself: drop --features")
+    if args.scheduler is not None or args.workers is not None:
+        raise RordError(
+            "--upright-matcher store mode runs in one process (no --scheduler/--workers)"
+        )
+    check_outputs(args, inputs=(args.pairs,), out="file")
+    out = check_h5(args.out, "--out")
+    pairs = read_pairs(args.pairs)
+    set_threads()
+    res = match_upright_to_store(
+        args.images,
+        pairs,
+        out,
+        upright_frontend(args),
+        args.geometry,
+        args.threshold,
+        retry_failed=args.retry_failed,
+    )
+    rate = res["new"] / res["seconds"] if res["seconds"] > 0 and res["new"] else 0.0
+    print(
+        f"{out}: {res['new']} pair(s) matched"
+        + (f" ({rate:.2f} pairs/s)" if rate else "")
+        + f"; rotation from the estimate {res['estimate']}, from quarter turns "
+        f"{res['quarter-turns']}; {res['skipped']} already there"
+    )
+    return report_failures(
+        res["failed"], res["new"] + res["skipped"] + res["failed_now"], "pair(s)", out
+    )
 
 
 def match_store(
@@ -278,6 +389,27 @@ def register_cli(sub: argparse._SubParsersAction) -> None:
     m.add_argument(
         "--ortho-size", type=int, default=400, help="size of the orthographic views (px)"
     )
+    m.add_argument(
+        "--upright-matcher",
+        default=None,
+        metavar="NAME",
+        help="match with an upright matcher (aliked+lightglue, disk+lightglue, xfeat+lighterglue, "
+        "sift, xfeat …) behind rord's rotation front-end: image B is turned upright by the "
+        "rotation --model estimates, matched, and mapped back",
+    )
+    m.add_argument(
+        "--quarter-turns",
+        action="store_true",
+        help="with --upright-matcher: try all 4 quarter turns of B and keep the one with most "
+        "inliers, instead of estimating the rotation (brute force, ~4x the matcher's time)",
+    )
+    m.add_argument(
+        "--min-confidence",
+        type=float,
+        default=None,
+        help="with --upright-matcher: below this vote margin (0-1, default 0.5) the rotation "
+        "estimate is not trusted and the 4 quarter turns are tried",
+    )
     st = m.add_argument_group(
         "many images",
         "--images DIR --out OUTDIR/ writes OUTDIR/features.h5, pairs.txt and matches.h5 (each "
@@ -285,7 +417,12 @@ def register_cli(sub: argparse._SubParsersAction) -> None:
         "Exit status 1: completed, but some images or pairs failed (recorded in the store with "
         "their reasons, summarised in one line on stderr; --retry-failed tries them again).",
     )
-    st.add_argument("--images", default=None, help="image folder or text list (folder pipeline)")
+    st.add_argument(
+        "--images",
+        default=None,
+        help="image folder or text list (folder pipeline); with --pairs and "
+        "--upright-matcher: the folder the pair names are relative to",
+    )
     st.add_argument(
         "--pairs-mode",
         choices=PAIRS_MODES,

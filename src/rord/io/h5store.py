@@ -40,6 +40,9 @@ Failures: an image (or pair) that could not be processed is recorded with its re
 group ``.rord_failed`` (attributes only, no datasets, so hloc's readers never see it; no image
 name starts with '.'), and not retried by a resumed run unless asked (``--retry-failed``).
 
+Stores of upright matchers behind the rotation front-end (kind ``upright-matches``) hold each
+pair's matched points instead (``rord.pipelines.upright_store``).
+
 Crash safety: results are written in small *parts* (``out.parts/*.h5``), each built under a
 temporary name and renamed into place once complete, so a part is either whole or absent. The
 final store is built as a temporary file from the previous store and the parts, then renamed over
@@ -69,7 +72,7 @@ from rord.errors import RordError
 from rord.types import Features, PointSet
 
 KEYPOINT_ORIGIN = "pixel-centre-at-integer (OpenCV/hloc-h5); COLMAP = this + 0.5"
-LEAF = {"features": "keypoints", "matches": "matches0"}
+LEAF = {"features": "keypoints", "matches": "matches0", "upright-matches": "keypoints0"}
 FAILED = ".rord_failed"  # group of attributes: JSON lists of [item, reason]
 _FAILED_CHUNK = 32_000  # bytes of JSON per attribute (HDF5 attributes stay below 64 KiB)
 _REASON_CHARS = 300
