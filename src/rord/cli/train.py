@@ -17,7 +17,8 @@ BUNDLED = ", ".join(n for n, s in REGISTRY.items() if s.source == "bundled")
 
 TRAIN_HELP = f"""\
 Train or fine-tune rord's compact network with the RoRD recipe (homography pairs from a photo
-folder and/or D2-Net's MegaDepth depth/pose pairs, D2-Net's loss).
+folder, D2-Net's MegaDepth depth/pose pairs and/or the tracks of COLMAP reconstructions;
+D2-Net's loss).
 
 The run folder (--out) holds config.json, log.jsonl, checkpoint.pt and, at the end,
 model.safetensors. Running the same command again resumes from the last checkpoint exactly
@@ -30,6 +31,9 @@ Examples:
   rord train --data photos/ --out runs/mine --steps 1000
   rord train --data photos/ --out runs/mine-rord --mode rord --train-head rord \\
       --freeze-backbone --copy-head-from vanilla --init rord-compact --steps 600
+  # fine-tune the default on your own COLMAP reconstruction (project/sparse/0, project/images)
+  rord train --sfm project/ --data photos/ --init rord-ce --train-head both --mode rot45 \\
+      --train-blocks 1 --out runs/my-scene --steps 1000
 """
 
 CONVERT_HELP = """\
@@ -55,6 +59,11 @@ def cmd_train(args: argparse.Namespace) -> int:
             "data": args.data,
             "megadepth": args.megadepth,
             "scene_info": args.scene_info,
+            "sfm": args.sfm,
+            "sfm_images": args.sfm_images,
+            "sfm_share": args.sfm_share,
+            "point_weights": args.point_weights,
+            "train_blocks": args.train_blocks,
             "out": args.out,
             "arch": args.arch,
             "mode": args.mode,
@@ -120,6 +129,35 @@ def register_cli(sub: argparse._SubParsersAction) -> None:
         help="folder of the converted scene info files (default: ROOT/scene_info)",
     )
     t.add_argument(
+        "--sfm",
+        default=None,
+        metavar="MODEL",
+        help="COLMAP sparse model folder (cameras, images, points3D .bin/.txt), or a folder "
+        "searched for them: image pairs sharing enough 3D points give real multi-view "
+        "correspondences (their tracks); crops around shared points, the second one turned and "
+        "scaled as --mode says. Needs pycolmap (default: none)",
+    )
+    t.add_argument(
+        "--sfm-images",
+        default=None,
+        metavar="FOLDER",
+        help="the folder the models' image names are relative to (default: MODEL/images, "
+        "MODEL/../images or MODEL/../../images, COLMAP's project layout)",
+    )
+    t.add_argument(
+        "--sfm-share",
+        type=float,
+        default=None,
+        help=f"share of each step's pairs from --sfm when --data is given too (default {D['sfm_share']})",
+    )
+    t.add_argument(
+        "--point-weights",
+        choices=["uniform", "scores"],
+        default=None,
+        help="weights of the sparse --sfm matches in the loss: uniform, or D2-Net's soft "
+        f"detection scores (default {D['point_weights']})",
+    )
+    t.add_argument(
         "--out", required=True, help="run folder (config.json, log.jsonl, checkpoint.pt, model)"
     )
     t.add_argument(
@@ -139,14 +177,23 @@ def register_cli(sub: argparse._SubParsersAction) -> None:
     )
     t.add_argument(
         "--train-head",
-        choices=["vanilla", "rord"],
+        choices=["vanilla", "rord", "both"],
         default=None,
-        help=f"the descriptor head trained (default {D['train_head']})",
+        help="the descriptor head trained; both: the vanilla head on standard pairs and the rord "
+        f"head on --mode pairs, in one run (default {D['train_head']})",
     )
     t.add_argument(
         "--freeze-backbone",
         action="store_true",
         help="train the head only, backbone frozen (the RoRD recipe; default: train both)",
+    )
+    t.add_argument(
+        "--train-blocks",
+        type=int,
+        default=None,
+        metavar="N",
+        help="train only the last N blocks of the backbone (0: none) (default: all of it, "
+        "unless --freeze-backbone)",
     )
     t.add_argument(
         "--copy-head-from",

@@ -9,12 +9,24 @@ full pairwise position tensors are what made a naïve version slow.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 import torch.nn.functional as F
 
 from rord.geometry.homography import warp_points
 from rord.train.megadepth import correspondences_from_points
+
+
+@dataclass
+class PointMatches:
+    """Sparse ground truth (e.g. structure-from-motion tracks): sub-pixel points of A (N×2) and
+    their matches in B, in crop pixels. The loss samples the descriptors at the points themselves
+    (bilinearly, as the extractor does at keypoints) instead of at grid cells."""
+
+    pts_a: np.ndarray
+    pts_b: np.ndarray
 
 
 def soft_detection_scores(fmap: torch.Tensor, window: int = 3) -> torch.Tensor:
@@ -68,6 +80,88 @@ def _hardest_negative(
         return sim.argmax(dim=1)
 
 
+def _cells(pts: np.ndarray, stride: int, offset: float, h: int, w: int) -> np.ndarray:
+    """Float cell coordinates (i, j) of pixel points; NaN rows for points off the feature map."""
+    g = (np.asarray(pts, np.float64).reshape(-1, 2) - offset) / stride
+    ij = g[:, ::-1].copy()
+    ok = np.all(np.isfinite(ij), axis=1)
+    ok &= (ij[:, 0] >= 0) & (ij[:, 0] <= h - 1) & (ij[:, 1] >= 0) & (ij[:, 1] <= w - 1)
+    ij[~ok] = np.nan
+    return ij
+
+
+def sample_map(fmap: torch.Tensor, ij: torch.Tensor) -> torch.Tensor:
+    """Bilinear samples (N×C) of a C×h×w map at float cells ``ij`` (N×2: i, j)."""
+    c, h, w = fmap.shape
+    grid = torch.stack(
+        [2 * ij[:, 1] / max(w - 1, 1) - 1, 2 * ij[:, 0] / max(h - 1, 1) - 1], dim=1
+    ).to(fmap.dtype)
+    out = F.grid_sample(fmap[None], grid[None, None], mode="bilinear", align_corners=True)
+    return out[0, :, 0].t()
+
+
+def _hardest_negative_at(
+    d: torch.Tensor, others: torch.Tensor, pos: torch.Tensor, w: int, radius: float
+) -> torch.Tensor:
+    """Like ``_hardest_negative`` for float positions ``pos`` (N×2 cells): the most similar cell
+    of ``others`` (M×C, the map's cells in row order) farther than ``radius`` cells (Chebyshev)."""
+    with torch.no_grad():
+        sim = d.to(torch.bfloat16) @ others.to(torch.bfloat16).t()
+        m = others.shape[0]
+        ci = torch.div(torch.arange(m, device=d.device), w, rounding_mode="floor")
+        cj = torch.arange(m, device=d.device) % w
+        near = ((ci[None] - pos[:, :1]).abs() <= radius) & ((cj[None] - pos[:, 1:]).abs() <= radius)
+        sim = sim.float().masked_fill(near, -4.0)
+        return sim.argmax(dim=1)
+
+
+def point_loss(
+    fa: torch.Tensor,
+    fb: torch.Tensor,
+    target: PointMatches,
+    stride: int,
+    offset: float,
+    rng: np.random.Generator,
+    margin: float = 1.0,
+    safe_radius: int = 4,
+    max_corr: int = 1024,
+    weights: str = "uniform",
+) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """D2-Net's margin loss on sparse matches (C×h×w maps of one pair): the descriptors of A and B
+    sampled at the matched points; the hardest negative is the closest cell of the other map
+    outside the safe radius around the match. ``weights``: 'uniform' (every point counts the
+    same: the points are keypoints already) or 'scores' (D2-Net's soft detection scores, sampled
+    at the points). Returns (loss, accuracy), or None with fewer than 16 usable matches."""
+    _, ha, wa = fa.shape
+    _, hb, wb = fb.shape
+    ia = _cells(target.pts_a, stride, offset, ha, wa)
+    ib = _cells(target.pts_b, stride, offset, hb, wb)
+    ok = np.flatnonzero(np.all(np.isfinite(ia), axis=1) & np.all(np.isfinite(ib), axis=1))
+    if len(ok) < 16:
+        return None
+    if len(ok) > max_corr:
+        ok = rng.choice(ok, max_corr, replace=False)
+    pa = torch.from_numpy(ia[ok]).float().to(fa.device)
+    pb = torch.from_numpy(ib[ok]).float().to(fa.device)
+    all_a = F.normalize(fa.float().reshape(fa.shape[0], -1).t(), dim=1)
+    all_b = F.normalize(fb.float().reshape(fb.shape[0], -1).t(), dim=1)
+    da = F.normalize(sample_map(fa.float(), pa), dim=1)
+    db = F.normalize(sample_map(fb.float(), pb), dim=1)
+    pos = 2 - 2 * (da * db).sum(1)
+    nb = _hardest_negative_at(da, all_b, pb, wb, safe_radius)
+    na = _hardest_negative_at(db, all_a, pa, wa, safe_radius)
+    neg = torch.minimum(2 - 2 * (da * all_b[nb]).sum(1), 2 - 2 * (db * all_a[na]).sum(1))
+    hinge = F.relu(margin + pos - neg)
+    if weights == "scores":
+        sa = sample_map(soft_detection_scores(fa[None])[0][None], pa)[:, 0]
+        sb = sample_map(soft_detection_scores(fb[None])[0][None], pb)[:, 0]
+        wgt = sa * sb
+        loss = (wgt * hinge).sum() / wgt.sum().clamp(min=1e-12)
+    else:
+        loss = hinge.mean()
+    return loss, (pos < neg).float().mean()
+
+
 def d2_loss(
     fa: torch.Tensor,
     fb: torch.Tensor,
@@ -78,16 +172,27 @@ def d2_loss(
     margin: float = 1.0,
     safe_radius: int = 4,
     max_corr: int = 1024,
+    point_weights: str = "uniform",
 ) -> tuple[torch.Tensor, dict]:
     """Mean over the batch of D2-Net's score-weighted margin loss. fa, fb: B×C×h×w.
 
-    Each entry of ``Hs`` is a 3×3 homography a→b or, for depth/pose pairs, (pts_a, pts_b).
+    Each entry of ``Hs`` is a 3×3 homography a→b, for depth/pose pairs (pts_a, pts_b) (dense
+    pixel matches, taken cell by cell), or ``PointMatches`` (sparse matches: ``point_loss``,
+    weighted by ``point_weights``).
     """
     sa, sb = soft_detection_scores(fa), soft_detection_scores(fb)
     losses, accs = [], []
     for k, H in enumerate(Hs):
         ha, wa = fa.shape[2:]
         hb, wb = fb.shape[2:]
+        if isinstance(H, PointMatches):
+            res = point_loss(
+                fa[k], fb[k], H, stride, offset, rng, margin, safe_radius, max_corr, point_weights
+            )
+            if res is not None:
+                losses.append(res[0])
+                accs.append(res[1])
+            continue
         if isinstance(H, tuple):
             src, dst = correspondences_from_points(*H, (ha, wa), (hb, wb), stride, offset)
         else:

@@ -38,11 +38,13 @@ class DepthPair:
     info: str = ""  # scene and image indices, for logs
 
 
-def pair_target(pair) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
-    """What ``d2_loss`` takes for a pair: its H, or (pts_a, pts_b) for a depth pair."""
+def pair_target(pair):
+    """What ``d2_loss`` takes for a pair: its H, (pts_a, pts_b) for a depth pair, or the sparse
+    ``PointMatches`` of a pair that carries its own ``target`` (SfM pairs, ``rord.train.sfm``)."""
     if isinstance(pair, DepthPair):
         return pair.pts_a, pair.pts_b
-    return pair.H
+    target = getattr(pair, "target", None)
+    return target if target is not None else pair.H
 
 
 def correspondences_from_points(

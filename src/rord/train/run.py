@@ -26,7 +26,7 @@ from rord.extractors.registry import REGISTRY
 RESUME_CHANGEABLE = ("steps", "ckpt_every", "val_every", "plot_every", "threads")
 LOCK_NAME = ".train.lock"
 CHECKPOINT_KEYS = ("model", "optim", "step", "torch_rng")
-PATH_KEYS = ("megadepth", "scene_info")
+PATH_KEYS = ("megadepth", "scene_info", "sfm", "sfm_images")
 
 
 def note(msg: str) -> None:

@@ -29,7 +29,7 @@ from rord.matching import mutual_nn
 from rord.nets.compact import CompactNet
 from rord.nets.equivariant import EquivariantNet
 from rord.nets.weights import load_model_file, save_model
-from rord.train.loss import d2_loss
+from rord.train.loss import d2_loss, sample_map
 from rord.train.megadepth import MegaDepthPairs, pair_target
 from rord.train.pairs import MODES, batch_pairs, list_images, load_gray_images, make_pair
 from rord.train.run import (
@@ -43,6 +43,7 @@ from rord.train.run import (
     resume_settings,
     trim_log,
 )
+from rord.train.sfm import SfmPairs
 
 TRAIN_CONF = {
     "data": [],
@@ -50,14 +51,21 @@ TRAIN_CONF = {
     # when "data" is given too
     "megadepth": None,
     "scene_info": None,  # folder of the pickle-free scene info files (default: <megadepth>/scene_info)
+    # COLMAP sparse model(s) at or under this folder: real multi-view correspondences (tracks)
+    "sfm": None,
+    "sfm_images": None,  # the models' image folder (default: COLMAP's layout beside the model)
+    "sfm_share": 0.5,  # share of each head's pairs from --sfm when --data is given too
+    "sfm_min_shared": 100,  # image pairs sharing at least this many 3D points
+    "point_weights": "uniform",  # sparse matches: 'uniform' or 'scores' (D2-Net's weighting)
     "out": "runs/default",
     "arch": "compact",  # 'compact' | 'c4' (exactly 90°-equivariant, rord.nets.equivariant)
     "width": [32, 64, 128, 128],
     "descriptor_dim": 128,
     "init": None,  # bundled model name (rord-compact, rord-ce …), .safetensors file or run folder
     "mode": "standard",  # 'standard' | 'rord' | 'rot45' | 'combined'
-    "train_head": "vanilla",
+    "train_head": "vanilla",  # 'vanilla' | 'rord' | 'both' (vanilla on standard, rord on --mode)
     "freeze_backbone": False,  # the RoRD recipe: True, train only the head's last layer
+    "train_blocks": None,  # train only the last N backbone blocks (None: all, unless frozen)
     "copy_head_from": None,  # e.g. 'vanilla': the rord head starts as a copy (as RoRD from D2-Net)
     "steps": 2000,
     "batch": 4,
@@ -169,13 +177,31 @@ def build_net(conf: dict, src: Any = None) -> CompactNet | EquivariantNet:
     return net
 
 
+def trained_heads(conf: dict) -> list[str]:
+    return ["vanilla", "rord"] if conf["train_head"] == "both" else [conf["train_head"]]
+
+
+def head_modes(conf: dict) -> dict[str, list[str]]:
+    """The homography modes each trained head's pairs are drawn in."""
+    modes = ["standard", "rord"] if conf["mode"] == "combined" else [conf["mode"]]
+    if conf["train_head"] == "both":
+        return {"vanilla": ["standard"], "rord": modes}
+    return {conf["train_head"]: modes}
+
+
+def trained_modules(net: CompactNet, conf: dict) -> list[torch.nn.Module]:
+    mods: list[torch.nn.Module] = [net.heads[h] for h in trained_heads(conf)]
+    if not conf["freeze_backbone"]:
+        blocks = list(net.backbone.children())
+        n = conf.get("train_blocks")
+        mods += blocks if n is None else blocks[len(blocks) - n :] if n else []
+    return mods
+
+
 def trainable_parameters(net: CompactNet, conf: dict) -> list[torch.nn.Parameter]:
     for p in net.parameters():
         p.requires_grad_(False)
-    mods = [net.heads[conf["train_head"]]]
-    if not conf["freeze_backbone"]:
-        mods.append(net.backbone)
-    params = [p for m in mods for p in m.parameters()]
+    params = [p for m in trained_modules(net, conf) for p in m.parameters()]
     for p in params:
         p.requires_grad_(True)
     return params
@@ -183,9 +209,8 @@ def trainable_parameters(net: CompactNet, conf: dict) -> list[torch.nn.Parameter
 
 def set_train_mode(net: CompactNet, conf: dict) -> None:
     net.eval()  # frozen parts keep their BatchNorm statistics
-    net.heads[conf["train_head"]].train()
-    if not conf["freeze_backbone"]:
-        net.backbone.train()
+    for m in trained_modules(net, conf):
+        m.train()
 
 
 def _to_tensor(imgs: list[np.ndarray]) -> torch.Tensor:
@@ -233,6 +258,35 @@ def validation_mma(
     return correct / max(total, 1)
 
 
+def validation_sfm(net: CompactNet, head: str, sfm: SfmPairs, conf: dict, mode: str) -> float:
+    """Share of held-out SfM track points whose mutual nearest neighbour (among the pair's track
+    points, descriptors sampled where the extractor would) is their own match within 3 px."""
+    if not sfm.val_pairs:
+        return float("nan")
+    rng = np.random.default_rng(12345)
+    correct = total = 0
+    was = net.training
+    net.eval()
+    with torch.no_grad():
+        for k in range(conf["val_pairs"]):
+            pair = sfm.make(sfm.val_pairs[k % len(sfm.val_pairs)], rng, mode, False, jitter=False)
+            if pair is None or len(pair.pts_a) < 2:
+                continue
+            f = net(_to_tensor([pair.a, pair.b]), [head])[head].float()
+            desc = []
+            for fm, pts in ((f[0], pair.pts_a), (f[1], pair.pts_b)):
+                ij = (torch.from_numpy(pts[:, ::-1].copy()).float() - net.offset) / net.stride
+                ij[:, 0] = ij[:, 0].clamp(0, fm.shape[1] - 1)
+                ij[:, 1] = ij[:, 1].clamp(0, fm.shape[2] - 1)
+                desc.append(torch.nn.functional.normalize(sample_map(fm, ij), dim=1).numpy())
+            i0, i1, _ = mutual_nn(desc[0], desc[1])
+            err = np.linalg.norm(pair.pts_b[i1] - pair.pts_b[i0], axis=1)
+            correct += int((err <= 3).sum())
+            total += len(pair.pts_a)
+    net.train(was)
+    return correct / max(total, 1)
+
+
 def check_conf(conf: dict) -> None:
     """Settings a run cannot work with: one line naming the option."""
 
@@ -249,6 +303,19 @@ def check_conf(conf: dict) -> None:
         not isinstance(conf["threads"], int) or conf["threads"] < 1
     ):
         raise bad("threads", "must be a whole number ≥ 1")
+    if conf["train_blocks"] is not None and (
+        not isinstance(conf["train_blocks"], int)
+        or isinstance(conf["train_blocks"], bool)
+        or conf["train_blocks"] < 0
+    ):
+        raise bad("train_blocks", "must be a whole number ≥ 0")
+    v = conf["sfm_share"]
+    if not isinstance(v, int | float) or isinstance(v, bool) or not 0 <= v <= 1:
+        raise bad("sfm_share", "must be a number in [0, 1]")
+    if not isinstance(conf["sfm_min_shared"], int) or conf["sfm_min_shared"] < 8:
+        raise bad("sfm_min_shared", "must be a whole number ≥ 8")
+    if conf["point_weights"] not in ("uniform", "scores"):
+        raise bad("point_weights", "not uniform or scores")
     for k in ("lr", "min_lr", "clip", "margin"):
         v = conf[k]
         if not isinstance(v, int | float) or not math.isfinite(v) or v <= 0:
@@ -257,9 +324,14 @@ def check_conf(conf: dict) -> None:
         raise bad("mode", f"not one of {', '.join((*MODES, 'combined'))}")
     if conf["arch"] not in ("compact", "c4"):
         raise bad("arch", "not compact or c4")
-    for k in ("train_head", "copy_head_from"):
-        if conf[k] not in ("vanilla", "rord") and not (k == "copy_head_from" and conf[k] is None):
-            raise bad(k, "not vanilla or rord")
+    if conf["train_head"] not in ("vanilla", "rord", "both"):
+        raise bad("train_head", "not vanilla, rord or both")
+    if conf["copy_head_from"] not in ("vanilla", "rord", None):
+        raise bad("copy_head_from", "not vanilla or rord")
+    if conf["copy_head_from"] and conf["train_head"] == "both":
+        raise bad("copy_head_from", "cannot be used with --train-head both")
+    if conf["megadepth"] and conf["train_head"] == "both":
+        raise bad("megadepth", "not with --train-head both (use one head per run)")
 
 
 def train(user_conf: dict, progress: bool = True, stop_at: int | None = None) -> Path | None:
@@ -294,8 +366,8 @@ def _train(
     else:
         conf = merge_conf(TRAIN_CONF, user_conf)
     check_conf(conf)
-    if not conf["data"] and not conf["megadepth"]:
-        raise RordError("no training data given (--data FOLDER or --megadepth ROOT)")
+    if not conf["data"] and not conf["megadepth"] and not conf["sfm"]:
+        raise RordError("no training data given (--data FOLDER, --megadepth ROOT or --sfm MODEL)")
     if conf["threads"]:
         torch.set_num_threads(int(conf["threads"]))
     src = None
@@ -304,6 +376,17 @@ def _train(
     depth = (
         MegaDepthPairs(conf["megadepth"], crop=conf["crop"], scene_info=conf["scene_info"])
         if conf["megadepth"]
+        else None
+    )
+    sfm = (
+        SfmPairs(
+            conf["sfm"],
+            conf["sfm_images"],
+            crop=conf["crop"],
+            min_shared=conf["sfm_min_shared"],
+            holdout_every=conf["holdout_every"],
+        )
+        if conf["sfm"]
         else None
     )
     images = (
@@ -349,59 +432,90 @@ def _train(
     atomic_write_json(out / "config.json", conf)
 
     net = net.to(memory_format=torch.channels_last)
-    modes = ["standard", "rord"] if conf["mode"] == "combined" else [conf["mode"]]
-    head = conf["train_head"]
+    modes_of = head_modes(conf)
+    heads = trained_heads(conf)
+    c4 = conf["arch"] == "c4"
     log = (out / "log.jsonl").open("a")
-    bar = tqdm(total=conf["steps"], initial=step, desc=f"train {head}", disable=not progress)
+    bar = tqdm(
+        total=conf["steps"], initial=step, desc=f"train {'+'.join(heads)}", disable=not progress
+    )
     t_start = time.time()
     while step < conf["steps"]:
         set_train_mode(net, conf)
-        n_depth = 0 if depth is None else conf["batch"] // 2 if images else conf["batch"]
-        pairs = batch_pairs(
-            train_images,
-            conf["seed"],
-            step,
-            conf["batch"] - n_depth,
-            conf["crop"],
-            modes,
-            conf["arch"] == "c4",
-        ) + (depth.batch(conf["seed"], step, n_depth) if n_depth else [])
+        per_head = []
+        for hi, head in enumerate(heads):
+            modes = modes_of[head]
+            n = conf["batch"]
+            n_sfm = 0 if sfm is None else round(n * conf["sfm_share"]) if images else n
+            n_depth = 0 if depth is None else (n - n_sfm) // 2 if images else n - n_sfm
+            seed = conf["seed"] + 7919 * hi  # the second head's pairs: their own stream
+            pairs = (
+                batch_pairs(train_images, seed, step, n - n_sfm - n_depth, conf["crop"], modes, c4)
+                if n - n_sfm - n_depth
+                else []
+            )
+            if n_depth:
+                pairs += depth.batch(seed, step, n_depth)
+            if n_sfm:
+                pairs += sfm.batch(conf["seed"], step, n_sfm, modes[-1], c4, hi)
+            per_head.append(pairs)
+        pairs = [p for ps in per_head for p in ps]
         xa = _to_tensor([p.a for p in pairs])
         xb = _to_tensor([p.b for p in pairs])
         for g in opt.param_groups:
             g["lr"] = lr_at(step, conf)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=conf["bf16"]):
             shared = net.backbone(torch.cat([xa, xb]))
-            f = net.heads[head](shared)
-        fa, fb = f.float().chunk(2)
-        rng = np.random.default_rng([conf["seed"], step, 1])
-        loss, stats = d2_loss(
-            fa,
-            fb,
-            [pair_target(p) for p in pairs],
-            net.stride,
-            net.offset,
-            rng,
-            conf["margin"],
-            conf["safe_radius"],
-            conf["max_corr"],
-        )
+        sa, sb = shared.chunk(2)
+        losses, stats_of, maps, k0 = [], {}, [], 0
+        for hi, head in enumerate(heads):
+            k1 = k0 + len(per_head[hi])
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=conf["bf16"]):
+                f = net.heads[head](torch.cat([sa[k0:k1], sb[k0:k1]]))
+            maps.append(f.detach())
+            fa, fb = f.float().chunk(2)
+            rng = np.random.default_rng([conf["seed"], step, 1] + ([hi] if hi else []))
+            loss_h, stats_h = d2_loss(
+                fa,
+                fb,
+                [pair_target(p) for p in per_head[hi]],
+                net.stride,
+                net.offset,
+                rng,
+                conf["margin"],
+                conf["safe_radius"],
+                conf["max_corr"],
+                conf["point_weights"],
+            )
+            losses.append(loss_h)
+            stats_of[head] = stats_h | {"loss": float(loss_h.detach())}
+            k0 = k1
+        loss = torch.stack(losses).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, conf["clip"])
         opt.step()
         step += 1
-        zero_share = float((f.detach() == 0).float().mean())
+        zero_share = float(np.mean([float((f == 0).float().mean()) for f in maps]))
         rec = {
             "step": step,
             "loss": float(loss.detach()),
-            "acc": stats["acc"],
+            "acc": float(np.mean([st["acc"] for st in stats_of.values()])),
             "zeros": zero_share,
             "lr": lr_at(step - 1, conf),
             "time": time.time() - t_start,
         }
+        if len(heads) > 1:
+            for h, st in stats_of.items():
+                rec[f"loss_{h}"], rec[f"acc_{h}"] = st["loss"], st["acc"]
         if conf["val_every"] and step % conf["val_every"] == 0:
-            rec["val_mma3"] = validation_mma(net, head, val_images, conf, modes[-1])
+            for head in heads:
+                sfx = f"_{head}" if len(heads) > 1 else ""
+                rec[f"val_mma3{sfx}"] = validation_mma(
+                    net, head, val_images, conf, modes_of[head][-1]
+                )
+                if sfm is not None:
+                    rec[f"val_sfm{sfx}"] = validation_sfm(net, head, sfm, conf, modes_of[head][-1])
         log.write(json.dumps(rec) + "\n")
         log.flush()
         bar.update(1)
