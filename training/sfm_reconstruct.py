@@ -31,9 +31,12 @@ FOLDERS = [
     "openmvg_drone",
 ]
 EXCLUDED = {"strecha_epfl"}  # same scenes as the strecha_mvs benchmark
+# short-baseline or sparse sets that COLMAP's default initialisation (16° triangulation angle,
+# 100 inliers) leaves at 2–3 images: one camera for the set and a looser start
+RELAXED = {"opensfm_lund", "alicevision_buddha"}
 
 
-def reconstruct(images: Path, out: Path, threads: int, seed: int) -> dict:
+def reconstruct(images: Path, out: Path, threads: int, seed: int, relaxed: bool = False) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     db = out / "database.db"
     if db.exists():
@@ -46,9 +49,8 @@ def reconstruct(images: Path, out: Path, threads: int, seed: int) -> dict:
     ex = pycolmap.FeatureExtractionOptions()
     ex.num_threads = threads
     ex.sift.max_num_features = 8192
-    pycolmap.extract_features(
-        db, images, camera_mode=pycolmap.CameraMode.AUTO, extraction_options=ex
-    )
+    mode = pycolmap.CameraMode.SINGLE if relaxed else pycolmap.CameraMode.AUTO
+    pycolmap.extract_features(db, images, camera_mode=mode, extraction_options=ex)
     mo = pycolmap.FeatureMatchingOptions()
     mo.num_threads = threads
     pycolmap.match_exhaustive(db, matching_options=mo)
@@ -58,9 +60,14 @@ def reconstruct(images: Path, out: Path, threads: int, seed: int) -> dict:
     po.min_model_size = 3
     po.mapper.random_seed = seed
     po.triangulation.random_seed = seed
+    if relaxed:
+        po.mapper.init_min_tri_angle = 4.0
+        po.mapper.init_min_num_inliers = 50
+        po.mapper.abs_pose_min_num_inliers = 15
     models = pycolmap.incremental_mapping(db, images, sparse, po)
     summary = {
         "images": len(list(images.glob("*.jpg"))),
+        "relaxed": relaxed,
         "seconds": round(time.time() - t0, 1),
         "models": {
             str(k): {
@@ -93,7 +100,7 @@ def main() -> None:
     if log.is_file():
         report = json.loads(log.read_text())
     for f in args.folders:
-        s = reconstruct(args.pool / f, args.out / f, args.threads, args.seed)
+        s = reconstruct(args.pool / f, args.out / f, args.threads, args.seed, f in RELAXED)
         report[f] = s
         print(f, json.dumps(s), flush=True)
         args.out.mkdir(parents=True, exist_ok=True)

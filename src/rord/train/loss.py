@@ -181,7 +181,7 @@ def d2_loss(
     weighted by ``point_weights``).
     """
     sa, sb = soft_detection_scores(fa), soft_detection_scores(fb)
-    losses, accs = [], []
+    losses, accs, sparse = [], [], []
     for k, H in enumerate(Hs):
         ha, wa = fa.shape[2:]
         hb, wb = fb.shape[2:]
@@ -190,6 +190,7 @@ def d2_loss(
                 fa[k], fb[k], H, stride, offset, rng, margin, safe_radius, max_corr, point_weights
             )
             if res is not None:
+                sparse.append(len(losses))
                 losses.append(res[0])
                 accs.append(res[1])
             continue
@@ -219,7 +220,8 @@ def d2_loss(
     if not losses:
         zero = (fa.sum() + fb.sum()) * 0.0
         return zero, {"acc": 0.0, "pairs": 0}
-    return torch.stack(losses).mean(), {
-        "acc": float(torch.stack(accs).mean()),
-        "pairs": len(losses),
-    }
+    stats = {"acc": float(torch.stack(accs).mean()), "pairs": len(losses)}
+    if sparse:  # the sparse-match pairs on their own, for the log
+        stats["loss_points"] = float(torch.stack([losses[k] for k in sparse]).mean().detach())
+        stats["acc_points"] = float(torch.stack([accs[k] for k in sparse]).mean())
+    return torch.stack(losses).mean(), stats

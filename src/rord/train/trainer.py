@@ -505,9 +505,12 @@ def _train(
             "lr": lr_at(step - 1, conf),
             "time": time.time() - t_start,
         }
-        if len(heads) > 1:
-            for h, st in stats_of.items():
-                rec[f"loss_{h}"], rec[f"acc_{h}"] = st["loss"], st["acc"]
+        for h, st in stats_of.items():
+            sfx = f"_{h}" if len(heads) > 1 else ""
+            if len(heads) > 1:
+                rec[f"loss{sfx}"], rec[f"acc{sfx}"] = st["loss"], st["acc"]
+            if "acc_points" in st:  # the SfM pairs on their own
+                rec[f"loss_sfm{sfx}"], rec[f"acc_sfm{sfx}"] = st["loss_points"], st["acc_points"]
         if conf["val_every"] and step % conf["val_every"] == 0:
             for head in heads:
                 sfx = f"_{head}" if len(heads) > 1 else ""
