@@ -362,3 +362,66 @@ def test_both_heads_and_last_block(tmp_path):
     assert not any(k.startswith(tuple(f"backbone.{b}." for b in range(5))) for k in diff)
     log = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
     assert {"loss_vanilla", "loss_rord", "val_sfm_vanilla", "val_mma3_rord"} <= set(log[1])
+
+
+# -- command line ---------------------------------------------------------------------------------
+
+
+def run_cli(capsys, *args):
+    from rord.cli import main
+
+    rc = main([str(a) for a in args])
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+@pytest.mark.parametrize(
+    "extra,needle",
+    [
+        (["--sfm", "{tmp}/nowhere"], "no such folder"),
+        (["--sfm", "{tmp}/empty"], "no COLMAP sparse model"),
+        (["--sfm", "{proj}", "--sfm-images", "{tmp}/nowhere"], "--sfm-images"),
+        (["--sfm", "{proj}", "--train-blocks", "-1"], "--train-blocks"),
+        (["--sfm", "{proj}", "--sfm-share", "1.5"], "--sfm-share"),
+        (["--sfm", "{proj}", "--train-head", "both", "--copy-head-from", "vanilla"], "both"),
+    ],
+)
+def test_bad_sfm_settings_are_one_line_errors(tmp_path, capsys, extra, needle):
+    proj = textured_scene(tmp_path)
+    (tmp_path / "empty").mkdir()
+    args = [a.format(tmp=tmp_path, proj=proj) for a in extra]
+    out = tmp_path / "run"
+    rc, _, err = run_cli(capsys, "train", *args, "--out", out, "--steps", "2", "--crop", "64")
+    assert rc == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("rord: error:"), err
+    assert needle in lines[0] and "Traceback" not in err
+    assert not (out / "checkpoint.pt").exists()
+
+
+def test_sfm_run_resumes_exactly(tmp_path):
+    """Killed after step 2 and resumed: the same weights as a run that went straight through."""
+    proj = textured_scene(tmp_path)
+    conf = {
+        "sfm": str(proj),
+        "data": [str(proj / "images")],
+        "arch": "c4",
+        "width": [8, 8, 16, 16],
+        "descriptor_dim": 16,
+        "train_head": "both",
+        "steps": 4,
+        "batch": 2,
+        "crop": 64,
+        "ckpt_every": 1,
+        "val_every": 0,
+        "holdout_every": 0,
+        "bf16": False,
+        "threads": 1,
+    }
+    a, b = tmp_path / "a", tmp_path / "b"
+    train({**conf, "out": str(a)}, progress=False)
+    assert train({**conf, "out": str(b)}, progress=False, stop_at=2) is None
+    train({**conf, "out": str(b)}, progress=False)
+    wa = torch.load(a / "checkpoint.pt", weights_only=True)["model"]
+    wb = torch.load(b / "checkpoint.pt", weights_only=True)["model"]
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
