@@ -1,9 +1,12 @@
-"""Extraction time per 640×480 image on this machine: rord's nets, D2-Net VGG16, OpenCV SIFT.
+"""Extraction time per 640×480 photo, beside OpenCV SIFT, in one process, round-robin.
 
-Network weights do not change the cost, so D2-Net VGG16 runs with random weights unless
---weights is given; the compact nets use the bundled model when it exists.
+Every round times each extractor once on each photo (the order of extractors rotates), so
+load changes on a shared machine hit all rows alike; the table gives the median over all
+(photo, round) timings and the ratio to SIFT's median from the same run, at each thread count.
+Photos: the 640×480 RGB frames of ../shared/data (TUM fr3 + fr2 desk, slambook2), else the
+repository's own TUM frames. ``--profile`` adds the default model's breakdown by stage.
 
-    python benchmarks/extraction_time.py --runs 10 --threads 2
+    python benchmarks/extraction_time.py --threads 1 2 --rounds 3 --profile
 """
 
 from __future__ import annotations
@@ -12,75 +15,139 @@ import argparse
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
-from rord.extractors.dense import DenseExtractor
+from rord.extractors.detection import dog_keypoints
 from rord.extractors.registry import BUNDLED_WEIGHTS, load_model
+from rord.extractors.views import RotatedViews
+from rord.geometry.homography import warp_points
 from rord.io.images import read_image
-from rord.nets.compact import CompactNet
-from rord.nets.equivariant import EquivariantNet
-from rord.nets.vgg import D2NetVGG
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / "shared" / "data"
 
 
-def median_ms(extractor, img: np.ndarray, runs: int) -> tuple[float, int]:
-    extractor.extract(img)  # warm-up: oneDNN builds its kernels on the first call
-    extractor.extract(img)
-    ts = []
-    for _ in range(runs):
+def photos(limit: int) -> list[np.ndarray]:
+    """Up to ``limit`` different 640×480 photos, spread over the available sequences."""
+    groups = [
+        sorted((SHARED / "freiburg_samples").glob("*.png")),
+        sorted((SHARED / "tum_fr2_desk" / "rgb").glob("*.png"))[::2],
+        sorted((SHARED / "slambook2_rgbd" / "color").glob("*.png")),
+    ]
+    paths = [p for g in groups for p in g]
+    if not paths:
+        paths = sorted((ROOT / "tests" / "data").rglob("rgb*.png"))
+    imgs = [read_image(p) for p in paths]
+    imgs = [i for i in imgs if i.shape[:2] == (480, 640)]
+    if not imgs:
+        raise SystemExit("no 640×480 photos found (../shared/data or tests/data)")
+    return imgs[:limit]
+
+
+def round_robin(rows: list[tuple[str, object]], imgs: list[np.ndarray], rounds: int) -> dict:
+    """{name: (median ms, median keypoints)} over rounds × photos, extractors interleaved."""
+    for _, ex in rows:  # warm-up: oneDNN builds its kernels on the first calls
+        ex.extract(imgs[0])
+        ex.extract(imgs[-1])
+    times: dict[str, list[float]] = {n: [] for n, _ in rows}
+    counts: dict[str, list[int]] = {n: [] for n, _ in rows}
+    for r in range(rounds):
+        for i, img in enumerate(imgs):
+            k = (r * len(imgs) + i) % len(rows)
+            for name, ex in rows[k:] + rows[:k]:
+                t = time.perf_counter()
+                out = ex.extract(img)
+                times[name].append(time.perf_counter() - t)
+                first = next(iter(out.values()))
+                counts[name].append(len(first))
+    return {n: (1000 * float(np.median(times[n])), int(np.median(counts[n]))) for n in times}
+
+
+def profile_default(ex: RotatedViews, imgs: list[np.ndarray], rounds: int) -> dict[str, float]:
+    """Median ms of each stage of the default model (DoG keypoints described by both heads,
+    upright and on a 45°-turned copy): the stages ``RotatedViews.extract`` runs, timed apart."""
+    base = ex.base
+    stages: dict[str, list[float]] = {}
+
+    def timed(name: str, fn, *a):
         t = time.perf_counter()
-        out = extractor.extract(img)
-        ts.append(time.perf_counter() - t)
-    return 1000 * float(np.median(ts)), sum(len(f) for f in out.values())
+        out = fn(*a)
+        stages.setdefault(name, []).append(time.perf_counter() - t)
+        return out
+
+    for _ in range(rounds):
+        for img in imgs:
+            t0 = time.perf_counter()
+            rgb, f = timed("resize + colour", base.working_image, img)
+            gray = timed("grey", cv2.cvtColor, rgb, cv2.COLOR_RGB2GRAY)
+            xy, _, _ = timed("DoG keypoints (OpenCV SIFT detector)", dog_keypoints, gray, 2048)
+            x = timed("network input", base._input, rgb)
+            shared = timed("backbone, upright", lambda: base._run(base.net.backbone, x))
+            del shared
+            timed("describe upright (backbone + heads at points)", base.describe, rgb, xy)
+            for a in ex.angles:
+                h, w = rgb.shape[:2]
+                H, (nw, nh) = ex._view(a, w, h)
+                turned = timed(
+                    f"turn {a:.0f}° (warp)",
+                    cv2.warpPerspective,
+                    rgb,
+                    H,
+                    (nw, nh),
+                    None,
+                    cv2.INTER_LINEAR,
+                )
+                pts = warp_points(H, xy)
+                b = ex.border
+                ok = (pts[:, 0] >= b) & (pts[:, 0] <= nw - 1 - b)
+                ok &= (pts[:, 1] >= b) & (pts[:, 1] <= nh - 1 - b)
+                pts = pts[ok]
+                timed(f"describe {a:.0f}° view", base.describe, turned, pts)
+            stages.setdefault("total (these stages)", []).append(time.perf_counter() - t0)
+    out = {k: 1000 * float(np.median(v)) for k, v in stages.items()}
+    # the upright describe includes a backbone pass: the heads at points are the difference
+    up = out["describe upright (backbone + heads at points)"]
+    out["  of which heads at ~2k points"] = up - out["backbone, upright"]
+    return out
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    ap.add_argument("--runs", type=int, default=10)
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--vgg", action="store_true", help="include D2-Net VGG16 (slow on CPU)")
+    ap.add_argument("--rounds", type=int, default=3, help="timings per photo and extractor")
+    ap.add_argument("--photos", type=int, default=25, help="at most this many photos")
+    ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--models", nargs="+", default=None, help="rord models (default: all bundled)")
+    ap.add_argument("--profile", action="store_true", help="the default model's stage breakdown")
     args = ap.parse_args()
-    torch.set_num_threads(args.threads)
-    img = read_image(sorted((SHARED / "freiburg_samples").glob("*.png"))[0])
-    assert img.shape[:2] == (480, 640)
-    rows = [("OpenCV SIFT", load_model("sift"))]
-    if BUNDLED_WEIGHTS.is_file():
-        for name in ("vanilla", "rord", "rord-ce", "rord-ce-d2"):
-            rows.append((f"{name} (bundled, bf16)", load_model(name, conf={"device": "cpu"})))
-    cpu = {"device": "cpu", "max_keypoints": 2048}
-    rows += [
-        ("compact, 1 head (bf16)", DenseExtractor(CompactNet(("vanilla",)), cpu)),
-        ("compact, 2 heads (bf16)", DenseExtractor(CompactNet(), cpu)),
-        ("c4-equivariant, 1 head (bf16)", DenseExtractor(EquivariantNet(("vanilla",)), cpu)),
-        ("c4-equivariant, 2 heads (bf16)", DenseExtractor(EquivariantNet(), cpu)),
-        (
-            "compact, 1 head (fp32)",
-            DenseExtractor(CompactNet(("vanilla",)), cpu | {"precision": "fp32"}),
-        ),
-    ]
-    if args.vgg:
-        vgg = D2NetVGG(("vanilla",))
-        rows += [
-            (
-                "D2-Net VGG16 single-scale (fp32)",
-                DenseExtractor(vgg, {"device": "cpu", "precision": "fp32"}),
-            ),
-            ("D2-Net VGG16 single-scale (bf16)", DenseExtractor(vgg, {"device": "cpu"})),
-            (
-                "D2-Net VGG16 multi-scale (bf16)",
-                DenseExtractor(vgg, {"device": "cpu", "multiscale": True}),
-            ),
-        ]
-    print(f"\n640×480 image, {args.threads} threads, median of {args.runs} runs\n")
-    print("| extractor | ms / image | keypoints |")
-    print("|---|---|---|")
-    for name, ex in rows:
-        ms, n = median_ms(ex, img, args.runs)
-        print(f"| {name} | {ms:.0f} | {n} |", flush=True)
+    imgs = photos(args.photos)
+    cv2.setNumThreads(1)  # OpenCV's own pool is measured through torch's count below
+    models = args.models or (
+        ["rord-ce", "rord-ce-d2", "rord", "vanilla"] if BUNDLED_WEIGHTS.is_file() else []
+    )
+    for th in args.threads:
+        torch.set_num_threads(th)
+        cv2.setNumThreads(th)
+        rows = [("OpenCV SIFT", load_model("sift"))]
+        rows += [(m, load_model(m, conf={"device": "cpu"})) for m in models]
+        res = round_robin(rows, imgs, args.rounds)
+        sift_ms = res["OpenCV SIFT"][0]
+        print(f"\n{len(imgs)} photos 640×480, {th} thread(s), {args.rounds} rounds, median\n")
+        print("| extractor | ms / image | × SIFT | keypoints |")
+        print("|---|---|---|---|")
+        for name, (ms, n) in res.items():
+            print(f"| {name} | {ms:.1f} | {ms / sift_ms:.2f} | {n} |", flush=True)
+        if args.profile and "rord-ce" in models:
+            ex = dict(rows)["rord-ce"]
+            prof = profile_default(ex, imgs, args.rounds)
+            print(f"\nrord-ce by stage, {th} thread(s) (median ms)\n")
+            print("| stage | ms |")
+            print("|---|---|")
+            for k, v in prof.items():
+                print(f"| {k} | {v:.1f} |", flush=True)
 
 
 if __name__ == "__main__":
