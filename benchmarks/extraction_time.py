@@ -84,8 +84,7 @@ def profile_default(ex: RotatedViews, imgs: list[np.ndarray], rounds: int) -> di
             gray = timed("grey", cv2.cvtColor, rgb, cv2.COLOR_RGB2GRAY)
             xy, _, _ = timed("DoG keypoints (OpenCV SIFT detector)", dog_keypoints, gray, 2048)
             x = timed("network input", base._input, rgb)
-            shared = timed("backbone, upright", lambda: base._run(base.net.backbone, x))
-            del shared
+            timed("backbone, upright", base._run, base.net.backbone, x)
             timed("describe upright (backbone + heads at points)", base.describe, rgb, xy)
             for a in ex.angles:
                 h, w = rgb.shape[:2]
