@@ -12,6 +12,13 @@ call), except for VGG16 at 1600 px, whose minutes-long runs hide that.
     python benchmarks/throughput.py                       # all configurations, CPU (~13 min)
     python benchmarks/throughput.py --device cuda --images 8
     python benchmarks/throughput.py --only --dask 16      # only 1 process vs 2 Dask workers
+    python benchmarks/throughput.py --only --store sift rord-ce   # a user's store run, per model
+
+``--store MODEL …``: the user's run of the issue tracker — 20 TUM fr2 frames (640×480; the
+repository's 4 frames without ../shared), ``rord pairs --mode sequential --window 5`` (85 pairs),
+``rord extract`` then ``rord match --pairs`` with fundamental verification, every model with the
+same keypoint budget (``--max-keypoints`` per image), SIFT first and last (its rate is the mean of
+both, which brackets a change of load during the run).
 """
 
 from __future__ import annotations
@@ -177,6 +184,62 @@ def dask_vs_single(n_images: int, threads: int) -> list[dict]:
     return rows
 
 
+def store_rows(models: list[str], threads: int, max_kp: int) -> list[dict]:
+    """Extraction and store matching of a sequential pair list, per bundled / OpenCV model."""
+    import shutil
+
+    import torch
+
+    from rord.extractors.registry import load_model
+    from rord.io.images import list_images
+    from rord.pipelines.pairs import sequential
+    from rord.pipelines.store import extract_to_store, extractor_meta, match_to_store
+
+    torch.set_num_threads(threads)
+    frames = sorted((DATA / "tum_fr2_desk" / "rgb").glob("*.png"))[:20]
+    if not frames:
+        frames = sorted((Path(__file__).resolve().parents[1] / "tests" / "data").rglob("rgb*.png"))
+    order = ["sift", *[m for m in models if m != "sift"], "sift"]
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        (tmp / "images").mkdir()
+        for f in frames:
+            shutil.copy(f, tmp / "images" / f.name)
+        root, names = list_images(tmp / "images")
+        pairs = sequential(names, 5)
+        for run, model in enumerate(order):
+            ex = load_model(model, conf={"max_keypoints": max_kp})
+            meta = extractor_meta(ex, model, None, False)
+            extract_to_store(ex, root, names[:1], tmp / f"warm{run}.h5", meta, show_progress=False)
+            feats, matches = tmp / f"f{run}.h5", tmp / f"m{run}.h5"
+            t = time.perf_counter()
+            extract_to_store(ex, root, names, feats, meta, show_progress=False)
+            ext_s = time.perf_counter() - t
+            t = time.perf_counter()
+            res = match_to_store(feats, pairs, matches, {"geometry": "fundamental"}, None, False)
+            match_s = time.perf_counter() - t
+            assert res["new"] == len(pairs), res
+            rows.append(
+                {
+                    "model": model,
+                    "images": len(names),
+                    "pairs": len(pairs),
+                    "img_per_s": len(names) / ext_s,
+                    "pairs_per_s": len(pairs) / match_s,
+                }
+            )
+    sift = [r for r in rows if r["model"] == "sift"]
+    merged = {
+        "model": "sift",
+        "images": sift[0]["images"],
+        "pairs": sift[0]["pairs"],
+        "img_per_s": sum(r["img_per_s"] for r in sift) / len(sift),
+        "pairs_per_s": sum(r["pairs_per_s"] for r in sift) / len(sift),
+    }
+    return [merged, *[r for r in rows if r["model"] != "sift"]]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -199,6 +262,9 @@ def main() -> None:
         const=16,
         default=0,
         help="also time N images: 1 process vs a 2-worker local Dask cluster",
+    )
+    ap.add_argument(
+        "--store", nargs="*", default=None, help="models for the user's store run (see above)"
     )
     ap.add_argument("--json", default=None, help="write the rows as JSON")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
@@ -263,6 +329,22 @@ def main() -> None:
         for r in drows:
             print(f"| {r['run']} | {r['wall_s']:.1f} | {r['work_s']:.1f} | {r['img_per_s']:.2f} |")
         rows += drows
+    if args.store is not None:
+        srows = store_rows(args.store or ["rord-ce"], args.threads, args.max_keypoints)
+        sift = srows[0]
+        print(
+            f"\n{sift['images']} TUM frames 640×480, {sift['pairs']} sequential pairs (window 5), "
+            f"{args.threads} threads, at most {args.max_keypoints} keypoints per image, "
+            f"load average {os.getloadavg()[0]:.1f}\n"
+        )
+        print("| model | extraction img/s | × SIFT | store matching pairs/s (MNN + F) | × SIFT |")
+        print("|---|---|---|---|---|")
+        for r in srows:
+            print(
+                f"| {r['model']} | {r['img_per_s']:.2f} | {r['img_per_s'] / sift['img_per_s']:.2f} "
+                f"| {r['pairs_per_s']:.1f} | {r['pairs_per_s'] / sift['pairs_per_s']:.2f} |"
+            )
+        rows += srows
     if args.json:
         from rord.conf import atomic_write_json
 
