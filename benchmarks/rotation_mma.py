@@ -3,8 +3,9 @@
 Pairs are made with seeded homographies from photos in ../shared/data (never train_pool):
 'standard' = mild viewpoint change + photometric change; 'rotated' = the same followed by a uniform
 random in-plane rotation in [0°, 360°) (as the paper's Rotated HPatches). Mutual-NN matching
-(two-head models: the correspondence ensemble's matches, before RANSAC; 'NAME:RULE' picks the
-ensemble rule, e.g. rord-ce:distance for the paper's); a match is correct when its reprojection
+(two-head models: the correspondence ensemble's matches, before RANSAC; any pair-matcher spec of
+rord.pipelines.matcher_specs, e.g. rord-ce:distance for the paper's rule, rord-ce-consensus for the
+previous default, aliked+lightglue); a match is correct when its reprojection
 error under the true H is within t px. Also times each model on one 640×480 photo. Prints markdown
 tables.
 
@@ -23,10 +24,11 @@ import cv2
 import numpy as np
 import torch
 
-from rord.extractors.registry import REGISTRY, load_model
+from rord.extractors.registry import REGISTRY
 from rord.geometry.homography import warp_points
 from rord.io.images import read_image
 from rord.matching import match_heads
+from rord.pipelines.matcher_specs import build_matcher
 from rord.testing.pairs import centred, rotated_pair
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -105,6 +107,8 @@ def build_pairs(n: int, seed: int, rotate: bool):
 
 
 def evaluate(extractor, pairs, ensemble: dict | None = None) -> dict:
+    """``extractor``: a pair matcher (``extract`` + ``match_features``) or a model's extractor
+    (matched by ``match_heads`` with ``ensemble``)."""
     prec = np.zeros((len(pairs), len(THRESHOLDS)))
     n_matches, n_feats, times, angles = [], [], [], []
     for k, (a, b, H, angle) in enumerate(pairs):
@@ -113,7 +117,10 @@ def evaluate(extractor, pairs, ensemble: dict | None = None) -> dict:
         t1 = time.perf_counter()
         fb = extractor.extract(b)
         times += [t1 - t0, time.perf_counter() - t1]
-        m = match_heads(fa, fb, ensemble)
+        if hasattr(extractor, "match_features"):  # a pair matcher
+            m = extractor.match_features(fa, fb)
+        else:
+            m = match_heads(fa, fb, ensemble)
         n_feats.append(sum(len(f) for f in fa.values()))
         n_matches.append(len(m))
         angles.append(angle)
@@ -177,7 +184,7 @@ def main() -> None:
     results: dict = {}
     extractors: dict = {}
     for label in args.models:
-        name, _, rule = label.partition(":")
+        name = label.split(",")[0].partition(":")[0]
         weights = (
             args.weights
             if name.endswith("vgg16")
@@ -187,9 +194,12 @@ def main() -> None:
                 else None
             )
         )
-        ex = load_model(name, weights, {"device": "cpu"})
-        ens = {"keep_fraction": args.keep_fraction, "rule": rule or "auto"}
-        results[label] = {s: evaluate(ex, p, ens) for s, p in sets.items()}
+        # any pair-matcher spec (rord.pipelines.matcher_specs): 'rord-ce:union,mode=max',
+        # 'rord-ce-consensus', 'aliked+lightglue' …
+        ex = build_matcher(label, {"device": "cpu"}, weights)
+        if hasattr(ex, "match_conf"):
+            ex.match_conf.setdefault("keep_fraction", args.keep_fraction)
+        results[label] = {s: evaluate(ex, p) for s, p in sets.items()}
         extractors[label] = ex
         print(f"done {label}", file=sys.stderr)
     print("timing at 640×480", file=sys.stderr)

@@ -38,7 +38,7 @@ def test_empty_sets_match_to_nothing():
         assert len(i0) == len(i1) == len(dist) == 0 and k == 0
     empty = Features(np.zeros((0, 3)), np.zeros(0), np.zeros((0, 32)), (10, 10), 4)
     some = Features(np.ones((8, 3)), np.ones(8), full, (10, 10), 4)
-    for rule in ("auto", "distance", "consensus"):
+    for rule in ("auto", "distance", "consensus", "union"):
         m = match_heads({"a": empty, "a@45": empty}, {"a": some}, {"rule": rule})
         assert len(m) == 0
 

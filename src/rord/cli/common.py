@@ -17,7 +17,7 @@ import cv2
 
 from rord.conf import atomic_write_json
 from rord.errors import RordError
-from rord.extractors.registry import DEFAULT_MODEL, SPEC_KEYS, build_extractor
+from rord.extractors.registry import DEFAULT_MODEL, SPEC_KEYS, build_extractor, model_ensemble
 from rord.io.images import write_image
 from rord.matching.ensemble import ENSEMBLE_CONF, RULES, ensemble_conf
 from rord.pipelines.pair import result_to_json
@@ -110,14 +110,16 @@ def add_ensemble_args(p: argparse.ArgumentParser | Any) -> None:
         default=ENSEMBLE_CONF["rule"],
         choices=list(RULES),
         help="how two heads' matches combine: the paper's 'distance' (pooled, best "
-        "--keep-fraction), 'consensus' (found by both heads; needs shared keypoints); "
-        "auto: consensus when the heads share keypoints",
+        "--keep-fraction), 'consensus' (found by both heads; needs shared keypoints), "
+        "'union' (found by either head, mutual over both); auto: the model's own rule "
+        "(rord-ce-consensus: consensus), else union when the heads share keypoints",
     )
 
 
 def get_ensemble_conf(args: argparse.Namespace) -> dict:
     """The ensemble options of the command line, checked before any work starts."""
     conf = {"keep_fraction": args.keep_fraction, "rule": args.ensemble_rule}
+    conf = model_ensemble(getattr(args, "model", None), conf)  # 'auto': the model's own rule
     ensemble_conf(conf)  # one-line error (exit 2) for a keep fraction outside (0, 1]
     return conf
 

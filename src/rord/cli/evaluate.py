@@ -1,4 +1,5 @@
-"""`rord eval hpatches | rotate-hpatches | pose | vpr`: the benchmarks, with tables and plots."""
+"""`rord eval hpatches | rotate-hpatches | pose | pairs | vpr`: the benchmarks, with tables and
+plots."""
 
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ from rord.cli.common import (
 )
 from rord.errors import RordError
 from rord.eval import hpatches as hp
-from rord.eval import pose, vpr
+from rord.eval import pose, real_pairs, vpr
 from rord.eval.report import hpatches_markdown, pose_markdown, vpr_markdown
 from rord.eval.sequences import load_pose_sequence
 from rord.eval.sources import FeatureSource, make_sources
@@ -190,6 +191,12 @@ def cmd_vpr(args: argparse.Namespace) -> int:
     return 0
 
 
+# -- real pairs ------------------------------------------------------------------------------
+def cmd_pairs(args: argparse.Namespace) -> int:
+    real_pairs.main(args)
+    return 0
+
+
 def register_cli(subparsers: argparse._SubParsersAction) -> None:
     ev = subparsers.add_parser(
         "eval", help="benchmarks: HPatches MMA, relative pose, place recognition"
@@ -288,6 +295,14 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default="rord_eval_pose", help="output folder")
     _method_args(p)
     p.set_defaults(func=cmd_pose)
+
+    rp = sub.add_parser(
+        "pairs",
+        help="real pairs: pose AUC (pairs_with_gt.txt, upright and 180°), homography accuracy, "
+        "fundamental inliers; one fixed robust estimator for every method",
+    )
+    real_pairs.add_arguments(rp)
+    rp.set_defaults(func=cmd_pairs)
 
     v = sub.add_parser("vpr", help="front-vs-rear place recognition (RobotCar layout)")
     v.add_argument("root", help="RobotCar folder (stereo/centre, mono_rear, gps/ins.csv)")

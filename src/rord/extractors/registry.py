@@ -25,6 +25,7 @@ from rord.extractors.peers.aliked_disk import ALIKEDExtractor, DISKExtractor
 from rord.extractors.peers.base import PEER_CONF
 from rord.extractors.peers.superpoint import SuperPointExtractor
 from rord.extractors.peers.xfeat import XFeatExtractor
+from rord.extractors.scale_views import ScaleViews
 from rord.extractors.views import RotatedViews
 from rord.nets.weights import load_d2net_vgg, load_model_file
 
@@ -45,6 +46,9 @@ class ModelSpec:
     file: Path | None = None  # bundled weights
     defaults: tuple = ()  # this model's option defaults, (key, value) pairs (user options override)
     requires: tuple[str, ...] = ()  # optional packages (peers)
+    # ensemble options this model is matched with when the rule is left at 'auto' (ENSEMBLE_CONF
+    # keys, (key, value) pairs); () = the ensemble's own 'auto' (rord.matching.ensemble)
+    ensemble: tuple = ()
 
     @property
     def n_weights(self) -> int:
@@ -55,6 +59,8 @@ class ModelSpec:
 DENSE_CONF = DenseExtractor.default_conf | {
     "views": None,  # extra views turned by these angles; None: [45] for 90°-equivariant nets
     "view_crop": 1.0,  # the turned views' canvas kept (see RotatedViews)
+    "scale_views": [],  # the DoG keypoints described again at 1/k resolution (ScaleViews)
+    "scale_views_turned": False,  # … and on the turned views at 1/k too ('rord@45s2')
 }
 SCHEMAS = {
     "bundled": DENSE_CONF,
@@ -70,10 +76,13 @@ COMMON_OPTIONS = {
     "multiscale": ("bundled", "user"),
 }
 
-# the default model's extraction: DoG keypoints described by both heads (upright and, for the
-# 90°-equivariant net, turned by 45° on a canvas cropped to 80 %)
+# the previous default model's extraction: DoG keypoints described by both heads (upright and,
+# for the 90°-equivariant net, turned by 45° on a canvas cropped to 80 %)
 BUNDLED = (("max_keypoints", 2048),)
 DOG = (*BUNDLED, ("detector", "dog"), ("view_crop", 0.8))
+# the default's: the same points also described at half resolution, upright and turned by 45°
+# (a zoom of about 2× between the images becomes a pair the network sees at one scale)
+DOG_SCALES = (*DOG, ("scale_views", [2]), ("scale_views_turned", True))
 # how the default model extracted before the DoG detector (D2 maxima, full 45° canvas); its
 # four sets (2 heads × upright, 45°) detect separately: 2048 keypoints each, 8192 per image
 D2_VIEWS = (("max_keypoints", 8192), ("detector", "d2"), ("view_crop", 1.0))
@@ -97,11 +106,22 @@ _SPECS = [
     ),
     ModelSpec(
         "rord-ce",
-        "default model, correspondence ensemble of both heads (consensus rule)",
+        "default model: DoG keypoints described by both heads (upright, 45°, and at half "
+        "resolution), union rule (a match from either head)",
+        "bundled",
+        ("vanilla", "rord"),
+        BUNDLED_WEIGHTS,
+        DOG_SCALES,
+    ),
+    ModelSpec(
+        "rord-ce-consensus",
+        "the previous default: DoG keypoints, both heads (upright, 45°), consensus rule "
+        "(a match counts when both heads find it)",
         "bundled",
         ("vanilla", "rord"),
         BUNDLED_WEIGHTS,
         DOG,
+        ensemble=(("rule", "consensus"),),
     ),
     ModelSpec(
         "rord-ce-d2",
@@ -195,6 +215,17 @@ _SPECS = [
 REGISTRY: dict[str, ModelSpec] = {s.name: s for s in _SPECS}
 # the third-party peers (a view of the registry)
 PEERS: dict[str, ModelSpec] = {n: s for n, s in REGISTRY.items() if s.source == "peer"}
+
+
+def model_ensemble(name: str | None, conf: dict | None = None) -> dict:
+    """Ensemble options for model ``name``: the user's, with a rule left at 'auto' (or unset)
+    replaced by the model's own (``ModelSpec.ensemble``) — e.g. 'rord-ce-consensus' keeps the
+    consensus rule by name."""
+    conf = dict(conf or {})
+    spec = REGISTRY.get(name) if isinstance(name, str) else None
+    if spec is not None and spec.ensemble and conf.get("rule", "auto") == "auto":
+        conf = dict(spec.ensemble) | {k: v for k, v in conf.items() if k != "rule"}
+    return conf
 
 
 def get_spec(name: str) -> ModelSpec:
@@ -303,10 +334,13 @@ def load_model(
             raise RordError(f"{path} has no head(s) {missing} needed by model '{name}'")
         views = full.pop("views")
         crop = full.pop("view_crop")
+        scales = list(full.pop("scale_views") or [])
+        scales_turned = bool(full.pop("scale_views_turned"))
         if views is None:  # 90°-equivariant nets get one extra view turned by 45°
             views = [45] if getattr(net, "group", 1) == 4 else []
         ex = DenseExtractor(net, full)
-        return RotatedViews(ex, list(views), crop=crop) if views else ex
+        ex = RotatedViews(ex, list(views), crop=crop) if views else ex
+        return ScaleViews(ex, scales, turned=scales_turned) if scales else ex
     # user-supplied original VGG16 checkpoints
     if not weights:
         raise RordError(

@@ -13,8 +13,12 @@ import numpy as np
 from rord.conf import merge_conf
 from rord.errors import RordError
 from rord.matching.mnn import mutual_nn, mutual_nn_oriented
+from rord.matching.sets import VIEW_SEP, offsets, shared_keypoints, view_angle, view_pairs
+from rord.matching.union import UNION_CONF, match_union
 from rord.types import Features, Matches
 
+# what 'auto' picks for heads that describe the same keypoints
+AUTO_SHARED = "union"
 ENSEMBLE_CONF = {
     "rule": "auto",  # 'distance' (the paper's), 'consensus', 'auto' (see match_heads)
     "ratio": None,
@@ -22,16 +26,18 @@ ENSEMBLE_CONF = {
     "keep_fraction": 0.5,  # rule 'distance'
     "dedup": True,  # rule 'distance'
     "consensus_ratio": 0.95,  # rule 'consensus': each head's ratio test
+    "union": UNION_CONF,  # rule 'union' (rord.matching.union): a match from either head
 }
-RULES = ("auto", "distance", "consensus")
-VIEW_SEP = "@"
+RULES = ("auto", "distance", "consensus", "union")
 
 
 def ensemble_conf(conf: dict | None = None) -> dict:
     """``ENSEMBLE_CONF`` with the user's options, checked (a one-line RordError when wrong)."""
     conf = merge_conf(ENSEMBLE_CONF, conf)
     if conf["rule"] not in RULES:
-        raise RordError(f"unknown ensemble rule '{conf['rule']}' (auto, distance or consensus)")
+        raise RordError(
+            f"unknown ensemble rule '{conf['rule']}' (auto, distance, consensus or union)"
+        )
     kf = conf["keep_fraction"]
     if not 0 < float(kf) <= 1:
         raise RordError(f"--keep-fraction must be in (0, 1] (got {kf})")
@@ -55,10 +61,12 @@ def match_heads(
     rule = conf["rule"]
     if rule == "auto":
         rule = (
-            "consensus"
+            AUTO_SHARED
             if len(heads) > 1 and _shared(f0, heads) and _shared(f1, heads)
             else "distance"
         )
+    if rule == "union":
+        return match_union(f0, f1, conf["union"])
     ratio = conf["consensus_ratio"] if rule == "consensus" and len(heads) > 1 else conf["ratio"]
     off0, off1 = _offsets(f0), _offsets(f1)
     parts = []
@@ -124,31 +132,8 @@ def match_heads(
     return m
 
 
-def _view_angle(name: str) -> int:
-    return int(name.split(VIEW_SEP)[1]) if VIEW_SEP in name else 0
-
-
-def _view_pairs(h: str, f0: dict, f1: dict) -> list[tuple[str, str]]:
-    pairs = [(h, h)]
-    for n in f1:
-        if n.startswith(h + VIEW_SEP):
-            pairs.append((h, n))
-    for n in f0:
-        if n.startswith(h + VIEW_SEP):
-            pairs.append((n, h))
-    return pairs
-
-
-def _shared(feats: dict[str, Features], heads: list[str]) -> bool:
-    """Whether all heads describe the same keypoints (a shared detector)."""
-    ref = feats[heads[0]].keypoints
-    return all(np.array_equal(feats[h].keypoints, ref) for h in heads[1:])
-
-
-def _offsets(feats: dict[str, Features]) -> dict[str, int]:
-    """Start of each named set in the concatenation of all sets (rord.types.concat_heads)."""
-    out, total = {}, 0
-    for name, f in feats.items():
-        out[name] = total
-        total += len(f)
-    return out
+# the named-set helpers live in rord.matching.sets (shared with the union rule)
+_view_angle = view_angle
+_view_pairs = view_pairs
+_shared = shared_keypoints
+_offsets = offsets

@@ -48,14 +48,15 @@ def _mutual_nn_numpy(
     """The same on CPU arrays: numpy's argmax is ~10× faster than torch's here."""
     sim = np.asarray(d0, np.float32) @ np.asarray(d1, np.float32).T
     nn01 = sim.argmax(axis=1)
-    nn10 = sim.argmax(axis=0)
+    nn10 = np.ascontiguousarray(sim.T).argmax(axis=1)  # = argmax(axis=0), 2-3× faster
     ids0 = np.arange(len(d0))
     keep = nn10[nn01] == ids0
     dist = np.sqrt(np.clip(2 - 2 * sim[ids0, nn01], 0, None))
     if ratio is not None and sim.shape[1] > 1:
-        top2 = -np.partition(-sim, 1, axis=1)[:, :2]
+        rows = np.flatnonzero(keep)  # the ratio test only where it can matter (same result)
+        top2 = -np.partition(-sim[rows], 1, axis=1)[:, :2]
         d2 = np.sqrt(np.clip(2 - 2 * top2, 0, None))
-        keep &= d2[:, 0] < ratio * d2[:, 1]
+        keep[rows] = d2[:, 0] < ratio * d2[:, 1]
     if max_distance is not None:
         keep &= dist <= max_distance
     return ids0[keep], nn01[keep], dist[keep].astype(np.float32)

@@ -45,6 +45,7 @@ from rord.pipelines.store import (
     match_conf,
     match_names,
     plan_matching,
+    resolve_rule,
 )
 
 _EXTRACTORS: dict[str, Any] = {}  # per worker process: models are built once, not per shard
@@ -287,7 +288,7 @@ def match_distributed(
 ) -> dict:
     """Matching sharded over Dask workers; each shard reads its images' features once."""
     features, out = Path(features).absolute(), Path(out).absolute()
-    conf = match_conf(conf)
+    conf = resolve_rule(features, match_conf(conf))
     if client is None:
         check_scheduler(scheduler, workers)
     if not features.is_file():

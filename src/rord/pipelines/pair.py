@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from rord.errors import RordError
-from rord.extractors.registry import DEFAULT_MODEL
+from rord.extractors.registry import DEFAULT_MODEL, model_ensemble
 from rord.geometry.homography import check_homography, warp_points
 from rord.matching import match_heads, verify
 from rord.ortho.rectify import DEFAULT_SIZE, view_coverage, view_size, warp_to_ortho
@@ -47,6 +47,8 @@ def match_images(
     f1 = extractor.extract(img1)
     t2 = time.perf_counter()
     p0, p1 = PointSet.from_heads(f0), PointSet.from_heads(f1)
+    if isinstance(model, str):  # a rule left at 'auto' becomes the model's own
+        ensemble_conf = model_ensemble(model, ensemble_conf)
     m = point_matches(match_heads(f0, f1, ensemble_conf), p0, p1)
     t3 = time.perf_counter()
     m = verify(m, {"geometry": geometry, "threshold": threshold})

@@ -30,7 +30,8 @@ from rord.conf import file_digest, merge_conf
 from rord.errors import RordError
 from rord.extractors.dense import DenseExtractor, network_input, resize_bounded
 from rord.extractors.opencv import OpenCVExtractor
-from rord.extractors.registry import REGISTRY
+from rord.extractors.registry import REGISTRY, model_ensemble
+from rord.extractors.scale_views import ScaleViews
 from rord.extractors.views import RotatedViews
 from rord.io import h5store
 from rord.io.h5store import (
@@ -104,6 +105,12 @@ def describe_extractor(ex: Any) -> dict:
             "view_border": ex.border,
             "base": describe_extractor(ex.base),
         }
+    if isinstance(ex, ScaleViews):
+        return {
+            "scale_views": ex.factors,
+            "scale_view_turns": [float(a) for a in ex.turns],
+            "inner": describe_extractor(ex.inner),
+        }
     if hasattr(ex, "parts"):
         return {"parts": [describe_extractor(p) for p in ex.parts]}
     conf = {k: v for k, v in getattr(ex, "conf", {}).items() if k != "device"}
@@ -119,6 +126,8 @@ def describe_extractor(ex: Any) -> dict:
 
 
 def _nets(ex: Any) -> list:
+    if isinstance(ex, ScaleViews):
+        return _nets(ex.inner)
     if isinstance(ex, RotatedViews):
         return _nets(ex.base)
     if hasattr(ex, "parts"):
@@ -587,6 +596,16 @@ def match_conf(conf: dict | None) -> dict:
     return c
 
 
+def resolve_rule(features: str | Path, conf: dict) -> dict:
+    """A rule left at 'auto' becomes the feature store's model's own (``ModelSpec.ensemble``:
+    'rord-ce-consensus' matches with the consensus rule)."""
+    if conf["rule"] != "auto":
+        return conf
+    with FeatureStore(features) as store:
+        model = store.meta.get("model")
+    return conf | {"rule": model_ensemble(model, {"rule": "auto"}).get("rule", "auto")}
+
+
 def plan_matching(
     features: Path,
     pairs: Sequence[tuple[str, str]],
@@ -620,7 +639,7 @@ def match_to_store(
     ``failed``: {pair key: reason} of the list's pairs that failed (now, or earlier and not
     retried); they are recorded in the store."""
     features, out = Path(features), Path(out)
-    conf = match_conf(conf)
+    conf = resolve_rule(features, match_conf(conf))
     if not features.is_file():
         raise RordError(f"feature store not found: {features}")
     with store_lock(out):

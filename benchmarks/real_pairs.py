@@ -1,0 +1,33 @@
+"""Real image pairs with ground truth: pose AUC (upright and second image turned 180°), homography
+accuracy and MMA@3, fundamental inliers on pairs without ground truth — every method's raw matches
+through one fixed USAC_MAGSAC estimator. Prints markdown tables (see rord.eval.pairs).
+
+    python benchmarks/real_pairs.py                     # the five methods on all default sets
+    python benchmarks/real_pairs.py --methods sift rord-ce:distance --rot180 no --limit 10
+
+Default sets (from ../shared/data): strecha_mvs (pose), oxford_affine + hpatches_subset/v_graffiti
+(homography), phototourism_samples (fundamental inliers). Giving any --pose-set /
+--homography-set / --fundamental-pairs replaces all defaults. Features are cached under --cache.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from rord.errors import RordError
+from rord.eval.real_pairs import add_arguments, main
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    add_arguments(ap, SHARED)
+    try:
+        main(ap.parse_args())
+    except RordError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
