@@ -1,9 +1,10 @@
 """Real image pairs with ground truth: pose AUC (upright and second image turned 180°), homography
 accuracy and MMA@3, fundamental inliers on pairs without ground truth — every method's raw matches
-through one fixed USAC_MAGSAC estimator. Prints markdown tables (see rord.eval.pairs).
+through one fixed robust estimator (PoseLib LO-RANSAC when installed, the ``eval`` extra; else
+OpenCV USAC_MAGSAC, with a note). Prints markdown tables (see rord.eval.real_pairs).
 
     python benchmarks/real_pairs.py                     # the five methods on all default sets
-    python benchmarks/real_pairs.py --methods sift rord-ce:distance --rot180 no --limit 10
+    python benchmarks/real_pairs.py --methods sift rord-ce-union --rot180 no --limit 10
 
 Default sets (from ../shared/data): strecha_mvs (pose), oxford_affine + hpatches_subset/v_graffiti
 (homography), phototourism_samples (fundamental inliers). Giving any --pose-set /

@@ -4,8 +4,8 @@ Pairs are made with seeded homographies from photos in ../shared/data (never tra
 'standard' = mild viewpoint change + photometric change; 'rotated' = the same followed by a uniform
 random in-plane rotation in [0°, 360°) (as the paper's Rotated HPatches). Mutual-NN matching
 (two-head models: the correspondence ensemble's matches, before RANSAC; any pair-matcher spec of
-rord.pipelines.matcher_specs, e.g. rord-ce:distance for the paper's rule, rord-ce-consensus for the
-previous default, aliked+lightglue); a match is correct when its reprojection
+rord.pipelines.matchers, e.g. rord-ce:distance for the paper's rule, rord-ce-union for the union
+preset, aliked+lightglue); a match is correct when its reprojection
 error under the true H is within t px. Also times each model on one 640×480 photo. Prints markdown
 tables.
 
@@ -28,7 +28,7 @@ from rord.extractors.registry import REGISTRY
 from rord.geometry.homography import warp_points
 from rord.io.images import read_image
 from rord.matching import match_heads
-from rord.pipelines.matcher_specs import build_matcher
+from rord.pipelines.matchers import load_pair_matcher
 from rord.testing.pairs import centred, rotated_pair
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -194,9 +194,9 @@ def main() -> None:
                 else None
             )
         )
-        # any pair-matcher spec (rord.pipelines.matcher_specs): 'rord-ce:union,mode=max',
-        # 'rord-ce-consensus', 'aliked+lightglue' …
-        ex = build_matcher(label, {"device": "cpu"}, weights)
+        # any pair-matcher spec (rord.pipelines.matchers): 'rord-ce:union,mode=max',
+        # 'rord-ce-union', 'aliked+lightglue' …
+        ex = load_pair_matcher(label, {"device": "cpu"}, weights)
         if hasattr(ex, "match_conf"):
             ex.match_conf.setdefault("keep_fraction", args.keep_fraction)
         results[label] = {s: evaluate(ex, p) for s, p in sets.items()}

@@ -77,10 +77,7 @@ def test_object_api_gives_the_matches_of_match_images(fresh_cache, pair):
     matcher = rord.Matcher(geometry="homography")
     f0, f1 = extractor(img0), extractor(img1)
     # one keypoint set per image: the four heads describe the same (or a subset of the) points
-    assert set(f0["heads"]) == {
-        "vanilla", "rord", "vanilla@45", "rord@45",  # upright, 45° view
-        "vanilla@s2", "rord@s2", "vanilla@45s2", "rord@45s2",  # the same at half resolution
-    }  # fmt: skip
+    assert set(f0["heads"]) == {"vanilla", "rord", "vanilla@45", "rord@45"}
     n = len(f0["keypoints"])
     assert f0["descriptors"].shape[0] == n == len(f0["scores"]) and n > 300
     for h in f0["heads"].values():

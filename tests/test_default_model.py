@@ -7,7 +7,6 @@ import pytest
 from rord.cli import main
 from rord.extractors.dense import DenseExtractor
 from rord.extractors.registry import BUNDLED_WEIGHTS, load_model
-from rord.extractors.scale_views import ScaleViews
 from rord.extractors.views import RotatedViews
 from rord.geometry.homography import corner_error
 
@@ -17,13 +16,9 @@ from .test_cli import rotated_pair
 def test_default_model_is_the_trained_network():
     assert BUNDLED_WEIGHTS.is_file(), "the package must ship its trained model"
     ex = load_model("rord-ce", conf={"device": "cpu"})
-    # the 90°-equivariant net, run on the image and on a 45° view of it, both also at half size
-    assert isinstance(ex, ScaleViews) and isinstance(ex.inner, RotatedViews)
-    assert isinstance(ex.base, DenseExtractor) and ex.inner.base is ex.base
-    assert ex.heads == [
-        "vanilla", "rord", "vanilla@45", "rord@45",
-        "vanilla@s2", "rord@s2", "vanilla@45s2", "rord@45s2",
-    ]  # fmt: skip
+    # the 90°-equivariant net, run on the image and on a 45° view of it
+    assert isinstance(ex, RotatedViews) and isinstance(ex.base, DenseExtractor)
+    assert ex.heads == ["vanilla", "rord", "vanilla@45", "rord@45"]
     assert ex.base.group == 4
 
 

@@ -253,9 +253,9 @@ class CountingSift:
     config = {"model": "counting-sift"}
 
     def __init__(self) -> None:
-        from rord.pipelines.matcher_specs import build_matcher
+        from rord.pipelines.matchers import load_pair_matcher
 
-        self.inner = build_matcher("sift")
+        self.inner = load_pair_matcher("sift")
         self.calls = 0
 
     def extract(self, img):
@@ -335,13 +335,13 @@ def test_cache_keys_separate_views_and_configs(tmp_path):
 
 @pytest.mark.shared_data("strecha_mvs")
 def test_strecha_sift_first_pairs_upright_and_turned(tmp_path):
-    from rord.pipelines.matcher_specs import build_matcher
+    from rord.pipelines.matchers import load_pair_matcher
 
     root = SHARED / "strecha_mvs"
 
     tasks = B.pose_tasks(root, 1024, limit=3) + B.pose_tasks(root, 1024, True, limit=3)
     assert tasks[0].view0.shown_size == (1024, 683)
-    res = B.run_matcher(build_matcher("sift"), tasks, None, progress=False)
+    res = B.run_matcher(load_pair_matcher("sift"), tasks, None, progress=False)
     for s in ("strecha_mvs", "strecha_mvs 180°"):
         assert res["summary"][s]["auc@10"] > 0.85, res["summary"]
     # the same matches, turned: the same errors up to the estimator's randomness
@@ -351,9 +351,11 @@ def test_strecha_sift_first_pairs_upright_and_turned(tmp_path):
 
 
 def test_cache_key_follows_the_resolved_extractor_options(tmp_path):
-    from rord.pipelines.matcher_specs import build_matcher
+    from rord.pipelines.matchers import load_pair_matcher
 
-    a = B.FeatureCache(build_matcher("rord-ce", {"device": "cpu"}), tmp_path)
-    b = B.FeatureCache(build_matcher("rord-ce,x.scale_views=[2,4]", {"device": "cpu"}), tmp_path)
-    c = B.FeatureCache(build_matcher("rord-ce:distance", {"device": "cpu"}), tmp_path)
+    a = B.FeatureCache(load_pair_matcher("rord-ce", {"device": "cpu"}), tmp_path)
+    b = B.FeatureCache(
+        load_pair_matcher("rord-ce,x.scale_views=[2,4]", {"device": "cpu"}), tmp_path
+    )
+    c = B.FeatureCache(load_pair_matcher("rord-ce:distance", {"device": "cpu"}), tmp_path)
     assert a.dir != b.dir and a.dir == c.dir  # the rule does not change the features

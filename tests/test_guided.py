@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from rord.pipelines.guided import epipolar_distances
-from rord.pipelines.matcher_specs import build_matcher
+from rord.pipelines.matchers import load_pair_matcher
 
 
 def test_epipolar_distances_by_hand():
@@ -27,8 +27,8 @@ def test_guided_matching_on_a_turned_photo():
     img = np.ascontiguousarray(data.astronaut())
     H, size = rotation_homography(30.0, 512, 512)
     turned = cv2.warpPerspective(img, H, size)
-    first = build_matcher("rord-ce:union", {"device": "cpu", "max_keypoints": 1024})
-    guided = build_matcher(
+    first = load_pair_matcher("rord-ce:union", {"device": "cpu", "max_keypoints": 1024})
+    guided = load_pair_matcher(
         "guided:rord-ce:union,g.band=2", {"device": "cpu", "max_keypoints": 1024}
     )
     assert guided.name == "guided:rord-ce:union,g.band=2" and guided.conf["band"] == 2
@@ -42,9 +42,9 @@ def test_guided_matching_on_a_turned_photo():
 def test_guided_falls_back_without_a_model():
     from rord.types import Features
 
-    m = build_matcher("guided:sift")
+    m = load_pair_matcher("guided:sift")
     z = {"sift": Features(np.zeros((0, 3)), np.zeros(0), np.zeros((0, 128)), (32, 32))}
     out = m.match_features(z, z)
     assert len(out) == 0 and out.info["guided"] is False
     with pytest.raises(Exception, match="unknown option"):
-        build_matcher("guided:rord-ce:union,g.nope=1")
+        load_pair_matcher("guided:rord-ce:union,g.nope=1")

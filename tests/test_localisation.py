@@ -1,5 +1,4 @@
-"""The default model's detector and ensemble rules: DoG keypoints shared by both heads; the union
-rule (the default) and the consensus rule (the previous default, ``rord-ce-consensus``)."""
+"""The default model's detector and ensemble rule: DoG keypoints shared by both heads, consensus."""
 
 import numpy as np
 import pytest
@@ -70,7 +69,7 @@ def test_default_model_localises_matches_to_about_a_pixel(real_photo, angle):
         err = np.linalg.norm(warp_points(H, m.pts0) - m.pts1, axis=1)
         result[name] = (len(m), (err <= 1).mean(), (err <= 3).mean())
         if name == "rord-ce":
-            assert m.info["ensemble_rule"] == "union-heads"
+            assert m.info["ensemble_rule"] == "consensus"
     n, mma1, mma3 = result["rord-ce"]
     assert n >= 300 and mma3 >= 0.88 and mma1 >= 0.8, result
     assert mma1 > result["rord-ce-d2"][1] + 0.4, result  # the gain over D2 detection
@@ -86,7 +85,7 @@ def test_consensus_keeps_matches_both_heads_found():
     # head A matches 0-0, 1-1, 2-2, 3-3; head B matches 0-0, 1-1 and swaps 2 and 3
     a0, a1 = _feats(kp, eye), _feats(kp + 1, eye)
     b0, b1 = _feats(kp, eye), _feats(kp + 1, eye[[0, 1, 3, 2]])
-    m = match_heads({"A": a0, "B": b0}, {"A": a1, "B": b1}, {"rule": "consensus"})
+    m = match_heads({"A": a0, "B": b0}, {"A": a1, "B": b1})
     assert m.info["ensemble_rule"] == "consensus"
     assert sorted(map(tuple, m.pts0.astype(int))) == [(10, 10), (50, 20)]
     # the paper's rule pools all 8 (6 distinct pixel pairs) and keeps the best half
@@ -111,9 +110,8 @@ def test_consensus_ratio_test_drops_ambiguous_matches():
     amb /= np.linalg.norm(amb, axis=1, keepdims=True)
     f0 = {"A": _feats(kp, d), "B": _feats(kp, amb)}
     f1 = {"A": _feats(kp + 1, d), "B": _feats(kp + 1, d)}
-    c = {"rule": "consensus"}
-    assert len(match_heads(f0, f1, c | {"consensus_ratio": None})) == 3
-    m = match_heads(f0, f1, c | {"consensus_ratio": 0.95})
+    assert len(match_heads(f0, f1, {"consensus_ratio": None})) == 3
+    m = match_heads(f0, f1, {"consensus_ratio": 0.95})
     assert sorted(map(tuple, m.pts0.astype(int))) == [(10, 10), (50, 20)]
 
 

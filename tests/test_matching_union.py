@@ -8,7 +8,7 @@ import pytest
 from rord.errors import RordError
 from rord.matching import match_heads
 from rord.matching.union import _mutual_on_candidates
-from rord.pipelines.matcher_specs import build_matcher, split_spec
+from rord.pipelines.matchers import load_pair_matcher, split_spec
 from rord.types import Features
 
 
@@ -72,7 +72,7 @@ def test_union_with_the_bundled_model_on_a_rotated_photo():
     turned = cv2.warpPerspective(img, H, size)
     out = {}
     for spec in ("rord-ce:consensus", "rord-ce:union", "rord-ce:union,mode=heads"):
-        m = build_matcher(spec, {"device": "cpu", "max_keypoints": 1024})
+        m = load_pair_matcher(spec, {"device": "cpu", "max_keypoints": 1024})
         res = m.match(img, turned)
         err = np.linalg.norm(warp_points(H, res.pts0) - res.pts1, axis=1)
         out[spec] = (len(res), float(np.mean(err <= 3)))
@@ -83,20 +83,20 @@ def test_union_with_the_bundled_model_on_a_rotated_photo():
 
 
 def test_union_options_reach_the_union_rule():
-    m = build_matcher("rord-ce:union,ratio=0.9,mode=heads,keep_fraction=0.7")
+    m = load_pair_matcher("rord-ce:union,ratio=0.9,mode=heads,keep_fraction=0.7")
     assert m.match_conf == {
         "rule": "union",
         "union": {"ratio": 0.9, "mode": "heads"},
         "keep_fraction": 0.7,
     }
-    assert build_matcher("rord-ce:distance,ratio=0.8").match_conf == {
+    assert load_pair_matcher("rord-ce:distance,ratio=0.8").match_conf == {
         "rule": "distance",
         "ratio": 0.8,
     }
     with pytest.raises(RordError, match="unknown option 'nope'"):
-        build_matcher("rord-ce:union,nope=1")
+        load_pair_matcher("rord-ce:union,nope=1")
     with pytest.raises(RordError, match="key=value"):
-        build_matcher("rord-ce:union,heads")
+        load_pair_matcher("rord-ce:union,heads")
 
 
 def test_spec_lists_keep_their_commas():

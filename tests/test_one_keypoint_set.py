@@ -36,10 +36,7 @@ def default_model():
 def test_point_set_round_trip_and_match_indices(default_model):
     f = default_model.extract(read_image(FRAMES[0]))
     g = default_model.extract(read_image(FRAMES[1]))
-    assert list(f) == [
-        "vanilla", "rord", "vanilla@45", "rord@45",
-        "vanilla@s2", "rord@s2", "vanilla@45s2", "rord@45s2",
-    ]  # fmt: skip
+    assert list(f) == ["vanilla", "rord", "vanilla@45", "rord@45"]
     ps, pg = PointSet.from_heads(f), PointSet.from_heads(g)
     assert len(ps) == len(f["vanilla"]) == distinct(ps.keypoints[:, :2])  # the DoG points, once
     assert sum(len(v) for v in f.values()) > 3 * len(ps)

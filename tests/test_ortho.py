@@ -548,7 +548,7 @@ def test_cli_bad_input(tmp_path, capsys):
 
 def test_ensemble_options_reach_orthographic_and_rgbd_matching(tmp_path, capsys):
     """--ensemble-rule and --keep-fraction apply with --ortho-a/-b and with --ortho auto (RGB-D):
-    the paper's rule keeps ceil(fraction × pooled matches), the default rule (union) others."""
+    the paper's rule keeps ceil(fraction × pooled matches), the default rule (consensus) others."""
     from rord.cli import main
 
     files = rgbd_files(tmp_path)
@@ -580,4 +580,4 @@ def test_ensemble_options_reach_orthographic_and_rgbd_matching(tmp_path, capsys)
         capsys.readouterr()
         assert n["distance", "1.0"] > 50, (mode, n)
         assert n["distance", "0.5"] == int(np.ceil(0.5 * n["distance", "1.0"])), (mode, n)
-        assert n["auto", "0.5"] != n["distance", "0.5"], (mode, n)  # union is another rule
+        assert n["auto", "0.5"] != n["distance", "0.5"], (mode, n)  # consensus is another rule

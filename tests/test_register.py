@@ -280,7 +280,7 @@ def test_register_uses_the_ensemble_options(rgbd_pair, tmp_path, capsys):
     for rule, kf in (("auto", 0.5), ("distance", 1.0), ("distance", 0.5)):
         conf = {"ensemble": {"rule": rule, "keep_fraction": kf}}
         out = register_rgbd(rgb0, d0, rgb1, d1, K, 1000.0, ex, conf)
-        assert out["matches"].info["ensemble_rule"] == ("union-heads" if rule == "auto" else rule)
+        assert out["matches"].info["ensemble_rule"] == ("consensus" if rule == "auto" else rule)
         n[rule, kf] = len(out["matches"])
     # half the pooled matches; a keypoint two heads paired differently keeps its best match
     # (rord.types.point_matches), so the halves are not exact

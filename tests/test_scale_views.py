@@ -9,9 +9,7 @@ import pytest
 from rord.errors import RordError
 from rord.geometry.homography import rotation_homography, warp_points
 from rord.matching.sets import view_angle
-from rord.pipelines.matcher_specs import build_matcher
-
-NO_SCALES = "x.scale_views=[]"
+from rord.pipelines.matchers import load_pair_matcher
 
 
 def _zoomed_out(angle: float = 0.0):
@@ -30,18 +28,18 @@ def _zoomed_out(angle: float = 0.0):
 def test_scale_views_recover_a_2x_zoom(angle):
     img, small, H = _zoomed_out(angle)
     out = {}
-    for spec in (f"rord-ce:union,{NO_SCALES}", "rord-ce:union"):
-        m = build_matcher(spec, {"device": "cpu", "max_keypoints": 1024})
+    for spec in ("rord-ce:union", "rord-ce-union"):
+        m = load_pair_matcher(spec, {"device": "cpu", "max_keypoints": 1024})
         res = m.match(img, small)
         err = np.linalg.norm(warp_points(H, res.pts0) - res.pts1, axis=1)
         out[spec] = (int(np.sum(err <= 3)), float(np.mean(err <= 3)) if len(res) else 0.0)
-    plain, scaled = out[f"rord-ce:union,{NO_SCALES}"], out["rord-ce:union"]
+    plain, scaled = out["rord-ce:union"], out["rord-ce-union"]
     assert scaled[1] > 0.8 and scaled[0] > 100 and scaled[0] > 2 * plain[0], out
 
 
 def test_scale_view_sets_share_the_upright_keypoints():
     img, _, _ = _zoomed_out()
-    f = build_matcher("rord-ce", {"device": "cpu", "max_keypoints": 512}).extract(img)
+    f = load_pair_matcher("rord-ce-union", {"device": "cpu", "max_keypoints": 512}).extract(img)
     assert set(f) == {
         "vanilla", "rord", "vanilla@45", "rord@45",
         "vanilla@s2", "rord@s2", "vanilla@45s2", "rord@45s2",
@@ -50,10 +48,10 @@ def test_scale_view_sets_share_the_upright_keypoints():
     assert not np.allclose(f["rord@s2"].descriptors, f["rord"].descriptors)
     assert len(f["rord@45s2"]) <= len(f["rord"])
     assert [view_angle(n) for n in ("rord", "rord@s2", "rord@45", "rord@45s2")] == [0, 0, 45, 45]
-    plain = build_matcher("rord-ce-consensus", {"device": "cpu", "max_keypoints": 512})
+    plain = load_pair_matcher("rord-ce", {"device": "cpu", "max_keypoints": 512})
     assert set(plain.extract(img)) == {"vanilla", "rord", "vanilla@45", "rord@45"}
 
 
 def test_scale_views_need_dog():
     with pytest.raises(RordError, match="DoG"):
-        build_matcher("rord-ce-d2,x.scale_views=[2]", {"device": "cpu"})
+        load_pair_matcher("rord-ce-d2,x.scale_views=[2]", {"device": "cpu"})

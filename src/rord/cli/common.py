@@ -112,7 +112,7 @@ def add_ensemble_args(p: argparse.ArgumentParser | Any) -> None:
         help="how two heads' matches combine: the paper's 'distance' (pooled, best "
         "--keep-fraction), 'consensus' (found by both heads; needs shared keypoints), "
         "'union' (found by either head, mutual over both); auto: the model's own rule "
-        "(rord-ce-consensus: consensus), else union when the heads share keypoints",
+        "(rord-ce-union: union), else consensus when the heads share keypoints",
     )
 
 

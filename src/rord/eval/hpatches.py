@@ -219,7 +219,7 @@ def evaluate(
         f1 = source.features(path, f"{seq.name}/{path.name}")
         n_feats[str(seq.ref)] = _n_feats(f0)
         n_feats[str(path)] = _n_feats(f1)
-        m = match_heads(f0, f1, match_conf)
+        m = match_heads(f0, f1, source.ensemble(match_conf))
         dist = reprojection_errors(m.pts0, m.pts1, H)
         rec = {
             "sequence": seq.name, "kind": seq.kind, "target": k,

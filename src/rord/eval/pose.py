@@ -143,7 +143,7 @@ def estimate_pair(
         source.features(f.image, _key(seq, f), *((_shown_image(f), "rot180") if f.rotated else ()))
         for f in (fi, fj)
     ]
-    m = match_heads(feats[0], feats[1], match_conf)
+    m = match_heads(feats[0], feats[1], source.ensemble(match_conf))
     T_gt = relative_gt(fi, fj)
     rec: dict = {"i": i, "j": j, "rotated_pair": fi.rotated != fj.rotated, "matches": len(m)}
     rec["gt_rotation_deg"] = float(rotation_error_deg(T_gt[:3, :3], np.eye(3)))

@@ -31,7 +31,7 @@ from rord.eval.hpatches import load_dataset
 from rord.io.features import load_heads, save_npz
 from rord.io.images import image_header, read_image
 from rord.io.pairs import read_pairs
-from rord.pipelines.matcher_specs import build_matcher
+from rord.pipelines.matchers import load_pair_matcher
 from rord.pipelines.store import describe_extractor
 from rord.types import Features
 
@@ -470,7 +470,14 @@ def _jsonable(o):
 
 
 # -- command line ------------------------------------------------------------------------------------
-DEFAULT_METHODS = ["sift", "rord-ce", "rord-ce-d2", "aliked-n16rot", "aliked+lightglue"]
+DEFAULT_METHODS = [
+    "sift",
+    "rord-ce",
+    "rord-ce-union",
+    "rord-ce-d2",
+    "aliked-n16rot",
+    "aliked+lightglue",
+]
 
 
 def add_arguments(ap, shared: Path | None = None) -> None:
@@ -480,7 +487,7 @@ def add_arguments(ap, shared: Path | None = None) -> None:
         "--methods",
         nargs="+",
         default=DEFAULT_METHODS,
-        help="pair-matcher specs (rord.pipelines.matcher_specs: a model, NAME:RULE,options, "
+        help="pair-matcher specs (rord.pipelines.matchers: a model, NAME:RULE,options, "
         "aliked+lightglue, guided:SPEC)",
     )
     ap.add_argument(
@@ -559,9 +566,15 @@ def main(args) -> list[dict]:
         conf["max_keypoints"] = args.max_keypoints
     cache = None if args.cache == "none" else args.cache
     backend = P.estimator_backend(args.estimator)
+    if args.estimator == "auto" and backend == "opencv":
+        print(
+            "note: poselib is not installed (pip install 'rord[eval]'): every method is scored "
+            "with OpenCV's USAC_MAGSAC instead, whose own run-to-run noise is about 0.05 pose AUC",
+            file=sys.stderr,
+        )
     estimator = {k: {"backend": backend} for k in ("pose", "homography", "fundamental")}
     # build every matcher first: a typo in the last name fails before hours of work
-    matchers = [build_matcher(name, dict(conf)) for name in args.methods]
+    matchers = [load_pair_matcher(name, dict(conf)) for name in args.methods]
     results = []
     for matcher in matchers:
         results.append(run_matcher(matcher, tasks, cache, estimator))

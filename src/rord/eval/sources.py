@@ -23,7 +23,7 @@ import numpy as np
 
 from rord.conf import file_digest
 from rord.errors import RordError
-from rord.extractors.registry import REGISTRY, extraction_conf, get_spec, load_model
+from rord.extractors.registry import REGISTRY, extraction_conf, get_spec, load_model, model_ensemble
 from rord.io.features import load_heads, save_npz
 from rord.io.images import read_image, write_image
 from rord.types import Features
@@ -96,6 +96,11 @@ class FeatureSource:
         self.cache_dir = (
             Path(cache_dir) / f"{_safe_name(self.label)}-{self.fingerprint}" if cache_dir else None
         )
+
+    def ensemble(self, conf: dict | None = None) -> dict:
+        """The ensemble options for this method: ``conf`` with a rule left at 'auto' replaced by
+        the model's own (``rord-ce-union``: the union rule; ``model_ensemble``)."""
+        return model_ensemble(self.info.get("name"), conf)
 
     @property
     def backend(self) -> str:

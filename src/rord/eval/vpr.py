@@ -202,7 +202,7 @@ def evaluate(
             fq = feats(q, qview)
             scores = []
             for c in cand:
-                m = match_heads(fq, feats(database[c], dview), match_conf)
+                m = match_heads(fq, feats(database[c], dview), source.ensemble(match_conf))
                 # candidates are ranked by every inlier (no minimum beyond the minimal sample)
                 m = verify(m, {"geometry": geometry, "threshold": threshold, "min_inliers": 0})
                 scores.append(m.num_inliers)

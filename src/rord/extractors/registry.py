@@ -76,13 +76,15 @@ COMMON_OPTIONS = {
     "multiscale": ("bundled", "user"),
 }
 
-# the previous default model's extraction: DoG keypoints described by both heads (upright and,
-# for the 90°-equivariant net, turned by 45° on a canvas cropped to 80 %)
+# the default model's extraction: DoG keypoints described by both heads (upright and, for the
+# 90°-equivariant net, turned by 45° on a canvas cropped to 80 %)
 BUNDLED = (("max_keypoints", 2048),)
 DOG = (*BUNDLED, ("detector", "dog"), ("view_crop", 0.8))
-# the default's: the same points also described at half resolution, upright and turned by 45°
+# rord-ce-union's: the same points also described at half resolution, upright and turned by 45°
 # (a zoom of about 2× between the images becomes a pair the network sees at one scale)
 DOG_SCALES = (*DOG, ("scale_views", [2]), ("scale_views_turned", True))
+# rord-ce-union's ensemble (helper A's E4 row): union rule, per-head pooling, locality vote
+UNION_HEADS = (("rule", "union"), ("union", {"mode": "heads", "vote": "locality"}))
 # how the default model extracted before the DoG detector (D2 maxima, full 45° canvas); its
 # four sets (2 heads × upright, 45°) detect separately: 2048 keypoints each, 8192 per image
 D2_VIEWS = (("max_keypoints", 8192), ("detector", "d2"), ("view_crop", 1.0))
@@ -106,22 +108,21 @@ _SPECS = [
     ),
     ModelSpec(
         "rord-ce",
-        "default model: DoG keypoints described by both heads (upright, 45°, and at half "
-        "resolution), union rule (a match from either head)",
-        "bundled",
-        ("vanilla", "rord"),
-        BUNDLED_WEIGHTS,
-        DOG_SCALES,
-    ),
-    ModelSpec(
-        "rord-ce-consensus",
-        "the previous default: DoG keypoints, both heads (upright, 45°), consensus rule "
-        "(a match counts when both heads find it)",
+        "default model, correspondence ensemble of both heads (consensus rule)",
         "bundled",
         ("vanilla", "rord"),
         BUNDLED_WEIGHTS,
         DOG,
-        ensemble=(("rule", "consensus"),),
+    ),
+    ModelSpec(
+        "rord-ce-union",
+        "default network, DoG keypoints described by both heads upright, turned by 45° and at "
+        "half resolution; union rule (a match from either head, view pairing by locality vote)",
+        "bundled",
+        ("vanilla", "rord"),
+        BUNDLED_WEIGHTS,
+        DOG_SCALES,
+        ensemble=UNION_HEADS,
     ),
     ModelSpec(
         "rord-ce-d2",
@@ -219,13 +220,21 @@ PEERS: dict[str, ModelSpec] = {n: s for n, s in REGISTRY.items() if s.source == 
 
 def model_ensemble(name: str | None, conf: dict | None = None) -> dict:
     """Ensemble options for model ``name``: the user's, with a rule left at 'auto' (or unset)
-    replaced by the model's own (``ModelSpec.ensemble``) — e.g. 'rord-ce-consensus' keeps the
-    consensus rule by name."""
+    replaced by the model's own (``ModelSpec.ensemble``) — e.g. 'rord-ce-union' matches with
+    the union rule, per-head pooling and the locality vote."""
     conf = dict(conf or {})
     spec = REGISTRY.get(name) if isinstance(name, str) else None
-    if spec is not None and spec.ensemble and conf.get("rule", "auto") == "auto":
-        conf = dict(spec.ensemble) | {k: v for k, v in conf.items() if k != "rule"}
-    return conf
+    if spec is None or not spec.ensemble or conf.get("rule", "auto") != "auto":
+        return conf
+    out = {k: dict(v) if isinstance(v, dict) else v for k, v in spec.ensemble}
+    for k, v in conf.items():
+        if k == "rule":
+            continue
+        if isinstance(v, dict) and isinstance(out.get(k), dict):  # the union rule's options
+            out[k] = out[k] | v
+        else:
+            out[k] = v
+    return out
 
 
 def get_spec(name: str) -> ModelSpec:

@@ -2,8 +2,10 @@
 
 Rules: 'distance' (the paper's): pool every head's MNN matches, merge duplicates, keep the
 ``keep_fraction`` with the lowest descriptor distance; 'consensus' (heads that describe the same
-keypoints): a match is kept when at least two heads found it; 'auto' picks consensus when the
-heads share keypoints. ``ENSEMBLE_CONF`` holds the defaults every command uses.
+keypoints): a match is kept when at least two heads found it; 'union' (``rord.matching.union``):
+a match found by either head, mutual over both; 'auto' picks consensus when the heads share
+keypoints. ``ENSEMBLE_CONF`` holds the defaults every command uses; a model may name its own rule
+(``rord.extractors.registry.model_ensemble``: ``rord-ce-union``).
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from rord.matching.union import UNION_CONF, match_union
 from rord.types import Features, Matches
 
 # what 'auto' picks for heads that describe the same keypoints
-AUTO_SHARED = "union"
+AUTO_SHARED = "consensus"
 ENSEMBLE_CONF = {
     "rule": "auto",  # 'distance' (the paper's), 'consensus', 'auto' (see match_heads)
     "ratio": None,

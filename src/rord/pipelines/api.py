@@ -2,7 +2,7 @@
 tensors when tensors go in), and the cache of loaded models that ``match_images`` uses.
 
     extractor = rord.Extractor("rord-ce", max_keypoints=2048)   # loaded once, then cached
-    matcher = rord.Matcher(geometry="homography")
+    matcher = rord.Matcher(geometry="homography")                # model="rord-ce-union": its rule
     feats0, feats1 = extractor(image0), extractor(image1)       # H×W×3 uint8, H×W, or tensors
     out = matcher(feats0, feats1)                               # matches0, matches, pts0, pts1, …
 
@@ -28,7 +28,13 @@ import numpy as np
 import torch
 
 from rord.errors import RordError
-from rord.extractors.registry import DEFAULT_MODEL, extraction_conf, load_model
+from rord.extractors.registry import (
+    DEFAULT_MODEL,
+    extraction_conf,
+    get_spec,
+    load_model,
+    model_ensemble,
+)
 from rord.matching.ensemble import ensemble_conf, match_heads
 from rord.matching.verify import verify
 from rord.types import Features
@@ -301,19 +307,25 @@ class Extractor:
 class Matcher:
     """``Matcher(geometry=…)(feats0, feats1)`` → plain dict of matches (module docstring): MNN
     per head, the correspondence ensemble (``ensemble``: ``ENSEMBLE_CONF`` options), then
-    verification (``geometry``: homography, fundamental or none; ``threshold`` in px)."""
+    verification (``geometry``: homography, fundamental or none; ``threshold`` in px).
+    ``model``: the registry name the features come from, when it has its own ensemble rule
+    (``Matcher(model="rord-ce-union")`` matches with the union rule, as ``rord match`` does)."""
 
     def __init__(
         self,
         geometry: str = "homography",
         threshold: float = 3.0,
         ensemble: dict | None = None,
+        model: str | None = None,
     ) -> None:
         if geometry not in ("homography", "fundamental", "none"):
             raise RordError(f"unknown geometry '{geometry}' (homography, fundamental or none)")
+        if model is not None:
+            get_spec(model)  # an unknown name is a one-line error
         self.geometry = geometry
         self.threshold = float(threshold)
-        self.ensemble = ensemble_conf(ensemble)
+        self.model = model
+        self.ensemble = ensemble_conf(model_ensemble(model, ensemble))
 
     def __call__(self, feats0: dict, feats1: dict) -> dict:
         device = _device_of(feats0)
@@ -351,7 +363,8 @@ class Matcher:
         return _to_tensors(out, device) if device is not None else out
 
     def __repr__(self) -> str:
-        return f"rord.Matcher(geometry={self.geometry!r}, threshold={self.threshold:g})"
+        model = f", model={self.model!r}" if self.model else ""
+        return f"rord.Matcher(geometry={self.geometry!r}, threshold={self.threshold:g}{model})"
 
 
 def _device_of(feats: Any) -> Any:

@@ -480,7 +480,7 @@ def match_pair(
     """One pair (each side ``FeatureCache.get``'s pair): MNN / correspondence ensemble, optional
     verification → hloc arrays indexing the stored keypoints."""
     (p0, f0), (p1, f1) = a, b
-    m = match_heads(f0, f1, {"keep_fraction": conf["keep_fraction"], "rule": conf["rule"]})
+    m = match_heads(f0, f1, pair_ensemble(conf))
     m = point_matches(m, p0, p1)  # one match per keypoint, as matches0 needs
     raw = len(m)
     model = None
@@ -509,7 +509,9 @@ def match_meta(store: FeatureStore, conf: dict) -> dict:
     options (``conf``, every key), and the complete ensemble and verification options they
     resolve to (``ENSEMBLE_CONF``, ``VERIFY_CONF``)."""
     feat = {k: v for k, v in store.meta.items() if k != "kind"}
-    ens = ensemble_conf({"keep_fraction": conf["keep_fraction"], "rule": conf["rule"]})
+    ens = ensemble_conf(pair_ensemble(conf))
+    if ens["rule"] != "union":  # the union rule's options matter to it alone
+        ens.pop("union")
     ver = merge_conf(VERIFY_CONF, {"geometry": conf["geometry"], "threshold": conf["threshold"]})
     return {
         "kind": "matches",
@@ -596,14 +598,23 @@ def match_conf(conf: dict | None) -> dict:
     return c
 
 
+def pair_ensemble(conf: dict) -> dict:
+    """The ensemble options of a store matcher's ``conf`` (``match_conf`` + ``resolve_rule``)."""
+    ens = {"keep_fraction": conf["keep_fraction"], "rule": conf["rule"]}
+    if conf.get("union"):
+        ens["union"] = conf["union"]
+    return ens
+
+
 def resolve_rule(features: str | Path, conf: dict) -> dict:
     """A rule left at 'auto' becomes the feature store's model's own (``ModelSpec.ensemble``:
-    'rord-ce-consensus' matches with the consensus rule)."""
+    'rord-ce-union' matches with the union rule and its options, as two-image matching does)."""
     if conf["rule"] != "auto":
         return conf
     with FeatureStore(features) as store:
         model = store.meta.get("model")
-    return conf | {"rule": model_ensemble(model, {"rule": "auto"}).get("rule", "auto")}
+    own = model_ensemble(model, {"rule": "auto"})
+    return conf | {k: v for k, v in own.items() if k in ("rule", "union")}
 
 
 def plan_matching(
