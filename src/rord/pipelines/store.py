@@ -30,7 +30,8 @@ from rord.conf import file_digest, merge_conf
 from rord.errors import RordError
 from rord.extractors.dense import DenseExtractor, network_input, resize_bounded
 from rord.extractors.opencv import OpenCVExtractor
-from rord.extractors.registry import REGISTRY
+from rord.extractors.registry import REGISTRY, model_ensemble
+from rord.extractors.scale_views import ScaleViews
 from rord.extractors.views import RotatedViews
 from rord.io import h5store
 from rord.io.h5store import (
@@ -104,6 +105,12 @@ def describe_extractor(ex: Any) -> dict:
             "view_border": ex.border,
             "base": describe_extractor(ex.base),
         }
+    if isinstance(ex, ScaleViews):
+        return {
+            "scale_views": ex.factors,
+            "scale_view_turns": [float(a) for a in ex.turns],
+            "inner": describe_extractor(ex.inner),
+        }
     if hasattr(ex, "parts"):
         return {"parts": [describe_extractor(p) for p in ex.parts]}
     conf = {k: v for k, v in getattr(ex, "conf", {}).items() if k != "device"}
@@ -119,6 +126,8 @@ def describe_extractor(ex: Any) -> dict:
 
 
 def _nets(ex: Any) -> list:
+    if isinstance(ex, ScaleViews):
+        return _nets(ex.inner)
     if isinstance(ex, RotatedViews):
         return _nets(ex.base)
     if hasattr(ex, "parts"):
@@ -471,7 +480,7 @@ def match_pair(
     """One pair (each side ``FeatureCache.get``'s pair): MNN / correspondence ensemble, optional
     verification → hloc arrays indexing the stored keypoints."""
     (p0, f0), (p1, f1) = a, b
-    m = match_heads(f0, f1, {"keep_fraction": conf["keep_fraction"], "rule": conf["rule"]})
+    m = match_heads(f0, f1, pair_ensemble(conf))
     m = point_matches(m, p0, p1)  # one match per keypoint, as matches0 needs
     raw = len(m)
     model = None
@@ -500,7 +509,9 @@ def match_meta(store: FeatureStore, conf: dict) -> dict:
     options (``conf``, every key), and the complete ensemble and verification options they
     resolve to (``ENSEMBLE_CONF``, ``VERIFY_CONF``)."""
     feat = {k: v for k, v in store.meta.items() if k != "kind"}
-    ens = ensemble_conf({"keep_fraction": conf["keep_fraction"], "rule": conf["rule"]})
+    ens = ensemble_conf(pair_ensemble(conf))
+    if ens["rule"] != "union":  # the union rule's options matter to it alone
+        ens.pop("union")
     ver = merge_conf(VERIFY_CONF, {"geometry": conf["geometry"], "threshold": conf["threshold"]})
     return {
         "kind": "matches",
@@ -587,6 +598,25 @@ def match_conf(conf: dict | None) -> dict:
     return c
 
 
+def pair_ensemble(conf: dict) -> dict:
+    """The ensemble options of a store matcher's ``conf`` (``match_conf`` + ``resolve_rule``)."""
+    ens = {"keep_fraction": conf["keep_fraction"], "rule": conf["rule"]}
+    if conf.get("union"):
+        ens["union"] = conf["union"]
+    return ens
+
+
+def resolve_rule(features: str | Path, conf: dict) -> dict:
+    """A rule left at 'auto' becomes the feature store's model's own (``ModelSpec.ensemble``:
+    'rord-ce-union' matches with the union rule and its options, as two-image matching does)."""
+    if conf["rule"] != "auto":
+        return conf
+    with FeatureStore(features) as store:
+        model = store.meta.get("model")
+    own = model_ensemble(model, {"rule": "auto"})
+    return conf | {k: v for k, v in own.items() if k in ("rule", "union")}
+
+
 def plan_matching(
     features: Path,
     pairs: Sequence[tuple[str, str]],
@@ -620,7 +650,7 @@ def match_to_store(
     ``failed``: {pair key: reason} of the list's pairs that failed (now, or earlier and not
     retried); they are recorded in the store."""
     features, out = Path(features), Path(out)
-    conf = match_conf(conf)
+    conf = resolve_rule(features, match_conf(conf))
     if not features.is_file():
         raise RordError(f"feature store not found: {features}")
     with store_lock(out):
