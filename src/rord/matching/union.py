@@ -30,6 +30,7 @@ UNION_CONF = {
     "ratio": 0.95,  # each head's (or the max similarity's) Lowe ratio on distances (None: off)
     "vote_ratio": 0.95,  # ratio used when voting for each head's view pairing and 90° shift
     "vote_keypoints": None,  # vote on the top-k keypoints only (None: all)
+    "vote_recheck": 3,  # with vote_keypoints: the best few candidates counted again on all points
     "vote": "locality",  # 'count': most mutual matches; 'locality': most that move together
     "vote_head": None,  # None: each head votes for its own pairing; a head name: that head's vote
     # sets the pairing of every head (half the voting cost with two heads)
@@ -55,26 +56,40 @@ def _best_pairing(
     max_distance,
     vote_keypoints: int | None,
     vote: str = "locality",
+    recheck: int = 3,
 ) -> tuple[str, str, int]:
     """(set in image 0, set in image 1, 90° shift) that wins the vote, counted on each set's
-    ``vote_keypoints`` best-scored keypoints (None: all). ``vote='count'``: most ratio-tested
+    ``vote_keypoints`` best-scored keypoints (None: all; else the ``recheck`` best candidates are
+    counted again on all keypoints). ``vote='count'``: most ratio-tested
     mutual matches; ``'locality'``: most such matches whose neighbours agree
     (``rord.matching.locality.locality_scores`` ≥ 2 of 8) — random matches on repeated texture
     (Oxford bark) outnumber the true ones, but they do not move together."""
-    best = None
+
+    def score(a: Features, b: Features, k: int, group: int) -> int:
+        d1 = cyclic_shift(b.descriptors, k, group) if k else b.descriptors
+        i0, i1, _ = mutual_nn(a.descriptors, d1, ratio, max_distance)
+        if vote == "locality":
+            return int(np.sum(locality_scores(a.xy[i0], b.xy[i1], 8) >= 2))
+        return len(i0)
+
+    scored = []  # (score, order, n0, n1, k, group)
     for n0, n1 in view_pairs(h, f0, f1):
         a, b = f0[n0].top_k(vote_keypoints), f1[n1].top_k(vote_keypoints)
         group = a.group if a.group > 1 and a.group == b.group else 1
         for k in range(group):
-            d1 = cyclic_shift(b.descriptors, k, group) if k else b.descriptors
-            i0, i1, _ = mutual_nn(a.descriptors, d1, ratio, max_distance)
-            if vote == "locality":
-                score = int(np.sum(locality_scores(a.xy[i0], b.xy[i1], 8) >= 2))
-            else:
-                score = len(i0)
-            if best is None or score > best[0]:
-                best = (score, n0, n1, k)
-    return best[1], best[2], best[3]
+            scored.append((score(a, b, k, group), -len(scored), n0, n1, k, group))
+    scored.sort(reverse=True)  # ties: the first candidate, as a plain argmax
+    if vote_keypoints is not None and recheck > 1:
+        # the subsample ranks; its best few are scored again on all points: valid pairings
+        # differ little (upright vs. the half-size view at a small zoom) and the subsample's
+        # noise would pick among them at random
+        top = scored[:recheck]
+        scored = sorted(
+            ((score(f0[n0], f1[n1], k, g), o, n0, n1, k, g) for _, o, n0, n1, k, g in top),
+            reverse=True,
+        )
+    _, _, n0, n1, k, _ = scored[0]
+    return n0, n1, k
 
 
 def _mutual_on_candidates(i0: np.ndarray, i1: np.ndarray, sim: np.ndarray) -> np.ndarray:
@@ -118,6 +133,7 @@ def head_pairings(
             conf["max_distance"],
             conf["vote_keypoints"],
             conf["vote"],
+            conf["vote_recheck"],
         )
         pairings[h] = (n0, n1, k)
     if voter is not None:  # one vote for the pair: the same view pairing and shift for every head
