@@ -105,3 +105,27 @@ def test_spec_lists_keep_their_commas():
         "x.scale_views=[2,4]",
         "mode=heads",
     ]
+
+
+def test_subsample_vote_with_recheck_picks_the_full_votes_pairing():
+    """vote_keypoints ranks the view pairings / 90° shifts on a subsample; its best 3 are counted
+    again on all points, so the pairing (and then the matches) equal the full vote's."""
+    import cv2
+    from skimage import data
+
+    from rord.geometry.homography import rotation_homography, warp_points
+
+    img = np.ascontiguousarray(data.astronaut())
+    H, size = rotation_homography(200.0, 512, 512)
+    turned = cv2.warpPerspective(img, H, size)
+    full = load_pair_matcher("rord-ce-union", {"device": "cpu", "max_keypoints": 1024})
+    f0, f1 = full.extract(img), full.extract(turned)
+    ref = full.match_features(f0, f1)
+    fast = load_pair_matcher("rord-ce-union,vote_keypoints=128,vote_head=rord", {"device": "cpu"})
+    res = fast.match_features(f0, f1)
+    assert res.info["orientation_step_deg"] == ref.info["orientation_step_deg"]
+    o = ref.info["orientation_step_deg"]["rord"]  # a multiple of 45° near the turn (either sign)
+    assert min(abs((o - s * 200 + 180) % 360 - 180) for s in (1, -1)) <= 45, o
+    err = np.linalg.norm(warp_points(H, res.pts0) - res.pts1, axis=1)
+    assert len(res) > 100 and np.mean(err <= 3) > 0.8
+    assert abs(len(res) - len(ref)) <= 0.1 * len(ref)  # vote_head: both heads at one pairing

@@ -24,10 +24,10 @@ FRAMES = sorted(FREIBURG.glob("*.png"))
 GRAFFITI = FREIBURG.parent / "hpatches" / "v_graffiti"
 SETS = ["vanilla", "rord", "vanilla@45", "rord@45", "vanilla@s2", "rord@s2"]
 SETS += ["vanilla@45s2", "rord@45s2"]
-UNION = {"rule": "union", "union": {"mode": "heads", "vote": "locality"}}
+UNION = {"rule": "union", "union": {"mode": "heads", "vote": "locality", "vote_head": "rord"}}
 
 
-def test_preset_is_helper_as_e4_configuration():
+def test_preset_configuration():
     ex = load_model(PRESET, conf={"device": "cpu"})
     assert isinstance(ex, ScaleViews) and ex.factors == [2.0] and ex.turns == [45]
     assert ex.heads == SETS
@@ -44,7 +44,7 @@ def test_preset_is_helper_as_e4_configuration():
     m = load_pair_matcher(f"{PRESET},ratio=0.9,vote=count")
     assert m.match_conf == {
         "rule": "union",
-        "union": {"mode": "heads", "vote": "count", "ratio": 0.9},
+        "union": {"mode": "heads", "vote": "count", "vote_head": "rord", "ratio": 0.9},
     }
     assert rord.Matcher(model=PRESET).ensemble["rule"] == "union"
     assert rord.Matcher(model=PRESET).ensemble["union"]["mode"] == "heads"

@@ -83,8 +83,13 @@ DOG = (*BUNDLED, ("detector", "dog"), ("view_crop", 0.8))
 # rord-ce-union's: the same points also described at half resolution, upright and turned by 45°
 # (a zoom of about 2× between the images becomes a pair the network sees at one scale)
 DOG_SCALES = (*DOG, ("scale_views", [2]), ("scale_views_turned", True))
-# rord-ce-union's ensemble (helper A's E4 row): union rule, per-head pooling, locality vote
-UNION_HEADS = (("rule", "union"), ("union", {"mode": "heads", "vote": "locality"}))
+# rord-ce-union's ensemble: union rule, per-head pooling, locality vote cast by the rord head for
+# both (one view pairing and 90° shift per pair: 4.5× less matching time than a vote per head, for
+# strecha AUC@10 0.946 vs 0.947 upright and 0.942 vs 0.951 turned 180°, benchmarks/real_pairs.py)
+UNION_HEADS = (
+    ("rule", "union"),
+    ("union", {"mode": "heads", "vote": "locality", "vote_head": "rord"}),
+)
 # how the default model extracted before the DoG detector (D2 maxima, full 45° canvas); its
 # four sets (2 heads × upright, 45°) detect separately: 2048 keypoints each, 8192 per image
 D2_VIEWS = (("max_keypoints", 8192), ("detector", "d2"), ("view_crop", 1.0))
