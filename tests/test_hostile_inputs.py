@@ -461,14 +461,15 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(
 
 def test_missing_bundled_weights_are_an_error_not_sift(F, monkeypatch, capfd, tmp_path):
     """Without its weights file the default model must not turn into SIFT silently."""
-    spec = registry.REGISTRY["rord-ce"]
+    name = registry.DEFAULT_MODEL
+    spec = registry.REGISTRY[name]
     monkeypatch.setitem(
-        registry.REGISTRY, "rord-ce", dataclasses.replace(spec, file=tmp_path / "gone.safetensors")
+        registry.REGISTRY, name, dataclasses.replace(spec, file=tmp_path / "gone.safetensors")
     )
     rc, out, err = run_case(["match", F["good.png"], F["good.png"]], capfd)
     assert rc == 2 and len(err.strip().splitlines()) == 1
-    assert "bundled weights of model 'rord-ce' are missing" in err and "reinstall" in err
-    row = next(r for r in registry.list_models() if r["name"] == "rord-ce")
+    assert f"bundled weights of model '{name}' are missing" in err and "reinstall" in err
+    row = next(r for r in registry.list_models() if r["name"] == name)
     assert row["weights"].startswith("MISSING")
 
 

@@ -13,6 +13,7 @@ import pytest
 
 from rord.cli import main
 from rord.extractors import load_model
+from rord.extractors.registry import DEFAULT_MODEL, model_ensemble
 from rord.io.features import load_heads, load_npz, load_points, save_npz
 from rord.io.h5store import FeatureStore, read_matches
 from rord.io.images import read_image
@@ -30,13 +31,16 @@ def distinct(xy: np.ndarray) -> int:
 
 @pytest.fixture(scope="module")
 def default_model():
-    return load_model("rord-ce")
+    return load_model(DEFAULT_MODEL)
 
 
 def test_point_set_round_trip_and_match_indices(default_model):
     f = default_model.extract(read_image(FRAMES[0]))
     g = default_model.extract(read_image(FRAMES[1]))
-    assert list(f) == ["vanilla", "rord", "vanilla@45", "rord@45"]
+    assert list(f) == [
+        "vanilla", "rord", "vanilla@45", "rord@45",
+        "vanilla@s2", "rord@s2", "vanilla@45s2", "rord@45s2",
+    ]  # fmt: skip
     ps, pg = PointSet.from_heads(f), PointSet.from_heads(g)
     assert len(ps) == len(f["vanilla"]) == distinct(ps.keypoints[:, :2])  # the DoG points, once
     assert sum(len(v) for v in f.values()) > 3 * len(ps)
@@ -155,7 +159,8 @@ def test_default_model_store_indexes_one_keypoint_set(tmp_path, default_model):
     n0 = len(fa["vanilla"])
     assert got["n0"] == got["distinct0"] == got["m0"] == n0  # one row per distinct point
     assert got["d0"] == [128, n0] and got["s0"] == [n0]
-    pm = point_matches(match_heads(fa, fb), PointSet.from_heads(fa), PointSet.from_heads(fb))
+    m = match_heads(fa, fb, model_ensemble(DEFAULT_MODEL))  # the default model's own rule
+    pm = point_matches(m, PointSet.from_heads(fa), PointSet.from_heads(fb))
     order = np.argsort(pm.idx0)
     np.testing.assert_allclose(got["pts0"], pm.pts0[order], atol=1e-3)
     np.testing.assert_allclose(got["pts1"], pm.pts1[order], atol=1e-3)

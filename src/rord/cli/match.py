@@ -23,6 +23,7 @@ from rord.cli.common import (
 from rord.cli.extract import check_h5, extract_store, report_failures
 from rord.conf import atomic_write_json
 from rord.errors import RordError
+from rord.extractors.registry import DEFAULT_MODEL
 from rord.io.camera import check_depth_shape, read_camera, read_depth
 from rord.io.h5store import FeatureStore
 from rord.io.homography import load_homography
@@ -220,7 +221,7 @@ def match_upright_pair(args: argparse.Namespace) -> int:
 def upright_frontend(args: argparse.Namespace) -> UprightFrontEnd:
     """The front-end the --upright-matcher flags describe (matcher, estimator, fallback)."""
     est_conf: dict = {"device": args.device}
-    if args.model != "rord-ce":
+    if args.model != DEFAULT_MODEL:
         est_conf["model"] = args.model
     if args.min_confidence is not None:
         est_conf["min_confidence"] = args.min_confidence

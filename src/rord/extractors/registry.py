@@ -34,7 +34,7 @@ WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
 BUNDLED_WEIGHTS = WEIGHTS_DIR / "rord_default.safetensors"
 # the paper-faithful compact model: plain CNN, vanilla head + RoRD head on a frozen backbone
 COMPACT_WEIGHTS = WEIGHTS_DIR / "rord_compact.safetensors"
-DEFAULT_MODEL = "rord-ce"
+DEFAULT_MODEL = "rord-ce-union"
 
 
 @dataclass(frozen=True)
