@@ -21,7 +21,7 @@ import torch
 
 from rord.extractors.detection import dog_keypoints
 from rord.extractors.registry import BUNDLED_WEIGHTS, load_model
-from rord.extractors.views import RotatedViews
+from rord.extractors.scale_views import ScaleViews
 from rord.geometry.homography import warp_points
 from rord.io.images import read_image
 
@@ -65,10 +65,13 @@ def round_robin(rows: list[tuple[str, object]], imgs: list[np.ndarray], rounds: 
     return {n: (1000 * float(np.median(times[n])), int(np.median(counts[n]))) for n in times}
 
 
-def profile_default(ex: RotatedViews, imgs: list[np.ndarray], rounds: int) -> dict[str, float]:
-    """Median ms of each stage of the default model (DoG keypoints described by both heads,
-    upright and on a 45°-turned copy): the stages ``RotatedViews.extract`` runs, timed apart."""
-    base = ex.base
+def profile_default(ex, imgs: list[np.ndarray], rounds: int) -> dict[str, float]:
+    """Median ms of each stage of a DoG model (``RotatedViews``, optionally inside ``ScaleViews``):
+    DoG keypoints described by both heads upright, on a 45°-turned copy, and (scale views) on the
+    half-size copy upright and turned — the stages the extractors run, timed apart."""
+    scales = ex if isinstance(ex, ScaleViews) else None
+    views = scales.inner if scales else ex
+    base = views.base
     stages: dict[str, list[float]] = {}
 
     def timed(name: str, fn, *a):
@@ -76,6 +79,15 @@ def profile_default(ex: RotatedViews, imgs: list[np.ndarray], rounds: int) -> di
         out = fn(*a)
         stages.setdefault(name, []).append(time.perf_counter() - t)
         return out
+
+    def turned_view(rgb, xy, a, border, label):
+        h, w = rgb.shape[:2]
+        H, (nw, nh) = views._view(a, w, h)
+        turned = timed(f"{label} turn {a:.0f}° (warp)", cv2.warpPerspective, rgb, H, (nw, nh))
+        pts = warp_points(H, xy)
+        ok = (pts[:, 0] >= border) & (pts[:, 0] <= nw - 1 - border)
+        ok &= (pts[:, 1] >= border) & (pts[:, 1] <= nh - 1 - border)
+        timed(f"{label} describe {a:.0f}° view", base.describe, turned, pts[ok])
 
     for _ in range(rounds):
         for img in imgs:
@@ -86,29 +98,21 @@ def profile_default(ex: RotatedViews, imgs: list[np.ndarray], rounds: int) -> di
             x = timed("network input", base._input, rgb)
             timed("backbone, upright", base._run, base.net.backbone, x)
             timed("describe upright (backbone + heads at points)", base.describe, rgb, xy)
-            for a in ex.angles:
+            for a in views.angles:
+                turned_view(rgb, xy, a, views.border, "")
+            for k in scales.factors if scales else []:
                 h, w = rgb.shape[:2]
-                H, (nw, nh) = ex._view(a, w, h)
-                turned = timed(
-                    f"turn {a:.0f}° (warp)",
-                    cv2.warpPerspective,
-                    rgb,
-                    H,
-                    (nw, nh),
-                    None,
-                    cv2.INTER_LINEAR,
-                )
-                pts = warp_points(H, xy)
-                b = ex.border
-                ok = (pts[:, 0] >= b) & (pts[:, 0] <= nw - 1 - b)
-                ok &= (pts[:, 1] >= b) & (pts[:, 1] <= nh - 1 - b)
-                pts = pts[ok]
-                timed(f"describe {a:.0f}° view", base.describe, turned, pts)
+                sw, sh = round(w / k), round(h / k)
+                small = timed(f"s{k:g}: resize", cv2.resize, rgb, (sw, sh), None, 0, 0, 3)
+                xy_s = (xy + 0.5) * np.array([sw / w, sh / h], np.float32) - 0.5
+                timed(f"s{k:g}: describe upright", base.describe, small, xy_s)
+                for a in scales.turns:
+                    turned_view(small, xy_s, a, 2.0, f"s{k:g}:")
             stages.setdefault("total (these stages)", []).append(time.perf_counter() - t0)
-    out = {k: 1000 * float(np.median(v)) for k, v in stages.items()}
+    out = {k.strip(): 1000 * float(np.median(v)) for k, v in stages.items()}
     # the upright describe includes a backbone pass: the heads at points are the difference
     up = out["describe upright (backbone + heads at points)"]
-    out["  of which heads at ~2k points"] = up - out["backbone, upright"]
+    out["of which heads at the points"] = up - out["backbone, upright"]
     return out
 
 
@@ -125,7 +129,7 @@ def main() -> None:
     imgs = photos(args.photos)
     cv2.setNumThreads(1)  # OpenCV's own pool is measured through torch's count below
     models = args.models or (
-        ["rord-ce", "rord-ce-d2", "rord", "vanilla"] if BUNDLED_WEIGHTS.is_file() else []
+        ["rord-ce-union", "rord-ce", "rord-ce-d2", "vanilla"] if BUNDLED_WEIGHTS.is_file() else []
     )
     for th in args.threads:
         torch.set_num_threads(th)
@@ -139,10 +143,11 @@ def main() -> None:
         print("|---|---|---|---|")
         for name, (ms, n) in res.items():
             print(f"| {name} | {ms:.1f} | {ms / sift_ms:.2f} | {n} |", flush=True)
-        if args.profile and "rord-ce" in models:
-            ex = dict(rows)["rord-ce"]
-            prof = profile_default(ex, imgs, args.rounds)
-            print(f"\nrord-ce by stage, {th} thread(s) (median ms)\n")
+        for name in (
+            [m for m in models if m in ("rord-ce", "rord-ce-union")] if args.profile else []
+        ):
+            prof = profile_default(dict(rows)[name], imgs, args.rounds)
+            print(f"\n{name} by stage, {th} thread(s) (median ms)\n")
             print("| stage | ms |")
             print("|---|---|")
             for k, v in prof.items():
