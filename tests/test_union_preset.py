@@ -98,3 +98,18 @@ def test_store_matching_gives_the_two_image_matches(tmp_path, capsys, pair):
         ex(rord.read_image(a)), ex(rord.read_image(b))
     )
     assert res["num_matches"] >= len(two)  # before the one-match-per-keypoint step
+
+
+def test_an_extractor_object_matches_with_its_models_rule():
+    """match_images(load_model(NAME)) uses NAME's ensemble rule, as match_images(NAME) does."""
+    from rord.extractors.registry import load_model as load
+    from rord.io.images import read_image
+    from rord.pipelines.pair import match_images
+
+    a, b = read_image(FRAMES[0]), read_image(FRAMES[2])
+    by_name = match_images(a, b, PRESET, geometry="none")["matches"]
+    by_object = match_images(a, b, load(PRESET), geometry="none")["matches"]
+    assert by_object.info["ensemble_rule"] == by_name.info["ensemble_rule"] == "union-heads"
+    np.testing.assert_array_equal(by_object.idx0, by_name.idx0)
+    plain = match_images(a, b, load("rord-ce"), geometry="none")["matches"]
+    assert plain.info["ensemble_rule"] == "consensus"

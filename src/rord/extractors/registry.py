@@ -223,11 +223,13 @@ REGISTRY: dict[str, ModelSpec] = {s.name: s for s in _SPECS}
 PEERS: dict[str, ModelSpec] = {n: s for n, s in REGISTRY.items() if s.source == "peer"}
 
 
-def model_ensemble(name: str | None, conf: dict | None = None) -> dict:
-    """Ensemble options for model ``name``: the user's, with a rule left at 'auto' (or unset)
-    replaced by the model's own (``ModelSpec.ensemble``) — e.g. 'rord-ce-union' matches with
-    the union rule, per-head pooling and the locality vote."""
+def model_ensemble(name: str | Any, conf: dict | None = None) -> dict:
+    """Ensemble options for model ``name`` (or an extractor ``load_model`` built): the user's,
+    with a rule left at 'auto' (or unset) replaced by the model's own (``ModelSpec.ensemble``) —
+    e.g. 'rord-ce-union' matches with the union rule, per-head pooling and the locality vote."""
     conf = dict(conf or {})
+    if name is not None and not isinstance(name, str):
+        name = getattr(name, "model_name", None)
     spec = REGISTRY.get(name) if isinstance(name, str) else None
     if spec is None or not spec.ensemble or conf.get("rule", "auto") != "auto":
         return conf
@@ -326,7 +328,18 @@ def check_bundled(spec: ModelSpec) -> Path:
 def load_model(
     name: str = DEFAULT_MODEL, weights: list[str] | None = None, conf: dict | None = None
 ) -> Any:
-    """Build the extractor for a registered model name (see ``rord models``)."""
+    """Build the extractor for a registered model name (see ``rord models``); it carries the
+    name (``model_name``), so matching an extractor object uses the model's own ensemble rule
+    (``model_ensemble``) as matching the name does."""
+    ex = _build_model(name, weights, conf)
+    try:
+        ex.model_name = name
+    except AttributeError:  # an object that takes no attributes: matched with the plain rule
+        pass
+    return ex
+
+
+def _build_model(name: str, weights: list[str] | None, conf: dict | None) -> Any:
     spec = get_spec(name)
     weights = list(weights or [])
     if spec.source == "peer":

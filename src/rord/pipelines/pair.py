@@ -47,8 +47,8 @@ def match_images(
     f1 = extractor.extract(img1)
     t2 = time.perf_counter()
     p0, p1 = PointSet.from_heads(f0), PointSet.from_heads(f1)
-    if isinstance(model, str):  # a rule left at 'auto' becomes the model's own
-        ensemble_conf = model_ensemble(model, ensemble_conf)
+    # a rule left at 'auto' becomes the model's own (a name, or an extractor load_model built)
+    ensemble_conf = model_ensemble(model, ensemble_conf)
     m = point_matches(match_heads(f0, f1, ensemble_conf), p0, p1)
     t3 = time.perf_counter()
     m = verify(m, {"geometry": geometry, "threshold": threshold})
