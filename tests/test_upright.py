@@ -350,3 +350,18 @@ def test_store_mode_records_a_failed_pair_and_goes_on(tmp_path, photo, capsys):
     cv2.imwrite(str(imgs / "broken.png"), b90[:, :, ::-1])
     assert main([*argv, "--retry-failed"]) == 0
     assert read_upright_match(out, "a.png", "broken.png")["num_inliers"] > 100
+
+
+def test_benchmark_specs_for_the_front_end(photo):
+    """'upright:NAME' and 'quarter-turns:NAME' are method names of the benchmarks."""
+    from rord.pipelines.upright import load_matcher
+
+    img1, H = turned_pair(photo, 180.0)
+    fe = load_matcher("upright:sift")
+    assert isinstance(fe, UprightFrontEnd) and fe.name == "upright:sift"
+    m = fe.match(photo, img1)
+    assert m.info["path"] == "estimate" and abs(wrap_deg(m.info["rotation_deg"] - 180)) < 3
+    assert correct_fraction(m, H) > 0.8
+    qt = load_matcher("quarter-turns:sift")
+    assert qt.name == "quarter-turns:sift" and qt.match(photo, img1).info["path"] == "quarter-turns"
+    assert load_matcher("sift").name == "sift"

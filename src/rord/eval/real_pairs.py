@@ -31,8 +31,8 @@ from rord.eval.hpatches import load_dataset
 from rord.io.features import load_heads, save_npz
 from rord.io.images import image_header, read_image
 from rord.io.pairs import read_pairs
-from rord.pipelines.matchers import load_pair_matcher
 from rord.pipelines.store import describe_extractor
+from rord.pipelines.upright import load_matcher
 from rord.types import Features
 
 
@@ -488,7 +488,7 @@ def add_arguments(ap, shared: Path | None = None) -> None:
         nargs="+",
         default=DEFAULT_METHODS,
         help="pair-matcher specs (rord.pipelines.matchers: a model, NAME:RULE,options, "
-        "aliked+lightglue, guided:SPEC)",
+        "aliked+lightglue, guided:SPEC; rord.pipelines.upright: upright:NAME, quarter-turns:NAME)",
     )
     ap.add_argument(
         "--pose-set", action="append", default=None, help="folder with pairs_with_gt.txt"
@@ -574,7 +574,7 @@ def main(args) -> list[dict]:
         )
     estimator = {k: {"backend": backend} for k in ("pose", "homography", "fundamental")}
     # build every matcher first: a typo in the last name fails before hours of work
-    matchers = [load_pair_matcher(name, dict(conf)) for name in args.methods]
+    matchers = [load_matcher(name, dict(conf)) for name in args.methods]
     results = []
     for matcher in matchers:
         results.append(run_matcher(matcher, tasks, cache, estimator))

@@ -588,6 +588,18 @@ def load_upright_matcher(spec: str, conf: dict | None = None) -> Any:
 SHARED_FLAGS = ("device", "max_keypoints", "max_edge", "multiscale")
 
 
+def load_matcher(spec: str, conf: dict | None = None) -> Any:
+    """Any pair-matcher spec of ``load_pair_matcher``, plus ``upright:NAME`` (the upright
+    matcher NAME behind the rotation front-end) and ``quarter-turns:NAME`` (NAME on the 4
+    quarter turns of image 1, the brute-force reference): the benchmarks' method names."""
+    for prefix, wrap in (("upright:", UprightFrontEnd), ("quarter-turns:", QuarterTurns)):
+        if spec.startswith(prefix):
+            front = wrap(load_upright_matcher(spec.removeprefix(prefix), conf))
+            front.name = spec
+            return front
+    return load_pair_matcher(spec, conf)
+
+
 # -- API and command line -------------------------------------------------------------------------
 _FRONTENDS: dict[tuple, UprightFrontEnd] = {}
 
