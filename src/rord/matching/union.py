@@ -31,6 +31,7 @@ UNION_CONF = {
     "vote_ratio": 0.95,  # ratio used when voting for each head's view pairing and 90° shift
     "vote_keypoints": None,  # vote on the top-k keypoints only (None: all)
     "vote_recheck": 3,  # with vote_keypoints: the best few candidates counted again on all points
+    "vote_enough": None,  # the upright pairing wins at once with this many votes (None: off)
     "vote": "locality",  # 'count': most mutual matches; 'locality': most that move together
     "vote_head": None,  # None: each head votes for its own pairing; a head name: that head's vote
     # sets the pairing of every head (half the voting cost with two heads)
@@ -57,13 +58,16 @@ def _best_pairing(
     vote_keypoints: int | None,
     vote: str = "locality",
     recheck: int = 3,
+    enough: int | None = None,
 ) -> tuple[str, str, int]:
     """(set in image 0, set in image 1, 90° shift) that wins the vote, counted on each set's
     ``vote_keypoints`` best-scored keypoints (None: all; else the ``recheck`` best candidates are
     counted again on all keypoints). ``vote='count'``: most ratio-tested
     mutual matches; ``'locality'``: most such matches whose neighbours agree
     (``rord.matching.locality.locality_scores`` ≥ 2 of 8) — random matches on repeated texture
-    (Oxford bark) outnumber the true ones, but they do not move together."""
+    (Oxford bark) outnumber the true ones, but they do not move together. ``enough``: the
+    upright pairing without a shift is counted first, and wins at once with that many votes
+    (most pairs of a sequence or a photo collection are upright: one product instead of 28)."""
 
     def score(a: Features, b: Features, k: int, group: int) -> int:
         d1 = cyclic_shift(b.descriptors, k, group) if k else b.descriptors
@@ -72,6 +76,10 @@ def _best_pairing(
             return int(np.sum(locality_scores(a.xy[i0], b.xy[i1], 8) >= 2))
         return len(i0)
 
+    if enough is not None and vote_keypoints is None:
+        first = score(f0[h], f1[h], 0, 1)
+        if first >= enough:
+            return h, h, 0
     scored = []  # (score, order, n0, n1, k, group)
     for n0, n1 in view_pairs(h, f0, f1):
         a, b = f0[n0].top_k(vote_keypoints), f1[n1].top_k(vote_keypoints)
@@ -134,6 +142,7 @@ def head_pairings(
             conf["vote_keypoints"],
             conf["vote"],
             conf["vote_recheck"],
+            conf["vote_enough"],
         )
         pairings[h] = (n0, n1, k)
     if voter is not None:  # one vote for the pair: the same view pairing and shift for every head
