@@ -118,7 +118,8 @@ def test_subsample_vote_with_recheck_picks_the_full_votes_pairing():
     img = np.ascontiguousarray(data.astronaut())
     H, size = rotation_homography(200.0, 512, 512)
     turned = cv2.warpPerspective(img, H, size)
-    full = load_pair_matcher("rord-ce-union", {"device": "cpu", "max_keypoints": 1024})
+    spec = "rord-ce-union,vote_enough=null"  # the full vote on every candidate
+    full = load_pair_matcher(spec, {"device": "cpu", "max_keypoints": 1024})
     f0, f1 = full.extract(img), full.extract(turned)
     ref = full.match_features(f0, f1)
     fast = load_pair_matcher("rord-ce-union,vote_keypoints=128,vote_head=rord", {"device": "cpu"})
@@ -129,3 +130,25 @@ def test_subsample_vote_with_recheck_picks_the_full_votes_pairing():
     err = np.linalg.norm(warp_points(H, res.pts0) - res.pts1, axis=1)
     assert len(res) > 100 and np.mean(err <= 3) > 0.8
     assert abs(len(res) - len(ref)) <= 0.1 * len(ref)  # vote_head: both heads at one pairing
+
+
+def test_plain_pairing_decides_clear_pairs_as_the_full_vote():
+    """vote_enough: the plain pairing's 4 shifts alone decide a clear pair (1 product per shift
+    instead of 28); its shift and matches equal the full vote's, and a pair that needs a view
+    (a 45° turn) still gets the full vote."""
+    import cv2
+    from skimage import data
+
+    from rord.geometry.homography import rotation_homography
+
+    img = np.ascontiguousarray(data.astronaut())
+    m_full = load_pair_matcher("rord-ce-union,vote_enough=null", {"device": "cpu"})
+    m_fast = load_pair_matcher("rord-ce-union,vote_enough=100", {"device": "cpu"})
+    f0 = m_full.extract(img)
+    for angle in (180.0, 45.0):
+        H, size = rotation_homography(angle, 512, 512)
+        f1 = m_full.extract(cv2.warpPerspective(img, H, size))
+        ref, res = m_full.match_features(f0, f1), m_fast.match_features(f0, f1)
+        assert res.info["orientation_step_deg"] == ref.info["orientation_step_deg"], angle
+        np.testing.assert_array_equal(res.idx0, ref.idx0)
+        assert len(res) > 100

@@ -24,7 +24,10 @@ FRAMES = sorted(FREIBURG.glob("*.png"))
 GRAFFITI = FREIBURG.parent / "hpatches" / "v_graffiti"
 SETS = ["vanilla", "rord", "vanilla@45", "rord@45", "vanilla@s2", "rord@s2"]
 SETS += ["vanilla@45s2", "rord@45s2"]
-UNION = {"rule": "union", "union": {"mode": "heads", "vote": "locality", "vote_head": "rord"}}
+UNION = {
+    "rule": "union",
+    "union": {"mode": "heads", "vote": "locality", "vote_head": "rord", "vote_enough": 100},
+}
 
 
 def test_preset_configuration():
@@ -44,7 +47,13 @@ def test_preset_configuration():
     m = load_pair_matcher(f"{PRESET},ratio=0.9,vote=count")
     assert m.match_conf == {
         "rule": "union",
-        "union": {"mode": "heads", "vote": "count", "vote_head": "rord", "ratio": 0.9},
+        "union": {
+            "mode": "heads",
+            "vote": "count",
+            "vote_head": "rord",
+            "vote_enough": 100,
+            "ratio": 0.9,
+        },
     }
     assert rord.Matcher(model=PRESET).ensemble["rule"] == "union"
     assert rord.Matcher(model=PRESET).ensemble["union"]["mode"] == "heads"

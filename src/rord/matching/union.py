@@ -31,7 +31,9 @@ UNION_CONF = {
     "vote_ratio": 0.95,  # ratio used when voting for each head's view pairing and 90° shift
     "vote_keypoints": None,  # vote on the top-k keypoints only (None: all)
     "vote_recheck": 3,  # with vote_keypoints: the best few candidates counted again on all points
-    "vote_enough": None,  # the upright pairing wins at once with this many votes (None: off)
+    # the plain pairing (no view) at its best 90° shift wins at once with this many votes
+    # (None: off; counted by vote_head, else the first head)
+    "vote_enough": None,
     "vote": "locality",  # 'count': most mutual matches; 'locality': most that move together
     "vote_head": None,  # None: each head votes for its own pairing; a head name: that head's vote
     # sets the pairing of every head (half the voting cost with two heads)
@@ -58,28 +60,17 @@ def _best_pairing(
     vote_keypoints: int | None,
     vote: str = "locality",
     recheck: int = 3,
-    enough: int | None = None,
 ) -> tuple[str, str, int]:
     """(set in image 0, set in image 1, 90° shift) that wins the vote, counted on each set's
     ``vote_keypoints`` best-scored keypoints (None: all; else the ``recheck`` best candidates are
     counted again on all keypoints). ``vote='count'``: most ratio-tested
     mutual matches; ``'locality'``: most such matches whose neighbours agree
     (``rord.matching.locality.locality_scores`` ≥ 2 of 8) — random matches on repeated texture
-    (Oxford bark) outnumber the true ones, but they do not move together. ``enough``: the
-    upright pairing without a shift is counted first, and wins at once with that many votes
-    (most pairs of a sequence or a photo collection are upright: one product instead of 28)."""
+    (Oxford bark) outnumber the true ones, but they do not move together."""
 
     def score(a: Features, b: Features, k: int, group: int) -> int:
-        d1 = cyclic_shift(b.descriptors, k, group) if k else b.descriptors
-        i0, i1, _ = mutual_nn(a.descriptors, d1, ratio, max_distance)
-        if vote == "locality":
-            return int(np.sum(locality_scores(a.xy[i0], b.xy[i1], 8) >= 2))
-        return len(i0)
+        return _vote_score(a, b, k, group, ratio, max_distance, vote)
 
-    if enough is not None and vote_keypoints is None:
-        first = score(f0[h], f1[h], 0, 1)
-        if first >= enough:
-            return h, h, 0
     scored = []  # (score, order, n0, n1, k, group)
     for n0, n1 in view_pairs(h, f0, f1):
         a, b = f0[n0].top_k(vote_keypoints), f1[n1].top_k(vote_keypoints)
@@ -98,6 +89,28 @@ def _best_pairing(
         )
     _, _, n0, n1, k, _ = scored[0]
     return n0, n1, k
+
+
+def _vote_score(a: Features, b: Features, k: int, group: int, ratio, max_distance, vote) -> int:
+    d1 = cyclic_shift(b.descriptors, k, group) if k else b.descriptors
+    i0, i1, _ = mutual_nn(a.descriptors, d1, ratio, max_distance)
+    if vote == "locality":
+        return int(np.sum(locality_scores(a.xy[i0], b.xy[i1], 8) >= 2))
+    return len(i0)
+
+
+def _plain_pairing(f0: dict, f1: dict, h: str, conf: dict) -> int | None:
+    """The 90° shift of head ``h``'s plain pairing (no 45° or half-size view) when its best shift
+    has ``vote_enough`` votes, else None. Most pairs of a sequence or a photo collection need no
+    view: 4 products (one per shift) decide them instead of 28; the others get the full vote."""
+    if conf["vote_enough"] is None or conf["vote_keypoints"] is not None:
+        return None
+    a, b = f0[h], f1[h]
+    group = a.group if a.group > 1 and a.group == b.group else 1
+    args = (conf["vote_ratio"], conf["max_distance"], conf["vote"])
+    scores = [_vote_score(a, b, k, group, *args) for k in range(group)]
+    k = int(np.argmax(scores))
+    return k if scores[k] >= conf["vote_enough"] else None
 
 
 def _mutual_on_candidates(i0: np.ndarray, i1: np.ndarray, sim: np.ndarray) -> np.ndarray:
@@ -130,7 +143,13 @@ def head_pairings(
     voter = conf["vote_head"]
     if voter is not None and voter not in heads:
         voter = None  # a model without that head: every head votes
-    for h in heads:
+    shift = _plain_pairing(f0, f1, voter or heads[0], conf) if heads else None
+    if shift is not None:  # the plain pairing suffices: every head there, at that shift
+        heads_to_vote, voter = [], None
+        pairings = {h: (h, h, shift) for h in heads}
+    else:
+        heads_to_vote = heads
+    for h in heads_to_vote:
         if voter is not None and h != voter:
             continue
         n0, n1, k = _best_pairing(
@@ -142,7 +161,6 @@ def head_pairings(
             conf["vote_keypoints"],
             conf["vote"],
             conf["vote_recheck"],
-            conf["vote_enough"],
         )
         pairings[h] = (n0, n1, k)
     if voter is not None:  # one vote for the pair: the same view pairing and shift for every head
