@@ -158,3 +158,17 @@ def test_bad_inputs_are_one_line_errors(fresh_cache):
         rord.Matcher()({"descriptors": np.zeros((3, 8))}, {"descriptors": np.zeros((3, 8))})
     with pytest.raises(RordError):
         rord.Extractor(extractor.model, max_keypoints=10)
+
+
+def test_matcher_takes_the_rule_of_the_model_the_features_name(fresh_cache, pair):
+    """Extractor() + Matcher() give the default model's matches (its union rule), and
+    Extractor("rord-ce") + Matcher() rord-ce's (consensus), as match_images does."""
+    img0, img1 = pair
+    for name in (rord.DEFAULT_MODEL, "rord-ce"):
+        ex = rord.Extractor(name)
+        f0, f1 = ex(img0), ex(img1)
+        assert f0["model"] == name
+        out = rord.Matcher(geometry="none")(f0, f1)
+        m = rord.match_images(img0, img1, model=name, geometry="none")["matches"]
+        assert out["num_matches"] == len(m) > 100
+        np.testing.assert_array_equal(out["pts0"], m.pts0)

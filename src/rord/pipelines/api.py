@@ -30,6 +30,7 @@ import torch
 from rord.errors import RordError
 from rord.extractors.registry import (
     DEFAULT_MODEL,
+    REGISTRY,
     extraction_conf,
     get_spec,
     load_model,
@@ -296,6 +297,10 @@ class Extractor:
     def __call__(self, image: Any) -> dict | list[dict]:
         images, batched, device = _image_to_numpy(image)
         outs = [features_to_dict(self.features(img)) for img in images]
+        model = self.name if isinstance(self.name, str) and self.name in REGISTRY else None
+        model = getattr(self.model, "model_name", None) or model
+        for o in outs:  # the Matcher applies this model's own ensemble rule
+            o["model"] = model
         if device is not None:
             outs = [_to_tensors(o, device) for o in outs]
         return outs if batched else outs[0]
@@ -309,7 +314,8 @@ class Matcher:
     per head, the correspondence ensemble (``ensemble``: ``ENSEMBLE_CONF`` options), then
     verification (``geometry``: homography, fundamental or none; ``threshold`` in px).
     ``model``: the registry name the features come from, when it has its own ensemble rule
-    (``Matcher(model="rord-ce-union")`` matches with the union rule, as ``rord match`` does)."""
+    (``Matcher(model="rord-ce-union")`` matches with the union rule, as ``rord match`` does);
+    left out, the ``model`` that ``Extractor``'s features name decides."""
 
     def __init__(
         self,
@@ -325,13 +331,17 @@ class Matcher:
         self.geometry = geometry
         self.threshold = float(threshold)
         self.model = model
+        self._user_ensemble = ensemble
         self.ensemble = ensemble_conf(model_ensemble(model, ensemble))
 
     def __call__(self, feats0: dict, feats1: dict) -> dict:
         device = _device_of(feats0)
+        ensemble = self.ensemble
+        if self.model is None and isinstance(feats0.get("model"), str):  # Extractor's features
+            ensemble = ensemble_conf(model_ensemble(feats0["model"], self._user_ensemble))
         f0, index0, n0 = dict_to_features(feats0)
         f1, index1, n1 = dict_to_features(feats1)
-        m = match_heads(f0, f1, self.ensemble)
+        m = match_heads(f0, f1, ensemble)
         raw = len(m)
         m = verify(m, {"geometry": self.geometry, "threshold": self.threshold})
         keep = m.inliers if self.geometry != "none" else np.ones(len(m), bool)
