@@ -24,10 +24,7 @@ FRAMES = sorted(FREIBURG.glob("*.png"))
 GRAFFITI = FREIBURG.parent / "hpatches" / "v_graffiti"
 SETS = ["vanilla", "rord", "vanilla@45", "rord@45", "vanilla@s2", "rord@s2"]
 SETS += ["vanilla@45s2", "rord@45s2"]
-UNION = {
-    "rule": "union",
-    "union": {"mode": "heads", "vote": "locality", "vote_head": "rord", "vote_enough": 100},
-}
+UNION = {"rule": "union", "union": {"mode": "heads", "vote": "locality", "vote_head": "rord"}}
 
 
 def test_preset_configuration():
@@ -51,7 +48,6 @@ def test_preset_configuration():
             "mode": "heads",
             "vote": "count",
             "vote_head": "rord",
-            "vote_enough": 100,
             "ratio": 0.9,
         },
     }

@@ -84,13 +84,12 @@ DOG = (*BUNDLED, ("detector", "dog"), ("view_crop", 0.8))
 # (a zoom of about 2× between the images becomes a pair the network sees at one scale)
 DOG_SCALES = (*DOG, ("scale_views", [2]), ("scale_views_turned", True))
 # rord-ce-union's ensemble: union rule, per-head pooling, locality vote cast by the rord head for
-# both (one view pairing and 90° shift per pair), first on the plain pairing alone (4 shifts), which
-# decides when its best shift has 100 votes (most pairs; the rest get the 28-candidate vote). Same
-# strecha / Oxford / PhotoTourism results as a vote per head on every candidate, at 1/4–1/10 of the
-# matching time (benchmarks/real_pairs.py)
+# both (one view pairing and 90° shift per pair: 4.5× less matching time than a vote per head, for
+# strecha AUC@10 0.946 vs 0.947 upright and 0.942 vs 0.951 turned 180°, benchmarks/real_pairs.py).
+# Not vote_enough: 3× faster matching and the same real-pairs results, but rotated MMA@3 0.86 → 0.78
 UNION_HEADS = (
     ("rule", "union"),
-    ("union", {"mode": "heads", "vote": "locality", "vote_head": "rord", "vote_enough": 100}),
+    ("union", {"mode": "heads", "vote": "locality", "vote_head": "rord"}),
 )
 # how the default model extracted before the DoG detector (D2 maxima, full 45° canvas); its
 # four sets (2 heads × upright, 45°) detect separately: 2048 keypoints each, 8192 per image
