@@ -6,7 +6,13 @@ import pytest
 
 from rord.cli import main
 from rord.extractors.dense import DenseExtractor
-from rord.extractors.registry import BUNDLED_WEIGHTS, DEFAULT_MODEL, load_model
+from rord.extractors.registry import (
+    BUNDLED_WEIGHTS,
+    DEFAULT_MODEL,
+    SFM_WEIGHTS,
+    get_spec,
+    load_model,
+)
 from rord.extractors.scale_views import ScaleViews
 from rord.extractors.views import RotatedViews
 from rord.geometry.homography import corner_error
@@ -16,7 +22,9 @@ from .test_cli import rotated_pair
 
 def test_default_model_is_the_trained_network():
     assert BUNDLED_WEIGHTS.is_file(), "the package must ship its trained model"
-    assert DEFAULT_MODEL == "rord-ce-union"
+    assert SFM_WEIGHTS.is_file(), "the package must ship the SfM-fine-tuned model"
+    assert get_spec(DEFAULT_MODEL).file == SFM_WEIGHTS
+    assert DEFAULT_MODEL == "rord-ce-union-sfm"
     ex = load_model(DEFAULT_MODEL, conf={"device": "cpu"})
     # the 90°-equivariant net, run on the image and on a 45° view of it, both also at half size
     assert isinstance(ex, ScaleViews) and isinstance(ex.inner, RotatedViews)
@@ -36,7 +44,7 @@ def test_default_model_recovers_rotations(real_photo, tmp_path, angle):
     out = tmp_path / "r.json"
     assert main(["match", str(a), str(b), "--json", str(out)]) == 0  # default model
     res = json.loads(out.read_text())
-    assert res["model"] == "rord-ce-union"
+    assert res["model"] == "rord-ce-union-sfm"
     err = corner_error(
         __import__("numpy").array(res["homography"]), H, real_photo.shape[1], real_photo.shape[0]
     )

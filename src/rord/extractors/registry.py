@@ -32,9 +32,11 @@ from rord.nets.weights import load_d2net_vgg, load_model_file
 WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
 # the default model (see README: which network it is and how it was trained)
 BUNDLED_WEIGHTS = WEIGHTS_DIR / "rord_default.safetensors"
+# the default network fine-tuned on real multi-view pairs (COLMAP tracks; training/train_sfm.sh)
+SFM_WEIGHTS = WEIGHTS_DIR / "rord_sfm.safetensors"
 # the paper-faithful compact model: plain CNN, vanilla head + RoRD head on a frozen backbone
 COMPACT_WEIGHTS = WEIGHTS_DIR / "rord_compact.safetensors"
-DEFAULT_MODEL = "rord-ce-union"
+DEFAULT_MODEL = "rord-ce-union-sfm"
 
 
 @dataclass(frozen=True)
@@ -129,6 +131,25 @@ _SPECS = [
         BUNDLED_WEIGHTS,
         DOG_SCALES,
         ensemble=UNION_HEADS,
+    ),
+    ModelSpec(
+        "rord-ce-union-sfm",
+        "rord-ce-union on the network fine-tuned on real multi-view pairs (COLMAP tracks of the "
+        "training pool, both heads and the last backbone block): the default",
+        "bundled",
+        ("vanilla", "rord"),
+        SFM_WEIGHTS,
+        DOG_SCALES,
+        ensemble=UNION_HEADS,
+    ),
+    ModelSpec(
+        "rord-ce-sfm",
+        "rord-ce (consensus rule, upright and 45° views) on the SfM-fine-tuned network: the most "
+        "precise raw matches on rotated pairs",
+        "bundled",
+        ("vanilla", "rord"),
+        SFM_WEIGHTS,
+        DOG,
     ),
     ModelSpec(
         "rord-ce-d2",
