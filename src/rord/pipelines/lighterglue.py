@@ -15,16 +15,12 @@ from __future__ import annotations
 
 import importlib
 import importlib.util
-import time
-
-import numpy as np
-import torch
 
 from rord.conf import merge_conf
 from rord.errors import RordError
 from rord.extractors.peers.base import no_downloads
 from rord.extractors.peers.xfeat import XFeatExtractor
-from rord.types import Features, Matches
+from rord.pipelines.matchers import GlueMatcher
 
 LIGHTERGLUE_CONF = {
     "device": "cpu",
@@ -44,7 +40,7 @@ def missing_requirement() -> str | None:
     return None
 
 
-class LighterGlueMatcher:
+class LighterGlueMatcher(GlueMatcher):
     """XFeat sparse keypoints + LighterGlue (name ``xfeat+lighterglue``)."""
 
     name = "xfeat+lighterglue"
@@ -73,47 +69,3 @@ class LighterGlueMatcher:
         self.net.conf.filter_threshold = float(self.conf["filter_threshold"])
         self.config = {"matcher": self.name, **ex_conf}
         self.timings: dict[str, float] = {}
-
-    def extract(self, img: np.ndarray) -> dict[str, Features]:
-        out = self.extractor.extract(img)
-        self.timings["extract"] = self.extractor.timings["extract"]
-        return out
-
-    def _side(self, f: Features) -> dict[str, torch.Tensor]:
-        w, h = f.image_size
-        return {
-            "keypoints": torch.from_numpy(np.ascontiguousarray(f.xy, np.float32))[None].to(
-                self.device
-            ),
-            "descriptors": torch.from_numpy(np.ascontiguousarray(f.descriptors, np.float32))[
-                None
-            ].to(self.device),
-            "image_size": torch.tensor([[float(w), float(h)]], device=self.device),
-        }
-
-    def match_features(self, f0: dict[str, Features], f1: dict[str, Features]) -> Matches:
-        t0 = time.perf_counter()
-        a, b = next(iter(f0.values())), next(iter(f1.values()))
-        if len(a) == 0 or len(b) == 0:
-            m = Matches.empty()
-        else:
-            with torch.inference_mode():
-                out = self.net({"image0": self._side(a), "image1": self._side(b)})
-            ij = out["matches"][0].cpu().numpy().astype(np.int64).reshape(-1, 2)
-            scores = out["scores"][0].float().cpu().numpy().reshape(-1)
-            i0, i1 = ij[:, 0], ij[:, 1]
-            m = Matches(
-                a.xy[i0].copy(),
-                b.xy[i1].copy(),
-                i0,
-                i1,
-                (1.0 - scores).astype(np.float32),
-                np.zeros(len(i0), np.int64),
-            )
-            m.info["scores"] = scores.astype(np.float32)
-        m.info["matcher"] = self.name
-        self.timings["match"] = time.perf_counter() - t0
-        return m
-
-    def match(self, img0: np.ndarray, img1: np.ndarray) -> Matches:
-        return self.match_features(self.extract(img0), self.extract(img1))
