@@ -191,7 +191,7 @@ def match_union(
     shared = shared_keypoints(f0, heads) and shared_keypoints(f1, heads)
     off0, off1 = offsets(f0), offsets(f1)
     if shared and conf["mode"] == "max":
-        m = _union_max(f0, f1, heads, pairings, ratio, md, off0, off1)
+        m = union_max(f0, f1, heads, pairings, ratio, md, off0, off1)
     else:
         m = _union_heads(f0, f1, heads, pairings, ratio, md, shared, off0, off1)
     if conf["locality_k"]:
@@ -255,11 +255,17 @@ def mnn_on_similarity(
     return ids[keep], nn01[keep], dist[keep].astype(np.float32)
 
 
-def _union_max(f0, f1, heads, pairings, ratio, md, off0, off1) -> Matches:
+def union_max(
+    f0, f1, heads, pairings, ratio, md, off0, off1, excluded: np.ndarray | None = None
+) -> Matches:
+    """Mode 'max': MNN on the best similarity over heads (``excluded``: keypoint pairs, N0×N1
+    bool, that may not match — guided matching's epipolar band)."""
     base0, base1 = f0[heads[0]], f1[heads[0]]
     if len(base0) == 0 or len(base1) == 0:
         return Matches.empty()
     S, who = max_similarity(f0, f1, heads, pairings)
+    if excluded is not None:
+        S[excluded] = -2.0
     i0, i1, dist = mnn_on_similarity(S, ratio, md)
     return Matches(
         base0.xy[i0],

@@ -21,7 +21,7 @@ import numpy as np
 from rord.conf import merge_conf
 from rord.geometry.robust import estimate_fundamental
 from rord.matching.sets import offsets, shared_keypoints
-from rord.matching.union import head_pairings, max_similarity, mnn_on_similarity
+from rord.matching.union import head_pairings, union_max
 from rord.types import Features, Matches
 
 GUIDED_CONF = {
@@ -62,18 +62,9 @@ def guided_matches(
         first.info["guided"] = False
         return first
     base0, base1 = f0[heads[0]], f1[heads[0]]
-    S, who = max_similarity(f0, f1, heads, pairings)
-    S[epipolar_distances(F, base0.xy, base1.xy) > c["band"]] = -2.0
-    i0, i1, dist = mnn_on_similarity(S, c["ratio"], c["max_distance"])
+    outside = epipolar_distances(F, base0.xy, base1.xy) > c["band"]
     off0, off1 = offsets(f0), offsets(f1)
-    m = Matches(
-        base0.xy[i0],
-        base1.xy[i1],
-        i0 + off0[heads[0]],
-        i1 + off1[heads[0]],
-        dist,
-        who[i0, i1].astype(np.int64),
-    )
+    m = union_max(f0, f1, heads, pairings, c["ratio"], c["max_distance"], off0, off1, outside)
     m.info |= {
         "guided": True,
         "first_matches": len(first),
