@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import cv2
 import numpy as np
 
 from rord.errors import RordError
@@ -106,3 +107,32 @@ def random_homography(
     T0 = np.array([[1, 0, -cx], [0, 1, -cy], [0, 0, 1.0]])
     T1 = np.array([[1, 0, cx + tx], [0, 1, cy + ty], [0, 0, 1.0]])
     return T1 @ Hr @ Hsh @ Hp @ Hs @ T0
+
+
+def ransac_similarity(
+    src: np.ndarray,
+    dst: np.ndarray,
+    threshold: float,
+    max_iters: int,
+    confidence: float,
+    min_inliers: int = 2,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """Similarity (rotation, uniform scale, shift) src → dst by RANSAC with 10 refinement
+    iterations: (2×3 matrix, inlier mask), or None below 3 points or ``min_inliers`` inliers."""
+    if len(src) < 3:
+        return None
+    M, mask = cv2.estimateAffinePartial2D(
+        src,
+        dst,
+        method=cv2.RANSAC,
+        ransacReprojThreshold=threshold,
+        maxIters=max_iters,
+        confidence=confidence,
+        refineIters=10,
+    )
+    if M is None or mask is None:
+        return None
+    inliers = mask.ravel().astype(bool)
+    if inliers.sum() < min_inliers:
+        return None
+    return M, inliers

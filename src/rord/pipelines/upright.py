@@ -43,7 +43,7 @@ import numpy as np
 from rord.conf import merge_conf
 from rord.errors import RordError
 from rord.extractors.registry import REGISTRY, extraction_conf, load_model
-from rord.geometry.homography import rotation_homography, warp_points
+from rord.geometry.homography import ransac_similarity, rotation_homography, warp_points
 from rord.io.images import to_rgb_uint8
 from rord.matching import cyclic_shift, mutual_nn, verify
 from rord.pipelines.lighterglue import LighterGlueMatcher
@@ -300,23 +300,7 @@ def _joint(feats: dict, names: list[str]):
 
 
 def _fit_similarity(p0: np.ndarray, p1: np.ndarray, thr: float, iters: int):
-    if len(p0) < 3:
-        return None
-    M, mask = cv2.estimateAffinePartial2D(
-        p0.astype(np.float64),
-        p1.astype(np.float64),
-        method=cv2.RANSAC,
-        ransacReprojThreshold=thr,
-        maxIters=iters,
-        confidence=0.999,
-        refineIters=10,
-    )
-    if M is None or mask is None:
-        return None
-    inl = mask.ravel().astype(bool)
-    if inl.sum() < 2:
-        return None
-    return M, inl
+    return ransac_similarity(p0.astype(np.float64), p1.astype(np.float64), thr, iters, 0.999)
 
 
 _ESTIMATORS: dict[str, RotationEstimator] = {}

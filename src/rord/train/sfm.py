@@ -32,6 +32,7 @@ import cv2
 import numpy as np
 
 from rord.errors import RordError
+from rord.geometry.homography import ransac_similarity
 from rord.io.images import read_image
 from rord.train.loss import PointMatches
 from rord.train.megadepth import _crop, _crop_origin
@@ -221,19 +222,10 @@ def _rot90_map(s: int, k: int) -> np.ndarray:
 
 def _similarity(src: np.ndarray, dst: np.ndarray) -> np.ndarray | None:
     """3×3 similarity src → dst fitted robustly (RANSAC, 4 px), or None."""
-    if len(src) < 3:
+    fit = ransac_similarity(src.astype(np.float32), dst.astype(np.float32), 4.0, 500, 0.99, 3)
+    if fit is None:
         return None
-    M, inl = cv2.estimateAffinePartial2D(
-        src.astype(np.float32),
-        dst.astype(np.float32),
-        method=cv2.RANSAC,
-        ransacReprojThreshold=4.0,
-        maxIters=500,
-        confidence=0.99,
-        refineIters=10,
-    )
-    if M is None or inl is None or inl.sum() < 3:
-        return None
+    M = fit[0]
     scale = float(np.sqrt(abs(np.linalg.det(M[:, :2]))))
     if not np.all(np.isfinite(M)) or not 0.05 < scale < 20:
         return None
