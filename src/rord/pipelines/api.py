@@ -30,7 +30,6 @@ import torch
 from rord.errors import RordError
 from rord.extractors.registry import (
     DEFAULT_MODEL,
-    REGISTRY,
     extraction_conf,
     get_spec,
     load_model,
@@ -297,8 +296,7 @@ class Extractor:
     def __call__(self, image: Any) -> dict | list[dict]:
         images, batched, device = _image_to_numpy(image)
         outs = [features_to_dict(self.features(img)) for img in images]
-        model = self.name if isinstance(self.name, str) and self.name in REGISTRY else None
-        model = getattr(self.model, "model_name", None) or model
+        model = getattr(self.model, "model_name", None)  # set by load_model
         for o in outs:  # the Matcher applies this model's own ensemble rule
             o["model"] = model
         if device is not None:
