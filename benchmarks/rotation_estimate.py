@@ -1,9 +1,9 @@
-"""Accuracy and cost of rord's relative-rotation estimate (``rord.pipelines.upright.estimate_rotation``).
+"""Accuracy and cost of rord's relative-rotation estimate (``rord.pipelines.rotation.estimate.estimate_rotation``).
 
 Two sets:
 * benchmarks/rotation_mma.py's rotated pairs (same seeded generation: mild homography + uniform
   0–360° in-plane rotation + photometric change). Truth: the rotation of the true homography at the
-  centre of image 0 (``rord.pipelines.upright.homography_rotation``). Reported per angle bin (the bins of
+  centre of image 0 (``rord.pipelines.rotation.estimate.homography_rotation``). Reported per angle bin (the bins of
   rotation_mma.py, by the folded drawn angle).
 * strecha_mvs pairs (../shared/data/strecha_mvs, pairs_with_gt.txt), image 1 turned by 180° (and
   optionally by seeded uniform 0–360° angles). Two truths, because a 3-D pair has no single
@@ -36,12 +36,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from rotation_mma import BINS, SHARED, build_pairs  # noqa: E402
 
 from rord.io.images import read_image  # noqa: E402
-from rord.pipelines.upright import (  # noqa: E402
-    RotationEstimator,
-    homography_rotation,
-    turn_image,
-    wrap_deg,
-)
+from rord.pipelines.rotation.estimate import RotationEstimator, homography_rotation, wrap_deg
+from rord.pipelines.rotation.frontend import turn_image
 
 STRECHA = SHARED / "strecha_mvs"
 HIT_DEG = 10.0

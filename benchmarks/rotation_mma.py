@@ -28,7 +28,7 @@ from rord.extractors.registry import REGISTRY
 from rord.geometry.homography import warp_points
 from rord.io.images import read_image
 from rord.matching import match_heads
-from rord.pipelines.matchers import load_pair_matcher
+from rord.pipelines.matchers.specs import load_pair_matcher
 from rord.testing.pairs import centred, rotated_pair
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"

@@ -2,8 +2,8 @@
 
 Each configuration runs in its own process (so its peak RSS is its own): a few real 640×480
 frames (TUM freiburg3) or the same frames upscaled to 1600×1200, read from files, extracted through
-``rord.pipelines.store.extract_to_store`` (decode + batched net + write), then all pairs among them matched
-through ``rord.pipelines.store.match_to_store`` in rounds until 24 pairs are done (MNN, and MNN +
+``rord.pipelines.stores.extract.extract_to_store`` (decode + batched net + write), then all pairs among them matched
+through ``rord.pipelines.stores.match.match_to_store`` in rounds until 24 pairs are done (MNN, and MNN +
 fundamental-matrix MAGSAC). Network weights do not change the cost, so the compact net and D2-Net
 VGG16 run with random weights (the compact net stands in for the default model until its trained
 weights exist). One warm-up image is not timed (oneDNN / cuDNN build their kernels on the first
@@ -87,7 +87,8 @@ def run_one(cfg: dict) -> dict:
     from rord.io.h5store import FeatureStore
     from rord.io.images import list_images
     from rord.pipelines.pairs import exhaustive
-    from rord.pipelines.store import extract_to_store, extractor_meta, match_to_store
+    from rord.pipelines.stores.extract import extract_to_store, extractor_meta
+    from rord.pipelines.stores.match import match_to_store
 
     torch.set_num_threads(cfg["threads"])
     cuda = cfg["device"] == "cuda"
@@ -138,8 +139,8 @@ def dask_vs_single(n_images: int, threads: int) -> list[dict]:
 
     from rord.io.images import list_images
     from rord.nets.weights import save_model
-    from rord.pipelines.distributed import extract_distributed
-    from rord.pipelines.store import extract_to_store, extractor_meta
+    from rord.pipelines.stores.distributed import extract_distributed
+    from rord.pipelines.stores.extract import extract_to_store, extractor_meta
 
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -193,7 +194,8 @@ def store_rows(models: list[str], threads: int, max_kp: int) -> list[dict]:
     from rord.extractors.registry import load_model
     from rord.io.images import list_images
     from rord.pipelines.pairs import sequential
-    from rord.pipelines.store import extract_to_store, extractor_meta, match_to_store
+    from rord.pipelines.stores.extract import extract_to_store, extractor_meta
+    from rord.pipelines.stores.match import match_to_store
 
     torch.set_num_threads(threads)
     frames = sorted((DATA / "tum_fr2_desk" / "rgb").glob("*.png"))[:20]

@@ -41,9 +41,9 @@ from rotation_mma import BINS, build_pairs  # noqa: E402
 
 from rord.geometry.homography import warp_points  # noqa: E402
 from rord.io.images import read_image  # noqa: E402
-from rord.pipelines.upright import (  # noqa: E402
+from rord.pipelines.rotation.estimate import RotationEstimator
+from rord.pipelines.rotation.frontend import (
     QuarterTurns,
-    RotationEstimator,
     UprightFrontEnd,
     load_upright_matcher,
     turn_image,

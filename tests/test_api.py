@@ -9,16 +9,17 @@ import pytest
 import torch
 
 import rord
+from rord import api
+from rord.extractors import cache
 from rord.errors import RordError
-from rord.pipelines import api
 from rord.testing.pairs import rotated_pair
 
 
 @pytest.fixture()
 def fresh_cache():
-    api.clear_model_cache()
+    cache.clear_model_cache()
     yield
-    api.clear_model_cache()
+    cache.clear_model_cache()
 
 
 @pytest.fixture(scope="module")
@@ -29,12 +30,14 @@ def pair(real_photo):
 
 def test_cache_returns_the_same_model_and_match_images_loads_once(fresh_cache, monkeypatch, pair):
     loads = []
-    real = api.load_model
-    monkeypatch.setattr(api, "load_model", lambda *a: loads.append(a) or real(*a))
-    a = api.cached_model("sift", None, {"max_keypoints": 500})
-    assert api.cached_model("sift", None, {"max_keypoints": 500}) is a
-    assert api.cached_model("sift", [], {"max_keypoints": 500}) is a  # no weights = []
-    b = api.cached_model("sift", None, {"max_keypoints": 400})
+    real = cache.load_model
+    counted = lambda *a: loads.append(a) or real(*a)  # noqa: E731
+    monkeypatch.setattr(cache, "load_model", counted)
+    monkeypatch.setattr(api, "load_model", counted)
+    a = cache.cached_model("sift", None, {"max_keypoints": 500})
+    assert cache.cached_model("sift", None, {"max_keypoints": 500}) is a
+    assert cache.cached_model("sift", [], {"max_keypoints": 500}) is a  # no weights = []
+    b = cache.cached_model("sift", None, {"max_keypoints": 400})
     assert b is not a and len(loads) == 2
     # the Extractor and match_images take their named models from the cache
     assert rord.Extractor("sift", max_keypoints=500).model is a
@@ -50,13 +53,13 @@ def test_cache_returns_the_same_model_and_match_images_loads_once(fresh_cache, m
 
 
 def test_cache_is_least_recently_used(fresh_cache, monkeypatch):
-    monkeypatch.setattr(api, "MODEL_CACHE_SIZE", 2)
-    a = api.cached_model("sift", None, {"max_keypoints": 100})
-    b = api.cached_model("sift", None, {"max_keypoints": 200})
-    assert api.cached_model("sift", None, {"max_keypoints": 100}) is a  # a is now the newest
-    api.cached_model("sift", None, {"max_keypoints": 300})  # evicts b
-    assert api.cached_model("sift", None, {"max_keypoints": 100}) is a
-    assert api.cached_model("sift", None, {"max_keypoints": 200}) is not b
+    monkeypatch.setattr(cache, "MODEL_CACHE_SIZE", 2)
+    a = cache.cached_model("sift", None, {"max_keypoints": 100})
+    b = cache.cached_model("sift", None, {"max_keypoints": 200})
+    assert cache.cached_model("sift", None, {"max_keypoints": 100}) is a  # a is now the newest
+    cache.cached_model("sift", None, {"max_keypoints": 300})  # evicts b
+    assert cache.cached_model("sift", None, {"max_keypoints": 100}) is a
+    assert cache.cached_model("sift", None, {"max_keypoints": 200}) is not b
 
 
 def test_weights_file_changes_reload(fresh_cache, tmp_path):
@@ -64,11 +67,11 @@ def test_weights_file_changes_reload(fresh_cache, tmp_path):
 
     w = tmp_path / "w.safetensors"
     w.write_bytes(get_spec("rord").file.read_bytes())
-    a = api.cached_model("rord", [str(w)])
-    assert api.cached_model("rord", [str(w)]) is a
+    a = cache.cached_model("rord", [str(w)])
+    assert cache.cached_model("rord", [str(w)]) is a
     st = w.stat()  # rewritten: a new modification time
     os.utime(w, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
-    assert api.cached_model("rord", [str(w)]) is not a
+    assert cache.cached_model("rord", [str(w)]) is not a
 
 
 def test_object_api_gives_the_matches_of_match_images(fresh_cache, pair):

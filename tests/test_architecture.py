@@ -18,7 +18,7 @@ LAYERS = [
     ["matching", "extractors"],
     ["ortho", "testing"],
     ["pipelines"],
-    ["eval", "train"],
+    ["eval", "train", "api"],
     ["cli"],
     ["__main__"],
 ]
@@ -130,3 +130,41 @@ def test_light_modules_do_not_import_torch():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]", out.stdout + out.stderr
+
+
+# inside pipelines/, one folder a concern, lowest first: matchers know no rotation or store,
+# the front-end no store, the stores and the collection pipelines sit on top
+PIPELINE_LAYERS = [
+    ["pairs", "pair", "matchers"],
+    ["rotation", "rgbd", "colmap"],
+    ["stores"],
+    ["reconstruct"],
+]
+PIPELINE_LAYER = {part: i for i, parts in enumerate(PIPELINE_LAYERS) for part in parts}
+
+
+def test_pipelines_folders_point_down():
+    wrong = []
+    for mod, targets in import_graph().items():
+        parts = mod.split(".")
+        if parts[:2] != ["rord", "pipelines"] or len(parts) < 3:
+            continue
+        assert parts[2] in PIPELINE_LAYER, f"{mod}: add {parts[2]} to PIPELINE_LAYERS"
+        for t in targets:
+            tp = t.split(".")
+            if tp[:2] != ["rord", "pipelines"] or len(tp) < 3 or tp[2] == parts[2]:
+                continue
+            if PIPELINE_LAYER[tp[2]] >= PIPELINE_LAYER[parts[2]]:
+                wrong.append(f"{mod} → {t}")
+    assert not wrong, "pipelines imports that do not point down: " + ", ".join(sorted(wrong))
+
+
+def test_source_files_stay_short_or_say_why():
+    """A module over ~400 lines says in its docstring why it is one piece ("one piece: …")."""
+    long = []
+    for p in sorted((SRC / "rord").rglob("*.py")):
+        lines = p.read_text().splitlines()
+        doc = ast.get_docstring(ast.parse(p.read_text())) or ""
+        if len(lines) > 450 and "one piece:" not in doc:
+            long.append(f"{p.relative_to(SRC)} ({len(lines)})")
+    assert not long, "long modules without a reason: " + ", ".join(long)

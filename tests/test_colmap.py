@@ -12,7 +12,8 @@ from rord.errors import RordError
 from rord.extractors import load_model
 from rord.io.images import list_images
 from rord.pipelines.pairs import sequential
-from rord.pipelines.store import extract_to_store, extractor_meta, match_to_store
+from rord.pipelines.stores.extract import extract_to_store, extractor_meta
+from rord.pipelines.stores.match import match_to_store
 
 pycolmap = pytest.importorskip("pycolmap")
 from rord.cli.colmap import cmd_colmap  # noqa: E402

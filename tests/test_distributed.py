@@ -14,10 +14,11 @@ from rord.extractors import load_model
 from rord.io.h5store import parts_dir
 from rord.io.images import list_images
 from rord.pipelines.pairs import exhaustive
-from rord.pipelines.store import extract_to_store, extractor_meta, match_to_store
+from rord.pipelines.stores.extract import extract_to_store, extractor_meta
+from rord.pipelines.stores.match import match_to_store
 
 distributed = pytest.importorskip("distributed")
-from rord.pipelines.distributed import extract_distributed, match_distributed  # noqa: E402
+from rord.pipelines.stores.distributed import extract_distributed, match_distributed  # noqa: E402
 
 from .conftest import image_folder  # noqa: E402
 

@@ -253,7 +253,7 @@ class CountingSift:
     config = {"model": "counting-sift"}
 
     def __init__(self) -> None:
-        from rord.pipelines.matchers import load_pair_matcher
+        from rord.pipelines.matchers.specs import load_pair_matcher
 
         self.inner = load_pair_matcher("sift")
         self.calls = 0
@@ -335,7 +335,7 @@ def test_cache_keys_separate_views_and_configs(tmp_path):
 
 @pytest.mark.shared_data("strecha_mvs")
 def test_strecha_sift_first_pairs_upright_and_turned(tmp_path):
-    from rord.pipelines.matchers import load_pair_matcher
+    from rord.pipelines.matchers.specs import load_pair_matcher
 
     root = SHARED / "strecha_mvs"
 
@@ -351,7 +351,7 @@ def test_strecha_sift_first_pairs_upright_and_turned(tmp_path):
 
 
 def test_cache_key_follows_the_resolved_extractor_options(tmp_path):
-    from rord.pipelines.matchers import load_pair_matcher
+    from rord.pipelines.matchers.specs import load_pair_matcher
 
     a = B.FeatureCache(load_pair_matcher("rord-ce", {"device": "cpu"}), tmp_path)
     b = B.FeatureCache(

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rord.pipelines.guided import epipolar_distances
-from rord.pipelines.matchers import load_pair_matcher
+from rord.pipelines.matchers.guided import epipolar_distances
+from rord.pipelines.matchers.specs import load_pair_matcher
 
 
 def test_epipolar_distances_by_hand():

@@ -11,8 +11,9 @@ import torch
 
 from rord.errors import RordError
 from rord.geometry.homography import rotation_homography, warp_points
-from rord.pipelines import matchers as lg
-from rord.pipelines.matchers import PairMatcher, load_pair_matcher
+from rord.pipelines.matchers import glue as lg
+from rord.pipelines.matchers.base import PairMatcher
+from rord.pipelines.matchers.specs import load_pair_matcher
 
 torch.set_num_threads(1)
 

@@ -8,7 +8,7 @@ import pytest
 from rord.errors import RordError
 from rord.matching import match_heads
 from rord.matching.union import _mutual_on_candidates
-from rord.pipelines.matchers import load_pair_matcher, split_spec
+from rord.pipelines.matchers.specs import load_pair_matcher, split_spec
 from rord.types import Features
 
 

@@ -9,7 +9,7 @@ import pytest
 from rord.errors import RordError
 from rord.geometry.homography import rotation_homography, warp_points
 from rord.matching.sets import view_angle
-from rord.pipelines.matchers import load_pair_matcher
+from rord.pipelines.matchers.specs import load_pair_matcher
 
 
 def _zoomed_out(angle: float = 0.0):

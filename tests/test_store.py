@@ -25,7 +25,8 @@ from rord.io.pairs import read_pairs, read_positions, write_pairs
 from rord.matching import match_heads
 from rord.nets.compact import CompactNet
 from rord.pipelines.pairs import by_radius, exhaustive, sequential
-from rord.pipelines.store import extract_to_store, extractor_meta, iter_extract, match_to_store
+from rord.pipelines.stores.extract import extract_to_store, extractor_meta, iter_extract
+from rord.pipelines.stores.match import match_to_store
 from rord.types import PointSet, point_matches
 
 from .conftest import FREIBURG, SHARED
@@ -193,7 +194,7 @@ import torch
 torch.set_num_threads(1)
 from rord.extractors import load_model
 from rord.io.images import list_images
-from rord.pipelines.store import extract_to_store, extractor_meta
+from rord.pipelines.stores.extract import extract_to_store, extractor_meta
 import rord.io.h5store as st
 ex = load_model("sift", conf={"max_keypoints": 512})
 root, names = list_images(sys.argv[1])
@@ -240,7 +241,7 @@ def test_interrupt_flushes_and_rerun_skips(images, tmp_path):
     meta = extractor_meta(ex, "sift", None, False)
     out = tmp_path / "f.h5"
     extract_to_store(ex, root, names[:2], out, meta, show_progress=False)  # a first, smaller run
-    import rord.pipelines.store as st
+    import rord.pipelines.stores.extract as st
 
     orig = st.iter_extract
 

@@ -20,7 +20,8 @@ from rord.extractors.registry import BUNDLED_WEIGHTS
 from rord.io.h5store import FAILED, FeatureStore, read_failed
 from rord.io.images import list_images
 from rord.pipelines.pairs import exhaustive
-from rord.pipelines.store import extract_to_store, extractor_meta, match_to_store
+from rord.pipelines.stores.extract import extract_to_store, extractor_meta
+from rord.pipelines.stores.match import match_to_store
 
 from .conftest import FREIBURG, image_folder
 
@@ -171,7 +172,7 @@ def test_store_matching_records_a_failing_pair_and_completes(folder, tmp_path, c
 
 
 def test_a_matcher_exception_fails_its_pair_only(tmp_path, monkeypatch):
-    import rord.pipelines.store as st
+    import rord.pipelines.stores.match as st
 
     root, names = list_images(image_folder(tmp_path / "i", 3))
     ex = load_model("sift", conf={"max_keypoints": 128})
@@ -199,7 +200,7 @@ def test_dask_records_failures_and_resumes(tmp_path):
     distributed = pytest.importorskip("distributed")
     import logging
 
-    from rord.pipelines.distributed import extract_distributed, match_distributed
+    from rord.pipelines.stores.distributed import extract_distributed, match_distributed
 
     root = image_folder(tmp_path / "i", 3)
     (root / "zz_broken.png").write_bytes(b"\x89PNG broken")

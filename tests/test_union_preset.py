@@ -15,7 +15,7 @@ from rord.cli import main
 from rord.extractors.registry import load_model, model_ensemble
 from rord.extractors.scale_views import ScaleViews
 from rord.io.h5store import read_matches
-from rord.pipelines.matchers import load_pair_matcher
+from rord.pipelines.matchers.specs import load_pair_matcher
 
 from .conftest import FREIBURG
 

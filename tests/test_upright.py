@@ -13,15 +13,17 @@ import skimage.data
 
 from rord.errors import RordError
 from rord.geometry.homography import warp_points
-from rord.pipelines.upright import (
-    QuarterTurns,
+from rord.pipelines.rotation.estimate import (
     RotationEstimator,
-    UprightFrontEnd,
     estimate_rotation,
     homography_rotation,
+    wrap_deg,
+)
+from rord.pipelines.rotation.frontend import (
+    QuarterTurns,
+    UprightFrontEnd,
     load_upright_matcher,
     turn_image,
-    wrap_deg,
 )
 from rord.testing.pairs import centred, rotated_pair
 from rord.types import Matches
@@ -264,7 +266,7 @@ def test_store_mode_records_rotation_and_path(tmp_path, photo, capsys):
     import h5py
 
     from rord.cli import main
-    from rord.pipelines.upright_store import match_upright_to_store, read_upright_match
+    from rord.pipelines.stores.upright import match_upright_to_store, read_upright_match
 
     imgs = tmp_path / "imgs"
     (imgs / "sub").mkdir(parents=True)
@@ -326,7 +328,7 @@ def test_store_mode_records_a_failed_pair_and_goes_on(tmp_path, photo, capsys):
     stored; a resumed run skips the failure unless --retry-failed."""
     from rord.cli import main
     from rord.io.h5store import FAILED
-    from rord.pipelines.upright_store import read_upright_match
+    from rord.pipelines.stores.upright import read_upright_match
 
     imgs = tmp_path / "imgs"
     imgs.mkdir()
@@ -354,7 +356,7 @@ def test_store_mode_records_a_failed_pair_and_goes_on(tmp_path, photo, capsys):
 
 def test_benchmark_specs_for_the_front_end(photo):
     """'upright:NAME' and 'quarter-turns:NAME' are method names of the benchmarks."""
-    from rord.pipelines.upright import load_matcher
+    from rord.pipelines.rotation.frontend import load_matcher
 
     img1, H = turned_pair(photo, 180.0)
     fe = load_matcher("upright:sift")

@@ -22,9 +22,9 @@ _API = {
     "match_heads": "rord.matching.ensemble",
     "verify": "rord.matching.verify",
     "match_images": "rord.pipelines.pair",
-    "Extractor": "rord.pipelines.api",
-    "Matcher": "rord.pipelines.api",
-    "cached_model": "rord.pipelines.api",
+    "Extractor": "rord.api",
+    "Matcher": "rord.api",
+    "cached_model": "rord.extractors.cache",
 }
 __all__ = [*_API, "__version__"]
 

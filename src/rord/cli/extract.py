@@ -13,8 +13,9 @@ from rord.cli.common import add_model_args, check_outputs, extractor_spec, get_e
 from rord.errors import RordError
 from rord.io.features import save_npz
 from rord.io.images import list_images, read_image
-from rord.pipelines.distributed import extract_distributed
-from rord.pipelines.store import extract_to_store, extractor_meta, set_threads
+from rord.pipelines.stores.distributed import extract_distributed
+from rord.pipelines.stores.extract import extract_to_store, extractor_meta
+from rord.pipelines.stores.match import set_threads
 from rord.types import PointSet
 
 

@@ -30,12 +30,12 @@ from rord.io.homography import load_homography
 from rord.io.images import image_header, read_image, write_image
 from rord.io.pairs import read_pairs, read_positions, write_pairs
 from rord.ortho.rectify import rectify_rgbd
-from rord.pipelines.distributed import match_distributed
 from rord.pipelines.pair import match_images, match_ortho
 from rord.pipelines.pairs import by_radius, exhaustive, sequential
-from rord.pipelines.store import match_conf, match_to_store, set_threads
-from rord.pipelines.upright import UprightFrontEnd, load_upright_matcher, match_upright
-from rord.pipelines.upright_store import match_upright_to_store
+from rord.pipelines.rotation.frontend import UprightFrontEnd, load_upright_matcher, match_upright
+from rord.pipelines.stores.distributed import match_distributed
+from rord.pipelines.stores.match import match_conf, match_to_store, set_threads
+from rord.pipelines.stores.upright import match_upright_to_store
 from rord.viz import draw_matches, fit_size, stack_panels
 
 

@@ -31,8 +31,8 @@ from rord.eval.hpatches import load_dataset
 from rord.io.features import load_heads, save_npz
 from rord.io.images import image_header, read_image
 from rord.io.pairs import read_pairs
-from rord.pipelines.store import describe_extractor
-from rord.pipelines.upright import load_matcher
+from rord.pipelines.rotation.frontend import load_matcher
+from rord.pipelines.stores.extract import describe_extractor
 from rord.types import Features
 
 

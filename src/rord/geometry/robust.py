@@ -3,7 +3,7 @@
 Two backends, one interface: 'poselib' (PoseLib's LO-RANSAC with non-linear refinement; optional,
 ``pip install poselib``) and 'opencv' (USAC_MAGSAC); 'auto' picks poselib when it is installed.
 Thresholds are in pixels. Used by the real-pairs benchmark (one estimator for every method) and by
-guided matching (``rord.pipelines.guided``).
+guided matching (``rord.pipelines.matchers.guided``).
 """
 
 from __future__ import annotations

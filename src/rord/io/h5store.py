@@ -1,7 +1,7 @@
 """HDF5 feature and match stores in hloc's layout: the file format, parts and their merge.
 
 The pipelines that fill them (single process or Dask) are ``rord.pipelines.store`` and
-``rord.pipelines.distributed``.
+``rord.pipelines.stores.distributed``.
 
 features.h5, one group per image name (its path relative to the image folder; '/' makes nested
 groups, as in hloc). Every distinct keypoint is stored once (``rord.types.PointSet``), so
@@ -41,14 +41,14 @@ group ``.rord_failed`` (attributes only, no datasets, so hloc's readers never se
 name starts with '.'), and not retried by a resumed run unless asked (``--retry-failed``).
 
 Stores of upright matchers behind the rotation front-end (kind ``upright-matches``) hold each
-pair's matched points instead (``rord.pipelines.upright_store``).
+pair's matched points instead (``rord.pipelines.stores.upright``).
 
 Crash safety: results are written in small *parts* (``out.parts/*.h5``), each built under a
 temporary name and renamed into place once complete, so a part is either whole or absent. The
 final store is built as a temporary file from the previous store and the parts, then renamed over
 ``out``. A killed run therefore leaves a valid ``out`` (or none) plus whole parts; the next run
 skips every image or pair already in either and merges them all. Dask workers
-(``rord.pipelines.distributed``) write the same parts, so the sharded and single-process paths share
+(``rord.pipelines.stores.distributed``) write the same parts, so the sharded and single-process paths share
 the merge and give identical stores.
 """
 

@@ -11,12 +11,12 @@ from typing import Any
 
 import numpy as np
 
+from rord.extractors.cache import cached_model
 from rord.errors import RordError
 from rord.extractors.registry import DEFAULT_MODEL, model_ensemble
 from rord.geometry.homography import check_homography, warp_points
 from rord.matching import match_heads, verify
 from rord.ortho.rectify import DEFAULT_SIZE, view_coverage, view_size, warp_to_ortho
-from rord.pipelines.api import cached_model
 from rord.types import Features, Matches, PointSet, point_matches
 
 

@@ -42,8 +42,8 @@ from rord.io.h5store import (
 )
 from rord.io.images import read_image
 from rord.matching import verify
-from rord.pipelines.store import FLUSH_SECONDS, failure_reason
-from rord.pipelines.upright import UprightFrontEnd
+from rord.pipelines.rotation.frontend import UprightFrontEnd
+from rord.pipelines.stores.extract import FLUSH_SECONDS, failure_reason
 from rord.progress import progress_bar
 
 KIND = "upright-matches"
@@ -155,7 +155,7 @@ def match_upright_to_store(
     """Match ``pairs`` (names relative to ``images``) into ``out``; resumes a killed run.
     Returns counts: new pairs, skipped (already in the store), seconds, paths taken, and
     ``failed`` ({pair key: reason}, recorded in the store and not retried unless
-    ``retry_failed``), as ``rord.pipelines.store.match_to_store``."""
+    ``retry_failed``), as ``rord.pipelines.stores.match.match_to_store``."""
     root, out = Path(images), Path(out)
     if not root.is_dir():
         raise RordError(f"image folder not found: {root}")

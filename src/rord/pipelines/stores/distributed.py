@@ -39,14 +39,8 @@ from rord.io.h5store import (
     scan,
     store_lock,
 )
-from rord.pipelines.store import (
-    extract_names,
-    extractor_meta,
-    match_conf,
-    match_names,
-    plan_matching,
-    resolve_rule,
-)
+from rord.pipelines.stores.extract import extract_names, extractor_meta
+from rord.pipelines.stores.match import match_conf, match_names, plan_matching, resolve_rule
 
 _EXTRACTORS: dict[str, Any] = {}  # per worker process: models are built once, not per shard
 _METAS: dict[str, dict] = {}
