@@ -10,8 +10,8 @@ import torch
 
 import rord
 from rord import api
-from rord.extractors import cache
 from rord.errors import RordError
+from rord.extractors import cache
 from rord.testing.pairs import rotated_pair
 
 

@@ -11,8 +11,8 @@ from typing import Any
 
 import numpy as np
 
-from rord.extractors.cache import cached_model
 from rord.errors import RordError
+from rord.extractors.cache import cached_model
 from rord.extractors.registry import DEFAULT_MODEL, model_ensemble
 from rord.geometry.homography import check_homography, warp_points
 from rord.matching import match_heads, verify

@@ -69,5 +69,3 @@ class ExtractorMatcher:
 
     def match(self, img0: np.ndarray, img1: np.ndarray) -> Matches:
         return self.match_features(self.extract(img0), self.extract(img1))
-
-

@@ -135,5 +135,3 @@ def missing_requirement() -> str | None:
         if importlib.util.find_spec(mod) is None:
             return f"`{mod}` is not installed"
     return None
-
-

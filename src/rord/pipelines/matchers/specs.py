@@ -110,4 +110,3 @@ def register_rule(label: str, model: str, match_conf: dict) -> None:
 
 
 MatcherFactory = Callable[[dict | None], PairMatcher]
-
