@@ -15,15 +15,17 @@ import argparse
 import time
 from pathlib import Path
 
+import _presets  # noqa: F401  (the ablation names: benchmarks/presets.json)
 import cv2
 import numpy as np
 import torch
 
 from rord.extractors.detection import dog_keypoints
-from rord.extractors.registry import BUNDLED_WEIGHTS, load_model
+from rord.extractors.registry import BUNDLED_WEIGHTS
 from rord.extractors.scale_views import ScaleViews
 from rord.geometry.homography import warp_points
 from rord.io.images import read_image
+from rord.presets import load_model
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data"

@@ -17,7 +17,10 @@ import sys
 import tempfile
 from pathlib import Path
 
+import _presets  # noqa: F401  (the ablation names: benchmarks/presets.json)
+
 ROOT = Path(__file__).resolve().parents[1]
+
 SHARED = ROOT.parent / "shared" / "data"
 
 
@@ -41,8 +44,8 @@ def child(task: str, model: str, threads: int, npz: str) -> dict:
     import numpy as np
     import torch
 
-    from rord.extractors.registry import load_model
     from rord.matching.ensemble import match_heads
+    from rord.presets import load_model
     from rord.types import Features
 
     torch.set_num_threads(threads)

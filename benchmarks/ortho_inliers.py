@@ -22,6 +22,7 @@ import sys
 import time
 from pathlib import Path
 
+import _presets  # noqa: F401  (the ablation names: benchmarks/presets.json)
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
@@ -83,9 +84,9 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(1)
-    from rord.extractors.registry import load_model
     from rord.io.images import read_image
     from rord.pipelines.pair import match_images, match_ortho
+    from rord.presets import load_model
 
     if not args.data.is_dir():
         print(f"data folder not found: {args.data}", file=sys.stderr)

@@ -60,15 +60,15 @@ def make_pair(img: np.ndarray, angle: float, rng: np.random.Generator):
 
 
 def build(name: str, max_kp: int):
-    from rord.extractors.registry import PEERS, load_peer, missing_requirement
+    from rord.extractors.registry import PEERS, load_peer, peer_requirement
 
     if name in PEERS:
-        why = missing_requirement(name)
+        why = peer_requirement(name)
         if why:
             print(f"skip {name}: {why}", file=sys.stderr)
             return None
         return load_peer(name, {"max_keypoints": max_kp})
-    from rord.extractors.registry import load_model
+    from rord.presets import load_model
 
     return load_model(name, conf={"max_keypoints": max_kp})
 

@@ -17,6 +17,8 @@ import argparse
 import sys
 from pathlib import Path
 
+import _presets  # noqa: F401  (the ablation names: benchmarks/presets.json)
+
 from rord.errors import RordError
 from rord.eval.real_pairs import add_arguments, main
 

@@ -20,15 +20,16 @@ import sys
 import time
 from pathlib import Path
 
+import _presets  # noqa: F401  (the ablation names: benchmarks/presets.json)
 import cv2
 import numpy as np
 import torch
 
-from rord.extractors.registry import REGISTRY
 from rord.geometry.homography import warp_points
 from rord.io.images import read_image
 from rord.matching import match_heads
 from rord.pipelines.matchers.specs import load_pair_matcher
+from rord.presets import is_preset, kind
 from rord.testing.pairs import centred, rotated_pair
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -190,7 +191,7 @@ def main() -> None:
             if name.endswith("vgg16")
             else (
                 [args.model_weights]
-                if args.model_weights and name in REGISTRY and REGISTRY[name].source == "bundled"
+                if args.model_weights and is_preset(name) and kind(name) == "bundled"
                 else None
             )
         )

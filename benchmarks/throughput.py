@@ -33,6 +33,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import _presets  # noqa: F401  (the ablation names: benchmarks/presets.json)
+
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 SIZES = {"640": (640, 480), "1600": (1600, 1200)}
 CONFIGS = [  # (title, model, multiscale)
@@ -61,7 +63,7 @@ def build(model: str, multiscale: bool, device: str, max_kp: int):
     import torch
 
     from rord.extractors.dense import DenseExtractor
-    from rord.extractors.registry import load_model
+    from rord.presets import load_model
 
     if model == "sift":
         return load_model("sift", conf={"max_keypoints": max_kp})
@@ -191,11 +193,11 @@ def store_rows(models: list[str], threads: int, max_kp: int) -> list[dict]:
 
     import torch
 
-    from rord.extractors.registry import load_model
     from rord.io.images import list_images
     from rord.pipelines.pairs import sequential
     from rord.pipelines.stores.extract import extract_to_store, extractor_meta
     from rord.pipelines.stores.match import match_to_store
+    from rord.presets import load_model
 
     torch.set_num_threads(threads)
     frames = sorted((DATA / "tum_fr2_desk" / "rgb").glob("*.png"))[:20]

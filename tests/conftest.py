@@ -14,6 +14,11 @@ SHARED = REPO.parent / "shared" / "data"
 FIXTURES = REPO / "tests" / "data"
 FREIBURG = FIXTURES / "tum_fr3_office"  # 4 TUM RGB-D fr3 frames (CC BY 4.0)
 HPATCHES = FIXTURES / "hpatches"  # v_graffiti at half size (HPatches, MIT)
+# the ablations and superseded defaults (rord-ce, rord-ce-union, rord-ce-d2, vanilla, rord) are no
+# public presets: the tests that pin their behaviour name them through the benchmarks' table, as
+# the benchmark scripts do (rord.presets: RORD_PRESETS; subprocesses inherit it)
+BENCHMARK_PRESETS = REPO / "benchmarks" / "presets.json"
+os.environ["RORD_PRESETS"] = str(BENCHMARK_PRESETS)
 
 
 def shared_path(*parts: str) -> Path:

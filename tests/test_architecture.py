@@ -17,6 +17,7 @@ LAYERS = [
     ["io", "nets"],
     ["matching", "extractors"],
     ["ortho", "testing"],
+    ["presets"],
     ["pipelines"],
     ["eval", "train", "api"],
     ["cli"],

@@ -101,18 +101,18 @@ def test_verify_rejects_degenerate_estimates():
 
     good = rng.uniform(0, 400, (100, 2))
     m = verify(_matches(good, warp(good)))
-    assert m.num_inliers == 100 and m.model is not None
+    assert m.num_inliers == 100 and m.geometry_model is not None
     # a minimal sample and a few more fit exactly: not enough support
     few = verify(_matches(good[:10], warp(good[:10])))
-    assert few.model is None and few.num_inliers == 0 and "only 10" in few.info["verify"]
+    assert few.geometry_model is None and few.num_inliers == 0 and "only 10" in few.info["verify"]
     assert verify(_matches(good[:10], warp(good[:10])), {"min_inliers": 0}).num_inliers == 10
     # points on one line determine no homography
     t = np.linspace(0, 300, 60)[:, None]
     line = np.c_[t, 0.5 * t + 10] + rng.normal(0, 0.01, (60, 2))
     col = verify(_matches(line, warp(line)))
-    assert col.model is None and col.num_inliers == 0 and "line" in col.info["verify"]
+    assert col.geometry_model is None and col.num_inliers == 0 and "line" in col.info["verify"]
     fund = verify(_matches(line, warp(line)), {"geometry": "fundamental"})
-    assert fund.model is None and fund.num_inliers == 0
+    assert fund.geometry_model is None and fund.num_inliers == 0
     # a real 3D pair: a rank-2 fundamental matrix is accepted
     X = np.c_[rng.uniform(-1, 1, (80, 2)), rng.uniform(4, 8, 80)]
     K = np.array([[500, 0, 320], [0, 500, 240], [0, 0, 1.0]])
@@ -122,5 +122,5 @@ def test_verify_rejects_degenerate_estimates():
     Y = X @ R.T + [0.5, 0, 0]
     x1 = (Y / Y[:, 2:]) @ K.T
     f = verify(_matches(x0[:, :2], x1[:, :2]), {"geometry": "fundamental", "threshold": 1.0})
-    assert f.model is not None and f.num_inliers >= 75
-    assert np.linalg.matrix_rank(f.model, tol=1e-6 * np.abs(f.model).max()) == 2
+    assert f.geometry_model is not None and f.num_inliers >= 75
+    assert np.linalg.matrix_rank(f.geometry_model, tol=1e-6 * np.abs(f.geometry_model).max()) == 2

@@ -93,9 +93,7 @@ def test_rotated_view_is_paired_by_the_matcher():
     m = match_heads(f0, f1)
     # the winning pairing uses a 45° view, and the indices point into the concatenated sets
     assert m.info["orientation_step_deg"]["rord"] % 360 in (45, 315)
-    from rord.types import concat_heads
-
-    all1, _ = concat_heads(f1)
-    np.testing.assert_allclose(all1.xy[m.idx1], m.pts1)
+    all1 = np.concatenate([f.xy for f in f1.values()])
+    np.testing.assert_allclose(all1[m.idx1], m.pts1)
     correct = np.linalg.norm(warp_points(H, m.pts0) - m.pts1, axis=1) < 2.0
     assert correct.mean() > 0.8

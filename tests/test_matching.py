@@ -79,11 +79,11 @@ def test_verify_homography_and_too_few_matches():
     f1 = {"x": feats(p1, np.eye(200))}
     m = verify(match_heads(f0, f1), {"threshold": 2.0})
     assert m.num_inliers >= 155 and not m.inliers[:40].any()
-    np.testing.assert_allclose(m.model / m.model[2, 2], H, atol=1e-3)
+    np.testing.assert_allclose(m.geometry_model / m.geometry_model[2, 2], H, atol=1e-3)
     few = verify(match_heads({"x": feats(p0[:3], np.eye(3))}, {"x": feats(p1[:3], np.eye(3))}))
-    assert few.model is None and few.num_inliers == 0 and "too few" in few.info["verify"]
+    assert few.geometry_model is None and few.num_inliers == 0 and "too few" in few.info["verify"]
     fund = verify(
         match_heads({"x": feats(p0[:5], np.eye(5))}, {"x": feats(p1[:5], np.eye(5))}),
         {"geometry": "fundamental"},
     )
-    assert fund.model is None
+    assert fund.geometry_model is None

@@ -219,7 +219,7 @@ def test_peer_recovers_homography(name, angle, offline):
     assert np.all(f.keypoints[:, 2] == 1.0) and f.image_size == (img0.shape[1], img0.shape[0])
     assert np.all(f.xy >= -0.5) and np.all(f.xy <= [img0.shape[1], img0.shape[0]])
     m = verify(match_heads(f0, f1), {"geometry": "homography", "threshold": 3.0})
-    err = corner_error(m.model, H, img0.shape[1], img0.shape[0])
+    err = corner_error(m.geometry_model, H, img0.shape[1], img0.shape[0])
     assert m.num_inliers >= 50, m.num_inliers
     assert err < 3.0, f"{name}: mean corner error {err:.2f} px"
 
@@ -323,7 +323,7 @@ def test_superpoint_recovers_homography():
     img0, img1, H = _real_pair(30)
     ex = load_peer("superpoint", {"max_keypoints": 2048}, [os.environ["RORD_SUPERPOINT_WEIGHTS"]])
     m = verify(match_heads(ex.extract(img0), ex.extract(img1)), {"threshold": 3.0})
-    assert corner_error(m.model, H, img0.shape[1], img0.shape[0]) < 3.0
+    assert corner_error(m.geometry_model, H, img0.shape[1], img0.shape[0]) < 3.0
 
 
 def test_superpoint_bad_weights(tmp_path):

@@ -16,6 +16,6 @@ for d in urban100 sunhays80 ngp_fox opensfm_lund opensfm_berlin alicevision_mons
     alicevision_buddha openmvg_sceaux openmvg_drone openmvg_360 hloc_sacre_coeur; do
   DATA+=(--data "$POOL/$d")
 done
-rord train "${DATA[@]}" --sfm "$SFM" --init rord-ce --train-head both --mode rot45 \
+rord train "${DATA[@]}" --sfm "$SFM" --init default --train-head both --mode rot45 \
   --train-blocks 1 --steps 1200 --batch 4 --crop 192 --lr 3e-4 --threads "$THREADS" \
   --val-every 200 --out "$RUNS/sfm_ft"

@@ -16,15 +16,15 @@ _API = {
     "Matches": "rord.types",
     "read_image": "rord.io.images",
     "write_image": "rord.io.images",
-    "DEFAULT_MODEL": "rord.extractors.registry",
-    "list_models": "rord.extractors.registry",
-    "load_model": "rord.extractors.registry",
-    "match_heads": "rord.matching.ensemble",
-    "verify": "rord.matching.verify",
-    "match_images": "rord.pipelines.pair",
+    "DEFAULT_MODEL": "rord.presets",
+    "list_presets": "rord.presets",
+    "list_models": "rord.presets",
     "Extractor": "rord.api",
     "Matcher": "rord.api",
-    "cached_model": "rord.extractors.cache",
+    "verify": "rord.api",
+    "match_pair": "rord.api",
+    "match_upright": "rord.pipelines.rotation.frontend",
+    # "orient_collection": "rord.pipelines.rotation.orient",  (issue #21; the lead exports it)
 }
 __all__ = [*_API, "__version__"]
 

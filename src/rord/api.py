@@ -1,20 +1,36 @@
-"""The object API: ``Extractor`` and ``Matcher`` with plain dicts in and out (numpy, or torch
-tensors when tensors go in), and the cache of loaded models that ``match_images`` uses.
+"""The public API, LightGlue-shaped: plain dicts in and out (numpy, or torch tensors when tensors
+go in).
 
-    extractor = rord.Extractor("rord-ce", max_keypoints=2048)   # loaded once, then cached
-    matcher = rord.Matcher(geometry="homography")                # model="rord-ce-union": its rule
-    feats0, feats1 = extractor(image0), extractor(image1)       # H×W×3 uint8, H×W, or tensors
-    out = matcher(feats0, feats1)                               # matches0, matches, pts0, pts1, …
+    extractor = rord.Extractor()                     # a preset (rord models); loaded once, cached
+    matcher = rord.Matcher()                         # the features' preset's matching rule
+    feats0, feats1 = extractor.extract(image0), extractor.extract(image1)
+    matches = matcher({"image0": feats0, "image1": feats1})      # every match, no RANSAC
+    geo = rord.verify(matches, feats0, feats1, geometry="homography")  # inlier mask + model
+    res = rord.match_pair(image0, image1)            # the same in one call
 
-Features (``Extractor.__call__``): ``keypoints`` U×2, one set for all heads (the first head's
-keypoints, then any point of a later head at a new position; the heads of the default model
+Features (``Extractor.extract``): ``keypoints`` U×2, one set for all heads (the first head's
+keypoints, then any point of a later head at a new position; the heads of the default preset
 describe the same points, so U is its keypoint count); ``scores`` U; ``descriptors`` U×D of the
 first head, present when that head describes every point; ``heads`` {name: {keypoints N×2,
-scales, scores, descriptors N×D, index (N, into ``keypoints``), group}}; ``image_size`` (w, h).
-Matches (``Matcher.__call__``): ``matches0`` U0 (index into image 1's keypoints or -1),
-``matching_scores0``, ``matches`` K×2, ``scores`` K, ``pts0``/``pts1`` K×2 (the inliers when
-verified, every match with geometry 'none'), ``num_matches`` (before verification),
-``num_inliers``, ``geometry``, ``model`` (3×3 or None).
+scales, scores, descriptors N×D, index (N, into ``keypoints``), group}}; ``image_size`` (w, h);
+``preset`` (the name, so the Matcher applies the preset's rule).
+Matches (``Matcher``): ``matches0`` U0 (index into image 1's keypoints or -1),
+``matching_scores0``, ``matches1``, ``matches`` K×2, ``scores`` K, ``pts0``/``pts1`` K×2,
+``num_matches``. Verification (``verify``): ``inliers`` K, ``num_inliers``, ``geometry``,
+``geometry_model`` (3×3 or None; ``R``/``t`` for 'essential'), ``warning`` when rejected.
+
+>>> import numpy as np, rord
+>>> image = (np.random.default_rng(0).random((120, 160)) * 255).astype(np.uint8)
+>>> sift = rord.Extractor("sift", max_keypoints=200)
+>>> feats = sift.extract(image)
+>>> sorted(feats)
+['descriptors', 'heads', 'image_size', 'keypoints', 'preset', 'scores']
+>>> matches = rord.Matcher()({"image0": feats, "image1": feats})
+>>> bool((matches["matches0"] == np.arange(len(feats["keypoints"]))).all())  # itself: identity
+True
+>>> geo = rord.verify(matches, feats, feats, geometry="homography")
+>>> geo["num_inliers"] == matches["num_matches"], np.allclose(geo["geometry_model"], np.eye(3))
+(True, True)
 """
 
 from __future__ import annotations
@@ -26,17 +42,20 @@ import numpy as np
 import torch
 
 from rord.errors import RordError
-from rord.extractors.cache import cached_model
-from rord.extractors.registry import (
+from rord.geometry.robust import estimate_pose
+from rord.matching.ensemble import match_heads
+from rord.matching.verify import MIN_MATCHES
+from rord.matching.verify import verify as verify_matches
+from rord.pipelines.pair import match_images
+from rord.presets import (
     DEFAULT_MODEL,
+    cached_model,
     extraction_conf,
-    get_spec,
+    get_preset,
     load_model,
-    model_ensemble,
+    matcher_conf,
 )
-from rord.matching.ensemble import ensemble_conf, match_heads
-from rord.matching.verify import verify
-from rord.types import Features
+from rord.types import Features, Matches
 
 
 # -- conversions -------------------------------------------------------------------------------
@@ -199,11 +218,12 @@ def _unbatch(value: Any, ndim: int) -> np.ndarray:
 
 # -- the objects -------------------------------------------------------------------------------
 class Extractor:
-    """``Extractor(model, max_keypoints=…)(image)`` → plain dict of features (module docstring).
+    """``Extractor(preset, max_keypoints=…).extract(image)`` → plain dict of features (module
+    docstring); ``__call__`` is the same.
 
-    ``model``: a registry name (see ``rord models``) or an extractor from ``load_model``. Named
-    models come from ``cached_model`` (``cache=False``: a fresh load). ``conf``: more options of
-    the model (``rord.extractors.model_conf``).
+    ``model``: a preset name (see ``rord models``) or an extractor from ``rord.presets.load_model``.
+    Named presets come from ``cached_model`` (``cache=False``: a fresh load). ``conf``: more
+    extractor options over the preset's (``rord.presets.resolve``).
     """
 
     def __init__(
@@ -228,66 +248,60 @@ class Extractor:
             self.name = model
         else:
             if weights or conf or max_keypoints or device or max_edge or multiscale:
-                raise RordError("options go to rord.load_model when a loaded model is given")
+                raise RordError(
+                    "options go to rord.presets.load_model when a loaded model is given"
+                )
             self.model = model
-            self.name = getattr(model, "name", type(model).__name__)
+            self.name = getattr(model, "preset", None) or type(model).__name__
 
     def features(self, image: np.ndarray) -> dict[str, Features]:
         """rord's own ``{head: Features}`` for one numpy image."""
         return self.model.extract(image)
 
-    def __call__(self, image: Any) -> dict | list[dict]:
+    def extract(self, image: Any) -> dict | list[dict]:
         images, batched, device = _image_to_numpy(image)
         outs = [features_to_dict(self.features(img)) for img in images]
-        model = getattr(self.model, "model_name", None)  # set by load_model
-        for o in outs:  # the Matcher applies this model's own ensemble rule
-            o["model"] = model
+        preset = getattr(self.model, "preset", None)  # set by load_model
+        for o in outs:  # the Matcher applies this preset's own rule
+            o["preset"] = preset
         if device is not None:
             outs = [_to_tensors(o, device) for o in outs]
         return outs if batched else outs[0]
+
+    __call__ = extract
 
     def __repr__(self) -> str:
         return f"rord.Extractor({self.name!r})"
 
 
 class Matcher:
-    """``Matcher(geometry=…)(feats0, feats1)`` → plain dict of matches (module docstring): MNN
-    per head, the correspondence ensemble (``ensemble``: ``ENSEMBLE_CONF`` options), then
-    verification (``geometry``: homography, fundamental or none; ``threshold`` in px).
-    ``model``: the registry name the features come from, when it has its own ensemble rule
-    (``Matcher(model="rord-ce-union")`` matches with the union rule, as ``rord match`` does);
-    left out, the ``model`` that ``Extractor``'s features name decides."""
+    """``Matcher(preset)({"image0": feats0, "image1": feats1})`` → plain dict of matches (module
+    docstring): MNN per head, then the correspondence ensemble with the preset's rule and
+    ``conf``'s options over it (``rord.matching.ENSEMBLE_CONF``). No geometric verification:
+    ``rord.verify`` does that. ``preset`` left out: the one the features name (``Extractor``'s),
+    else the ensemble's own defaults."""
 
-    def __init__(
-        self,
-        geometry: str = "homography",
-        threshold: float = 3.0,
-        ensemble: dict | None = None,
-        model: str | None = None,
-    ) -> None:
-        if geometry not in ("homography", "fundamental", "none"):
-            raise RordError(f"unknown geometry '{geometry}' (homography, fundamental or none)")
-        if model is not None:
-            get_spec(model)  # an unknown name is a one-line error
-        self.geometry = geometry
-        self.threshold = float(threshold)
-        self.model = model
-        self._user_ensemble = ensemble
-        self.ensemble = ensemble_conf(model_ensemble(model, ensemble))
+    def __init__(self, preset: str | None = None, conf: dict | None = None) -> None:
+        if preset is not None:
+            get_preset(preset)  # an unknown name is a one-line error
+        self.preset = preset
+        self._user = conf
+        self.conf = matcher_conf(preset, conf)  # checked now
 
-    def __call__(self, feats0: dict, feats1: dict) -> dict:
+    def __call__(self, data: dict) -> dict:
+        if not isinstance(data, dict) or "image0" not in data or "image1" not in data:
+            raise RordError('the Matcher takes {"image0": features, "image1": features}')
+        feats0, feats1 = data["image0"], data["image1"]
         device = _device_of(feats0)
-        ensemble = self.ensemble
-        if self.model is None and isinstance(feats0.get("model"), str):  # Extractor's features
-            ensemble = ensemble_conf(model_ensemble(feats0["model"], self._user_ensemble))
+        conf = self.conf
+        named = feats0.get("preset") if isinstance(feats0, dict) else None
+        if self.preset is None and isinstance(named, str):  # Extractor's features
+            conf = matcher_conf(named, self._user)
         f0, index0, n0 = dict_to_features(feats0)
         f1, index1, n1 = dict_to_features(feats1)
-        m = match_heads(f0, f1, ensemble)
-        raw = len(m)
-        m = verify(m, {"geometry": self.geometry, "threshold": self.threshold})
-        keep = m.inliers if self.geometry != "none" else np.ones(len(m), bool)
-        i0, i1 = index0[m.idx0[keep]], index1[m.idx1[keep]]
-        score = np.clip(1.0 - 0.5 * m.distance[keep] ** 2, 0.0, 1.0).astype(np.float32)
+        m = match_heads(f0, f1, conf)
+        i0, i1 = index0[m.idx0], index1[m.idx1]
+        score = np.clip(1.0 - 0.5 * m.distance**2, 0.0, 1.0).astype(np.float32)
         matches0 = np.full(n0, -1, np.int64)
         matches1 = np.full(n1, -1, np.int64)
         scores0 = np.zeros(n0, np.float32)
@@ -302,25 +316,110 @@ class Matcher:
             "matching_scores0": scores0,
             "matches": np.stack([i0, i1], 1).astype(np.int64),
             "scores": score,
-            "pts0": m.pts0[keep],
-            "pts1": m.pts1[keep],
-            "num_matches": raw,
-            "num_inliers": int(keep.sum()),
-            "geometry": m.geometry,
-            "model": None if m.model is None else np.asarray(m.model, np.float64),
+            "pts0": m.pts0,
+            "pts1": m.pts1,
+            "num_matches": len(m),
         }
-        if "verify" in m.info:
-            out["warning"] = m.info["verify"]
         return _to_tensors(out, device) if device is not None else out
 
     def __repr__(self) -> str:
-        model = f", model={self.model!r}" if self.model else ""
-        return f"rord.Matcher(geometry={self.geometry!r}, threshold={self.threshold:g}{model})"
+        preset = f"{self.preset!r}" if self.preset else ""
+        return f"rord.Matcher({preset})"
 
 
-def _device_of(feats: Any) -> Any:
+GEOMETRIES = ("homography", "fundamental", "essential")
+
+
+def verify(
+    matches: dict,
+    feats0: dict | None = None,
+    feats1: dict | None = None,
+    geometry: str = "homography",
+    threshold: float = 3.0,
+    K0: np.ndarray | None = None,
+    K1: np.ndarray | None = None,
+    conf: dict | None = None,
+) -> dict:
+    r"""Robust geometric verification of a ``Matcher``'s output: ``{"inliers"`` (K, aligned with
+    ``matches["matches"]``), ``"num_inliers"``, ``"geometry"``, ``"geometry_model"``\ ``}``.
+
+    ``geometry``: 'homography' or 'fundamental' (OpenCV USAC MAGSAC++ with rord's checks against
+    degenerate models, ``rord.matching.verify``; ``threshold`` px; ``conf``: more of its
+    options), or 'essential' (the relative pose, with intrinsics ``K0``/``K1``; adds ``R``, ``t``).
+    The points are ``matches["pts0"/"pts1"]``, or the features' keypoints at ``matches["matches"]``.
+    A rejected estimate has no model and no inliers, the reason in ``"warning"``.
+    """
+    if geometry not in GEOMETRIES:
+        raise RordError(f"unknown geometry '{geometry}' ({', '.join(GEOMETRIES)})")
+    device = _device_of(matches, "matches")
+    pts0, pts1 = _match_points(matches, feats0, feats1)
+    out: dict[str, Any] = {"geometry": geometry, "geometry_model": None}
+    if geometry == "essential":
+        if K0 is None or K1 is None:
+            raise RordError("geometry 'essential' needs the intrinsics K0 and K1")
+        est = estimate_pose(pts0, pts1, np.asarray(K0, float), np.asarray(K1, float), conf)
+        inliers = np.zeros(len(pts0), bool) if est is None else est[2]
+        if est is None:
+            out["warning"] = "no relative pose (fewer than 5 matches or no solution)"
+        else:
+            out |= {"R": est[0], "t": est[1]}
+    else:
+        n = len(pts0)
+        m = Matches(pts0, pts1, np.arange(n), np.arange(n), np.zeros(n, np.float32),
+                    np.zeros(n, np.int64))  # fmt: skip
+        m = verify_matches(m, (conf or {}) | {"geometry": geometry, "threshold": threshold})
+        inliers = m.inliers
+        if m.geometry_model is not None:
+            out["geometry_model"] = np.asarray(m.geometry_model, np.float64)
+        if "verify" in m.info:
+            out["warning"] = m.info["verify"]
+    out |= {"inliers": inliers, "num_inliers": int(inliers.sum())}
+    return _to_tensors(out, device) if device is not None else out
+
+
+def _match_points(matches: dict, feats0: dict | None, feats1: dict | None) -> tuple:
+    if not isinstance(matches, dict):
+        raise RordError("verify takes the Matcher's output dict")
+    if "pts0" in matches and "pts1" in matches:
+        p0, p1 = _to_numpy(matches["pts0"]), _to_numpy(matches["pts1"])
+    elif "matches" in matches and feats0 is not None and feats1 is not None:
+        idx = _to_numpy(matches["matches"]).reshape(-1, 2).astype(np.int64)
+        p0 = _unbatch(feats0["keypoints"], 2)[idx[:, 0]]
+        p1 = _unbatch(feats1["keypoints"], 2)[idx[:, 1]]
+    else:
+        raise RordError("verify needs the matches' 'pts0'/'pts1', or 'matches' and both features")
+    return np.asarray(p0, np.float32).reshape(-1, 2), np.asarray(p1, np.float32).reshape(-1, 2)
+
+
+def match_pair(
+    image0: np.ndarray,
+    image1: np.ndarray,
+    preset: str | Any = DEFAULT_MODEL,
+    geometry: str = "homography",
+    threshold: float = 3.0,
+    weights: list[str] | None = None,
+    extract_conf: dict | None = None,
+    match_conf: dict | None = None,
+) -> dict:
+    """Two images matched in one call: extract (the preset, cached), match (its rule), verify.
+
+    ``geometry``: 'homography', 'fundamental' or 'none'. Returns rord's result dict:
+    ``features0/1`` ({head: Features}), ``points0/1`` (one keypoint set per image),
+    ``keypoints0/1``, ``matches`` (``Matches``: pts0, pts1, idx0/idx1 into the keypoints,
+    distance, head, ``inliers``, ``geometry_model``) and ``timings``. ``preset``: a name or an
+    extractor from ``rord.presets.load_model``; ``extract_conf``/``match_conf``: options over the
+    preset's extractor and matcher confs.
+    """
+    if geometry not in MIN_MATCHES:
+        raise RordError(f"unknown geometry '{geometry}' (homography, fundamental or none)")
+    return match_images(
+        image0, image1, preset, weights, geometry, threshold, extract_conf, match_conf
+    )
+
+
+def _device_of(feats: Any, key: str = "keypoints") -> Any:
     if isinstance(feats, dict):
-        kp = feats.get("keypoints")
+        kp = feats.get(key)
         if isinstance(kp, torch.Tensor):
             return kp.device
     return None

@@ -86,3 +86,14 @@ def package_version() -> str:
         return metadata.version("rord")
     except metadata.PackageNotFoundError:
         return "unknown"
+
+
+def missing_requirement(modules: tuple[str, ...] | list[str]) -> str | None:
+    """Why something needing the optional ``modules`` cannot be built here (the first that is
+    not installed), or None if it can: the one check the peers and the LightGlue matchers use."""
+    import importlib.util
+
+    for mod in modules:
+        if importlib.util.find_spec(mod) is None:
+            return f"`{mod}` is not installed"
+    return None

@@ -23,7 +23,6 @@ class Features:
     descriptors: np.ndarray
     image_size: tuple[int, int] = (0, 0)  # (width, height)
     group: int = 1  # 4: descriptors are C×4 with a cyclic orientation axis (90°-equivariant nets)
-    extra: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self.keypoints = np.asarray(self.keypoints, np.float32).reshape(-1, 3)
@@ -54,22 +53,6 @@ class Features:
         if k is None or len(self) <= k:
             return self
         return self.subset(np.argsort(-self.scores, kind="stable")[:k])
-
-
-def concat_heads(feats: dict[str, Features]) -> tuple[Features, np.ndarray]:
-    """All heads' features in one set, and the head index of each keypoint (for output files)."""
-    names = list(feats)
-    parts = [feats[n] for n in names]
-    kp = np.concatenate([p.keypoints for p in parts]) if parts else np.zeros((0, 3))
-    sc = np.concatenate([p.scores for p in parts]) if parts else np.zeros(0)
-    dims = {p.descriptors.shape[1] for p in parts if len(p)}
-    if len(dims) > 1:
-        desc = np.zeros((len(kp), 0), np.float32)
-    else:
-        desc = np.concatenate([p.descriptors for p in parts]) if parts else np.zeros((0, 0))
-    head = np.concatenate([np.full(len(p), i, np.int16) for i, p in enumerate(parts)])
-    size = parts[0].image_size if parts else (0, 0)
-    return Features(kp, sc, desc, size, parts[0].group if parts else 1), head
 
 
 @dataclass
@@ -241,7 +224,7 @@ class Matches:
     distance: np.ndarray
     head: np.ndarray
     inliers: np.ndarray | None = None
-    model: np.ndarray | None = None
+    geometry_model: np.ndarray | None = None  # the verified homography or fundamental matrix
     geometry: str = "none"
     info: dict = field(default_factory=dict)
 

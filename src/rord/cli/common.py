@@ -17,10 +17,10 @@ import cv2
 
 from rord.conf import atomic_write_json
 from rord.errors import RordError
-from rord.extractors.registry import DEFAULT_MODEL, SPEC_KEYS, build_extractor, model_ensemble
 from rord.io.images import write_image
-from rord.matching.ensemble import ENSEMBLE_CONF, RULES, ensemble_conf
+from rord.matching.ensemble import ENSEMBLE_CONF, RULES
 from rord.pipelines.pair import result_to_json
+from rord.presets import DEFAULT_MODEL, SPEC_KEYS, build_from_spec, matcher_conf
 from rord.viz import VIZ_CONF, draw_matches
 
 
@@ -94,7 +94,7 @@ def extractor_spec(args: argparse.Namespace) -> dict:
 
 
 def get_extractor(args: argparse.Namespace) -> Any:
-    return build_extractor(extractor_spec(args))
+    return build_from_spec(extractor_spec(args))
 
 
 def add_ensemble_args(p: argparse.ArgumentParser | Any) -> None:
@@ -107,21 +107,23 @@ def add_ensemble_args(p: argparse.ArgumentParser | Any) -> None:
     )
     p.add_argument(
         "--ensemble-rule",
-        default=ENSEMBLE_CONF["rule"],
+        default=None,
         choices=list(RULES),
         help="how two heads' matches combine: the paper's 'distance' (pooled, best "
         "--keep-fraction), 'consensus' (found by both heads; needs shared keypoints), "
-        "'union' (found by either head, mutual over both); auto: the model's own rule "
-        "(rord-ce-union: union), else consensus when the heads share keypoints",
+        "'union' (found by either head, mutual over both), 'auto' (consensus when the heads "
+        "share keypoints, else distance) (default: the model's own rule; the default model: union)",
     )
 
 
 def get_ensemble_conf(args: argparse.Namespace) -> dict:
     """The ensemble options of the command line, checked before any work starts."""
     conf = {"keep_fraction": args.keep_fraction, "rule": args.ensemble_rule}
-    conf = model_ensemble(getattr(args, "model", None), conf)  # 'auto': the model's own rule
-    ensemble_conf(conf)  # one-line error (exit 2) for a keep fraction outside (0, 1]
-    return conf
+    model = getattr(args, "model", None)
+    if model is None:  # per method (rord eval): each source resolves its preset's rule
+        matcher_conf(None, conf)  # one-line error (exit 2) for a keep fraction outside (0, 1]
+        return conf
+    return matcher_conf(model, conf)  # the preset's rule unless --ensemble-rule names one
 
 
 def add_viz_args(p: argparse.ArgumentParser | Any, flag: str | None = "--viz") -> None:

@@ -23,7 +23,6 @@ from rord.cli.common import (
 from rord.cli.extract import check_h5, extract_store, report_failures
 from rord.conf import atomic_write_json
 from rord.errors import RordError
-from rord.extractors.registry import DEFAULT_MODEL
 from rord.io.camera import check_depth_shape, read_camera, read_depth
 from rord.io.h5store import FeatureStore
 from rord.io.homography import load_homography
@@ -32,10 +31,16 @@ from rord.io.pairs import read_pairs, read_positions, write_pairs
 from rord.ortho.rectify import rectify_rgbd
 from rord.pipelines.pair import match_images, match_ortho
 from rord.pipelines.pairs import by_radius, exhaustive, sequential
-from rord.pipelines.rotation.frontend import UprightFrontEnd, load_upright_matcher, match_upright
+from rord.pipelines.rotation.frontend import (
+    UPRIGHT_MATCHERS,
+    UprightFrontEnd,
+    load_upright_matcher,
+    match_upright,
+)
 from rord.pipelines.stores.distributed import match_distributed
 from rord.pipelines.stores.match import match_conf, match_to_store, set_threads
 from rord.pipelines.stores.upright import match_upright_to_store
+from rord.presets import DEFAULT_MODEL
 from rord.viz import draw_matches, fit_size, stack_panels
 
 
@@ -135,7 +140,7 @@ def match_orthographic(args: argparse.Namespace, ensemble: dict) -> int:
             "homography_source": [info[0], info[1]],
             "num_matches": len(mo),
             "num_inliers": mo.num_inliers,
-            "model": None if mo.model is None else np.asarray(mo.model).tolist(),
+            "model": None if mo.geometry_model is None else np.asarray(mo.geometry_model).tolist(),
             "matches_inside_images": int(out["original"]["ortho_mask"].sum()),
         },
         **exif_orientations(args.image0, args.image1),
@@ -205,7 +210,7 @@ def match_upright_pair(args: argparse.Namespace) -> int:
             "num_inliers": m.num_inliers,
             "geometry": m.geometry,
             m.geometry if m.geometry != "none" else "model": (
-                np.asarray(m.model).tolist() if m.model is not None else None
+                np.asarray(m.geometry_model).tolist() if m.geometry_model is not None else None
             ),
             "seconds": round(seconds, 3),
         }
@@ -394,8 +399,8 @@ def register_cli(sub: argparse._SubParsersAction) -> None:
         "--upright-matcher",
         default=None,
         metavar="NAME",
-        help="match with an upright matcher (aliked+lightglue, disk+lightglue, xfeat+lighterglue, "
-        "sift, xfeat …) behind rord's rotation front-end: image B is turned upright by the "
+        help=f"match with an upright matcher ({', '.join(UPRIGHT_MATCHERS)} …) behind rord's "
+        "rotation front-end: image B is turned upright by the "
         "rotation --model estimates, matched, and mapped back",
     )
     m.add_argument(

@@ -17,9 +17,9 @@ from rord.cli.common import (
     report,
     viz_conf,
 )
-from rord.extractors.registry import DEFAULT_MODEL, list_models
 from rord.geometry.homography import corner_error
 from rord.pipelines.pair import match_images
+from rord.presets import DEFAULT_MODEL, list_models
 from rord.testing.pairs import demo_pair
 
 
@@ -48,7 +48,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     res = match_images(
         img0, img1, ex, geometry="homography", threshold=args.threshold, ensemble_conf=ensemble
     )
-    err = corner_error(res["matches"].model, H, img0.shape[1], img0.shape[0])
+    err = corner_error(res["matches"].geometry_model, H, img0.shape[1], img0.shape[0])
     args.json = str(out / "demo_matches.json")
     args.viz = str(out / "demo_matches.png")
     report(res, args, img0, img1, {"ground_truth_homography": H.tolist(), "corner_error_px": err})

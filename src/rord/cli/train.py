@@ -6,14 +6,17 @@ from __future__ import annotations
 import argparse
 import sys
 
-from rord.extractors.registry import REGISTRY
+from rord.extractors.registry import NETWORKS
+from rord.presets import PRESETS
 from rord.train.pairs import MODES
 from rord.train.run import RESUME_CHANGEABLE, flag
 from rord.train.scene_info import convert_scene_info
 from rord.train.trainer import TRAIN_CONF, export, train
 
 D = TRAIN_CONF  # the defaults every flag's help shows
-BUNDLED = ", ".join(n for n, s in REGISTRY.items() if s.source == "bundled")
+BUNDLED = ", ".join(
+    [*NETWORKS, *(n for n, p in PRESETS.items() if p["extractor"]["kind"] == "bundled")]
+)
 
 TRAIN_HELP = f"""\
 Train or fine-tune rord's compact network with the RoRD recipe (homography pairs from a photo
@@ -32,7 +35,7 @@ Examples:
   rord train --data photos/ --out runs/mine-rord --mode rord --train-head rord \\
       --freeze-backbone --copy-head-from vanilla --init rord-compact --steps 600
   # fine-tune the default on your own COLMAP reconstruction (project/sparse/0, project/images)
-  rord train --sfm project/ --data photos/ --init rord-ce --train-head both --mode rot45 \\
+  rord train --sfm project/ --data photos/ --init default --train-head both --mode rot45 \\
       --train-blocks 1 --out runs/my-scene --steps 1000
 """
 

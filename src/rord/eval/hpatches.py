@@ -232,7 +232,7 @@ def evaluate(
                 m, {"geometry": "homography", "threshold": ransac_threshold, "min_inliers": 0}
             )
             w, h = _image_size(f0, seq.ref)
-            err = corner_error(m.model, H, w, h)
+            err = corner_error(m.geometry_model, H, w, h)
             rec["inliers"] = m.num_inliers
             rec["corner_error"] = err if np.isfinite(err) else None
         pairs.append(rec)

@@ -38,11 +38,10 @@ from rord.geometry.robust import (  # noqa: F401 - the benchmark's estimators, r
     FUNDAMENTAL_ESTIMATOR,
     HOMOGRAPHY_ESTIMATOR,
     POSE_ESTIMATOR,
-    estimate_fundamental,
-    estimate_homography,
     estimate_pose,
     estimator_backend,
     normalize,
+    ransac,
 )
 
 POSE_THRESHOLDS = (5.0, 10.0, 20.0)  # degrees, AUC
@@ -239,7 +238,7 @@ def score_homography(
 ) -> dict:
     """The pair's record: matches, inliers, mean corner error (inf: failed), MMA@3 of raw matches."""
     rec: dict = {"matches": int(len(pts0)), "mma3": match_precision(pts0, pts1, H_gt, 3.0)}
-    est = estimate_homography(pts0, pts1, conf)
+    est = ransac(pts0, pts1, "homography", conf)
     if est is None:
         return rec | {"inliers": 0, "corner_error": np.inf}
     H, inl = est
@@ -248,7 +247,7 @@ def score_homography(
 
 def score_fundamental(pts0: np.ndarray, pts1: np.ndarray, conf: dict | None = None) -> dict:
     """Fundamental-matrix inliers of the raw matches (no ground truth)."""
-    est = estimate_fundamental(pts0, pts1, conf)
+    est = ransac(pts0, pts1, "fundamental", conf)
     return {"matches": int(len(pts0)), "inliers": 0 if est is None else int(est[1].sum())}
 
 

@@ -7,6 +7,10 @@ and per-set summaries; ``markdown(results)`` prints the tables. Two-stage matche
 ``match_features``, see ``rord.pipelines.matchers``) get their per-image features cached on disk, keyed by
 the matcher's extraction config (and its network parameters), the image file (path, size, mtime)
 and the view (shown size, quarter turns), so a rerun or a new matching rule re-extracts nothing.
+
+This module is one piece: the task loaders, the runner with its on-disk feature cache, the summaries and the
+tables share one record format and one argument set (``add_arguments``/``main``, used by both
+``rord eval pairs`` and ``benchmarks/real_pairs.py``); split, each part would import the others.
 """
 
 from __future__ import annotations
@@ -470,11 +474,10 @@ def _jsonable(o):
 
 
 # -- command line ------------------------------------------------------------------------------------
-DEFAULT_METHODS = [
+DEFAULT_METHODS = [  # public presets (ablations: RORD_PRESETS=benchmarks/presets.json)
     "sift",
-    "rord-ce",
-    "rord-ce-union",
-    "rord-ce-d2",
+    "rord-ce-union-sfm",
+    "rord-ce-sfm",
     "aliked-n16rot",
     "aliked+lightglue",
 ]

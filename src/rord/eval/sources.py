@@ -23,9 +23,9 @@ import numpy as np
 
 from rord.conf import file_digest
 from rord.errors import RordError
-from rord.extractors.registry import REGISTRY, extraction_conf, get_spec, load_model, model_ensemble
 from rord.io.features import load_heads, save_npz
 from rord.io.images import read_image, write_image
+from rord.presets import bundled_file, extraction_conf, get_preset, load_model, matcher_conf
 from rord.types import Features
 
 
@@ -98,9 +98,9 @@ class FeatureSource:
         )
 
     def ensemble(self, conf: dict | None = None) -> dict:
-        """The ensemble options for this method: ``conf`` with a rule left at 'auto' replaced by
-        the model's own (``rord-ce-union``: the union rule; ``model_ensemble``)."""
-        return model_ensemble(self.info.get("name"), conf)
+        """The ensemble options for this method: the preset's own (``rord.presets``: the
+        default's union rule), ``conf``'s over them; features from elsewhere: ``conf``'s."""
+        return matcher_conf(self.info.get("name"), conf)
 
     @property
     def backend(self) -> str:
@@ -212,9 +212,9 @@ def _describe(extractor, name: str | None, weights: list[str] | None) -> dict:
         info["extractor_conf"] = {k: conf[k] for k in sorted(conf)}
     files = [Path(w) for w in (weights or [])]
     if not files and kind is None and name is not None:
-        spec = REGISTRY.get(name)
-        if spec is not None and spec.source == "bundled" and spec.file.is_file():
-            files = [spec.file]
+        file = bundled_file(name)
+        if file is not None and file.is_file():
+            files = [file]
     info["weights"] = [
         {"path": str(f), "sha256": file_digest(f)[:16]} for f in files if f.is_file()
     ]
@@ -257,7 +257,7 @@ def make_sources(
             raise RordError(f"--weights given for '{m}', which is not in --methods")
     sources = []
     for m in methods:
-        get_spec(m)  # an unknown name fails before anything is built
+        get_preset(m)  # an unknown name fails before anything is built
         conf = extraction_conf(m, device, max_keypoints, max_edge, multiscale)
         sources.append(
             FeatureSource(m, weights=by_method.get(m), conf=conf, cache_dir=cache, top_k=top_k)

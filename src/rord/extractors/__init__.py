@@ -1,34 +1,16 @@
-"""Feature extractors: rord's dense networks, OpenCV SIFT/ORB and the peers, behind one registry.
+"""Feature extractors: rord's dense networks, OpenCV SIFT/ORB and the peers, built from an
+extractor conf (``build_extractor``; which conf a name stands for: ``rord.presets``).
 
 Every extractor has ``.heads``, ``.timings`` and ``.extract(image) -> {head: Features}``.
 """
 
 from rord.extractors.registry import (
-    DEFAULT_MODEL,
+    NETWORKS,
     PEERS,
-    REGISTRY,
-    SPEC_KEYS,
-    ModelSpec,
+    SCHEMAS,
     build_extractor,
-    extraction_conf,
-    list_models,
-    load_model,
     load_peer,
-    missing_requirement,
-    model_conf,
+    peer_requirement,
 )
 
-__all__ = [
-    "DEFAULT_MODEL",
-    "PEERS",
-    "REGISTRY",
-    "SPEC_KEYS",
-    "ModelSpec",
-    "build_extractor",
-    "extraction_conf",
-    "list_models",
-    "load_model",
-    "load_peer",
-    "missing_requirement",
-    "model_conf",
-]
+__all__ = ["NETWORKS", "PEERS", "SCHEMAS", "build_extractor", "load_peer", "peer_requirement"]

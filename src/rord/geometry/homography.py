@@ -64,13 +64,6 @@ def rotation_homography(
     return T1 @ R @ T0, (nw, nh)
 
 
-def homography_angle(H: np.ndarray, x: float, y: float) -> float:
-    """In-plane rotation (degrees, 0–180) that H applies around point (x, y)."""
-    p = warp_points(H, np.array([[x, y], [x + 10.0, y]]))
-    v = p[1] - p[0]
-    return float(abs(np.degrees(np.arctan2(v[1], v[0]))))
-
-
 def random_homography(
     rng: np.random.Generator,
     width: int,

@@ -116,51 +116,48 @@ def estimate_pose(
     return R, t.ravel() / np.linalg.norm(t), m2.ravel() > 0
 
 
-def estimate_homography(
-    pts0: np.ndarray, pts1: np.ndarray, conf: dict | None = None
+MIN_POINTS = {"homography": 4, "fundamental": 8}
+ESTIMATORS = {"homography": HOMOGRAPHY_ESTIMATOR, "fundamental": FUNDAMENTAL_ESTIMATOR}
+
+
+def ransac(
+    pts0: np.ndarray, pts1: np.ndarray, geometry: str, conf: dict | None = None
 ) -> tuple[np.ndarray, np.ndarray] | None:
-    """(H, inlier mask) with a fixed pixel threshold, or None (< 4 matches / no model).
-    'poselib': LO-RANSAC + refinement; 'opencv': USAC_MAGSAC."""
-    c = HOMOGRAPHY_ESTIMATOR | (conf or {})
+    """The one robust estimator of a homography or a fundamental matrix: (model, inlier mask)
+    with a fixed pixel threshold, or None (fewer than 4 / 8 matches, or no model). ``conf``:
+    ``backend`` ('poselib': LO-RANSAC + refinement; 'opencv': USAC_MAGSAC; 'auto'),
+    ``threshold``, ``confidence``, ``max_iters`` over ``ESTIMATORS[geometry]``; every caller
+    (verification, the benchmarks, guided matching, the front-end's quarter turns) says its own."""
+    if geometry not in ESTIMATORS:
+        raise RordError(f"unknown geometry '{geometry}' (homography or fundamental)")
+    c = ESTIMATORS[geometry] | (conf or {})
     p0 = np.asarray(pts0, np.float64).reshape(-1, 2)
     p1 = np.asarray(pts1, np.float64).reshape(-1, 2)
-    if len(p0) < 4:
+    n_min = MIN_POINTS[geometry]
+    if len(p0) < n_min:
         return None
     if estimator_backend(c["backend"]) == "poselib":
         import poselib
 
-        H, info = poselib.estimate_homography(p0, p1, _ransac_opt(c, "max_reproj_error"), {})
-        inl = np.asarray(info.get("inliers", []), bool)
-        H = np.asarray(H, np.float64)
-        if inl.sum() < 4 or not np.all(np.isfinite(H)) or abs(H[2, 2]) < 1e-12:
-            return None
-        return H / H[2, 2], inl
-    H, mask = cv2.findHomography(
-        p0, p1, cv2.USAC_MAGSAC, c["threshold"], maxIters=c["max_iters"], confidence=c["confidence"]
-    )
-    if H is None or mask is None:
-        return None
-    return H, mask.ravel().astype(bool)
-
-
-def estimate_fundamental(
-    pts0: np.ndarray, pts1: np.ndarray, conf: dict | None = None
-) -> tuple[np.ndarray, np.ndarray] | None:
-    """(F, inlier mask) with a fixed pixel threshold, or None (< 8 matches / no model)."""
-    c = FUNDAMENTAL_ESTIMATOR | (conf or {})
-    p0 = np.asarray(pts0, np.float64).reshape(-1, 2)
-    p1 = np.asarray(pts1, np.float64).reshape(-1, 2)
-    if len(p0) < 8:
-        return None
-    if estimator_backend(c["backend"]) == "poselib":
-        import poselib
-
+        if geometry == "homography":
+            H, info = poselib.estimate_homography(p0, p1, _ransac_opt(c, "max_reproj_error"), {})
+            inl = np.asarray(info.get("inliers", []), bool)
+            H = np.asarray(H, np.float64)
+            if inl.sum() < 4 or not np.all(np.isfinite(H)) or abs(H[2, 2]) < 1e-12:
+                return None
+            return H / H[2, 2], inl
         F, info = poselib.estimate_fundamental(p0, p1, _ransac_opt(c, "max_epipolar_error"), {})
         inl = np.asarray(info.get("inliers", []), bool)
         return (np.asarray(F, np.float64), inl) if inl.sum() >= 8 else None
-    F, mask = cv2.findFundamentalMat(
-        p0, p1, cv2.USAC_MAGSAC, c["threshold"], c["confidence"], c["max_iters"]
-    )
-    if F is None or mask is None:
+    if geometry == "homography":
+        M, mask = cv2.findHomography(
+            p0, p1, cv2.USAC_MAGSAC, c["threshold"], maxIters=c["max_iters"],
+            confidence=c["confidence"],
+        )  # fmt: skip
+    else:
+        M, mask = cv2.findFundamentalMat(
+            p0, p1, cv2.USAC_MAGSAC, c["threshold"], c["confidence"], c["max_iters"]
+        )
+    if M is None or mask is None:
         return None
-    return F[:3], mask.ravel().astype(bool)
+    return M[:3], mask.ravel().astype(bool)

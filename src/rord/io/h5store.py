@@ -1,7 +1,10 @@
 """HDF5 feature and match stores in hloc's layout: the file format, parts and their merge.
 
-The pipelines that fill them (single process or Dask) are ``rord.pipelines.store`` and
-``rord.pipelines.stores.distributed``.
+The pipelines that fill them (single process or Dask) are ``rord.pipelines.stores``.
+
+This module is one piece: the file format — datasets, metadata and its check, the parts and their merge, the
+lock — is read and written by the same layout constants and checks; a reader apart from its
+writer could drift from it unnoticed.
 
 features.h5, one group per image name (its path relative to the image folder; '/' makes nested
 groups, as in hloc). Every distinct keypoint is stored once (``rord.types.PointSet``), so
@@ -188,11 +191,6 @@ def read_points(g: h5py.Group, head_names: Sequence[str], where: str = "") -> Po
         descs[h] = dh.astype(np.float32).T
         groups[h] = int(g[key].attrs.get("group", 1))
     return PointSet(kp3, scores, size, index, descs, groups)
-
-
-def read_features(g: h5py.Group, head_names: Sequence[str]) -> dict[str, Features]:
-    """An image group back as ``{head: Features}`` (float32 descriptors), in head order."""
-    return read_points(g, head_names).to_heads()
 
 
 class FeatureStore:
@@ -425,11 +423,6 @@ def store_lock(out: str | Path) -> Iterator[None]:
         yield
     finally:
         fh.close()
-
-
-def scan_done(out: Path, meta: dict) -> set[str]:
-    """Items already in ``out`` or in its whole parts; options must match the earlier run's."""
-    return scan(out, meta)[0]
 
 
 def scan(out: Path, meta: dict) -> tuple[set[str], dict[str, str]]:

@@ -37,7 +37,7 @@ def shared_keypoints(feats: dict[str, Features], heads: list[str]) -> bool:
 
 
 def offsets(feats: dict[str, Features]) -> dict[str, int]:
-    """Start of each named set in the concatenation of all sets (rord.types.concat_heads)."""
+    """Start of each named set in the concatenation of all sets (the heads in order)."""
     out, total = {}, 0
     for name, f in feats.items():
         out[name] = total

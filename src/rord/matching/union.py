@@ -20,7 +20,7 @@ from __future__ import annotations
 import numpy as np
 
 from rord.conf import merge_conf
-from rord.matching.locality import locality_filter, locality_scores
+from rord.matching.locality import locality_scores
 from rord.matching.mnn import cyclic_shift, mutual_nn
 from rord.matching.sets import VIEW_SEP, offsets, shared_keypoints, view_angle, view_pairs
 from rord.types import Features, Matches
@@ -38,10 +38,6 @@ UNION_CONF = {
     "vote_head": None,  # None: each head votes for its own pairing; a head name: that head's vote
     # sets the pairing of every head (half the voting cost with two heads)
     "max_distance": None,
-    # neighbourhood consistency (rord.matching.locality): keep a match when >= locality_min of
-    # its locality_k nearest matches in image 0 are among its nearest in image 1 (None: off)
-    "locality_k": None,
-    "locality_min": 2,
 }
 
 
@@ -194,8 +190,6 @@ def match_union(
         m = union_max(f0, f1, heads, pairings, ratio, md, off0, off1)
     else:
         m = _union_heads(f0, f1, heads, pairings, ratio, md, shared, off0, off1)
-    if conf["locality_k"]:
-        m = locality_filter(m, int(conf["locality_k"]), int(conf["locality_min"]))
     m.info["heads"] = heads
     m.info["ensemble_rule"] = f"union-{conf['mode']}" if shared else "union-pooled"
     m.info["orientation_step_deg"] = orientation

@@ -12,11 +12,11 @@ inliers, with the reason in ``Matches.info["verify"]``.
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 
 from rord.conf import merge_conf
 from rord.errors import RordError
+from rord.geometry.robust import ransac
 from rord.types import Matches
 
 VERIFY_CONF = {
@@ -28,6 +28,7 @@ VERIFY_CONF = {
     "min_inliers": 15,
 }
 MIN_MATCHES = {"homography": 4, "fundamental": 8, "none": 0}
+OPENCV = {"backend": "opencv"}  # verification is OpenCV's USAC MAGSAC++ (PoseLib: the benchmarks)
 MAX_CONDITION = 1e6  # normalised homography: largest / smallest singular value
 MIN_SPREAD_PX = 1.0  # inliers' spread across their main line (std, pixels)
 
@@ -41,7 +42,7 @@ def verify(m: Matches, conf: dict | None = None) -> Matches:
         raise RordError(f"unknown geometry '{g}' (homography, fundamental or none)")
     m.geometry = g
     m.inliers = np.zeros(len(m), bool)
-    m.model = None
+    m.geometry_model = None
     if g == "none":
         m.inliers[:] = True
         return m
@@ -50,30 +51,16 @@ def verify(m: Matches, conf: dict | None = None) -> Matches:
         return m
     p0 = m.pts0.astype(np.float64)
     p1 = m.pts1.astype(np.float64)
-    if g == "homography":
-        M, mask = cv2.findHomography(
-            p0,
-            p1,
-            cv2.USAC_MAGSAC,
-            conf["threshold"],
-            maxIters=conf["max_iters"],
-            confidence=conf["confidence"],
-        )
-    else:
-        M, mask = cv2.findFundamentalMat(
-            p0, p1, cv2.USAC_MAGSAC, conf["threshold"], conf["confidence"], conf["max_iters"]
-        )
-        if M is not None and M.shape != (3, 3):
-            M = M[:3]
-    if M is None or mask is None:
+    est = ransac(p0, p1, g, {k: conf[k] for k in ("threshold", "confidence", "max_iters")} | OPENCV)
+    if est is None:
         m.info["verify"] = f"{g} estimation failed"
         return m
-    inliers = mask.ravel().astype(bool)
+    M, inliers = est
     reason = degenerate(g, M, p0[inliers], p1[inliers], int(conf["min_inliers"] or 0))
     if reason is not None:
         m.info["verify"] = reason
         return m
-    m.model = M
+    m.geometry_model = M
     m.inliers = inliers
     return m
 

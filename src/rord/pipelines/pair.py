@@ -12,11 +12,10 @@ from typing import Any
 import numpy as np
 
 from rord.errors import RordError
-from rord.extractors.cache import cached_model
-from rord.extractors.registry import DEFAULT_MODEL, model_ensemble
 from rord.geometry.homography import check_homography, warp_points
 from rord.matching import match_heads, verify
 from rord.ortho.rectify import DEFAULT_SIZE, view_coverage, view_size, warp_to_ortho
+from rord.presets import DEFAULT_MODEL, cached_model, matcher_conf
 from rord.types import Features, Matches, PointSet, point_matches
 
 
@@ -47,8 +46,10 @@ def match_images(
     f1 = extractor.extract(img1)
     t2 = time.perf_counter()
     p0, p1 = PointSet.from_heads(f0), PointSet.from_heads(f1)
-    # a rule left at 'auto' becomes the model's own (a name, or an extractor load_model built)
-    ensemble_conf = model_ensemble(model, ensemble_conf)
+    # the preset's own rule, the user's options over it (a name, or an extractor load_model built)
+    ensemble_conf = matcher_conf(
+        model if isinstance(model, str) else getattr(model, "preset", None), ensemble_conf
+    )
     m = point_matches(match_heads(f0, f1, ensemble_conf), p0, p1)
     t3 = time.perf_counter()
     m = verify(m, {"geometry": geometry, "threshold": threshold})
@@ -96,9 +97,9 @@ def result_to_json(res: dict, model_name: str) -> dict:
         "geometry": m.geometry,
         "timings": {k: round(v, 4) for k, v in res["timings"].items()},
     }
-    if m.model is not None:
+    if m.geometry_model is not None:
         out["fundamental" if m.geometry == "fundamental" else "homography"] = np.asarray(
-            m.model
+            m.geometry_model
         ).tolist()
     else:
         out["homography" if m.geometry == "homography" else m.geometry] = None

@@ -234,7 +234,7 @@ def register_rgbd(
     keep = (
         m.inliers if conf["geometry"] != "none" and m.inliers is not None else np.ones(len(m), bool)
     )
-    if m.geometry != "none" and m.model is None:
+    if m.geometry != "none" and m.geometry_model is None:
         keep = np.ones(len(m), bool)  # the 2D pre-filter failed; let 3D RANSAC decide
     if keep.sum() < 3:
         raise RordError(f"too few matches for a rigid transform ({int(keep.sum())} < 3)")

@@ -19,7 +19,8 @@ import torch
 
 from rord.conf import atomic_write_bytes
 from rord.errors import RordError
-from rord.extractors.registry import REGISTRY
+from rord.extractors.registry import NETWORKS
+from rord.presets import is_preset
 
 # what a resumed run may change: its length and what it logs, never what or how it learns
 # (a new --steps also stretches or shrinks the learning-rate schedule from the checkpoint on)
@@ -126,7 +127,11 @@ def comparable(key: str, value: Any) -> Any:
     if key in PATH_KEYS:
         return str(Path(value).resolve())
     if key == "init":
-        return str(value) if str(value) in REGISTRY else str(Path(value).resolve())
+        return (
+            str(value)
+            if str(value) in NETWORKS or is_preset(str(value))
+            else str(Path(value).resolve())
+        )
     return json.loads(json.dumps(value))
 
 

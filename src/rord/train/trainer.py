@@ -1,8 +1,11 @@
 """`rord train`: resumable training runs (checkpoints written atomically, exact resume).
 
 A run folder holds config.json, checkpoint.pt (weights, optimiser, step, RNG), log.jsonl and,
-at the end, model.safetensors (loadable by ``rord.extractors.load_model``). Pairs are a function of (seed, step), so
+at the end, model.safetensors (loadable with ``--weights``). Pairs are a function of (seed, step), so
 a killed run resumed from its last checkpoint continues with exactly the data it would have seen.
+
+This module is one piece: the configuration's check, the starting model, the loop, its checkpoints and the
+export share one run state (config, network, optimiser, step, RNG) that exact resume depends on.
 """
 
 from __future__ import annotations
@@ -22,13 +25,16 @@ from tqdm import tqdm
 from rord.conf import atomic_write_bytes, atomic_write_json, merge_conf
 from rord.errors import RordError
 from rord.extractors.dense import DenseExtractor
-from rord.extractors.registry import REGISTRY
+from rord.extractors.registry import NETWORKS
 from rord.geometry.homography import warp_points
 from rord.io.images import write_image
 from rord.matching import mutual_nn
 from rord.nets.compact import CompactNet
 from rord.nets.equivariant import EquivariantNet
 from rord.nets.weights import load_model_file, save_model
+from rord.presets import bundled_file, is_preset
+from rord.presets import kind as preset_kind
+from rord.presets import names as preset_names
 from rord.train.loss import d2_loss, sample_map
 from rord.train.megadepth import MegaDepthPairs, pair_target
 from rord.train.pairs import MODES, batch_pairs, list_images, load_gray_images, make_pair
@@ -61,7 +67,7 @@ TRAIN_CONF = {
     "arch": "compact",  # 'compact' | 'c4' (exactly 90°-equivariant, rord.nets.equivariant)
     "width": [32, 64, 128, 128],
     "descriptor_dim": 128,
-    "init": None,  # bundled model name (rord-compact, rord-ce …), .safetensors file or run folder
+    "init": None,  # shipped network or preset (default, rord-compact …), .safetensors file or run folder
     "mode": "standard",  # 'standard' | 'rord' | 'rot45' | 'combined'
     "train_head": "vanilla",  # 'vanilla' | 'rord' | 'both' (vanilla on standard, rord on --mode)
     "freeze_backbone": False,  # the RoRD recipe: True, train only the head's last layer
@@ -103,18 +109,20 @@ def new_net(conf: dict) -> CompactNet | EquivariantNet:
 
 
 def resolve_init(value: str | Path) -> Path:
-    """``--init``: a bundled model's name (see ``rord models``), a .safetensors file or a run folder."""
+    """``--init``: a shipped network (``default``, ``sfm``, ``compact``), a preset on one of them
+    (``rord-compact``, ``rord-ce-sfm`` … see ``rord models``), a .safetensors file or a run
+    folder."""
     name = str(value)
-    bundled = sorted(n for n, s in REGISTRY.items() if s.source == "bundled")
-    if name in REGISTRY:
-        spec = REGISTRY[name]
-        if spec.source != "bundled":
+    bundled = [*NETWORKS, *(n for n in preset_names() if preset_kind(n) == "bundled")]
+    if name in NETWORKS or is_preset(name):
+        file = NETWORKS.get(name) or bundled_file(name)
+        if file is None:
             raise RordError(
                 f"--init {name}: not one of rord's bundled models ({', '.join(bundled)})"
             )
-        if not spec.file.is_file():
-            raise RordError(f"--init {name}: its weights {spec.file} are missing from this install")
-        return spec.file
+        if not file.is_file():
+            raise RordError(f"--init {name}: its weights {file} are missing from this install")
+        return file
     p = Path(value)
     if p.is_dir():
         if not (p / "model.safetensors").is_file():

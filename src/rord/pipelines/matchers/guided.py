@@ -19,7 +19,7 @@ import time
 import numpy as np
 
 from rord.conf import merge_conf
-from rord.geometry.robust import estimate_fundamental
+from rord.geometry.robust import ransac
 from rord.matching.sets import offsets, shared_keypoints
 from rord.matching.union import head_pairings, union_max
 from rord.types import Features, Matches
@@ -50,8 +50,11 @@ def guided_matches(
     f0: dict[str, Features], f1: dict[str, Features], first: Matches, conf: dict | None = None
 ) -> Matches:
     c = merge_conf(GUIDED_CONF, conf)
-    est = estimate_fundamental(
-        first.pts0, first.pts1, {"threshold": c["fit_threshold"], "backend": c["backend"]}
+    est = ransac(
+        first.pts0,
+        first.pts1,
+        "fundamental",
+        {"threshold": c["fit_threshold"], "backend": c["backend"]},
     )
     if est is None or est[1].sum() < c["min_inliers"]:
         first.info["guided"] = False

@@ -4,28 +4,24 @@ LightGlue pairs, guided matching."""
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
 
 from rord.errors import RordError
-from rord.extractors.registry import get_spec, load_model, model_ensemble
 from rord.matching.ensemble import ENSEMBLE_CONF
 from rord.matching.union import UNION_CONF
 from rord.pipelines.matchers.base import ExtractorMatcher, PairMatcher
 from rord.pipelines.matchers.glue import LightGlueMatcher
 from rord.pipelines.matchers.guided import GuidedMatcher
+from rord.presets import get_preset, load_model, matcher_conf
 
 LIGHTGLUE_NAMES = ("aliked+lightglue", "disk+lightglue")
-
-# extra named matching rules for registry models: label -> (model, ensemble conf)
-NAMED_RULES: dict[str, tuple[str, dict]] = {}
 
 
 def load_pair_matcher(
     spec: str, conf: dict | None = None, weights: list[str] | None = None
 ) -> PairMatcher:
-    """The pair matcher named by ``spec``: ``aliked+lightglue``, ``disk+lightglue``, a named rule
-    of ``NAMED_RULES``, or any model of ``rord models`` (``sift``, ``rord-ce``, ``rord-ce-union``,
-    ``aliked-n16rot`` …), then optionally ``:RULE`` (an ensemble rule: ``distance``,
+    """The pair matcher named by ``spec``: ``aliked+lightglue``, ``disk+lightglue``, or any preset
+    (``rord.presets``: ``sift``, ``rord-ce-union-sfm``, ``aliked-n16rot`` …, and registered ones
+    such as the benchmarks' ``rord-ce``), then optionally ``:RULE`` (an ensemble rule: ``distance``,
     ``consensus``, ``union``, ``auto``) and ``,key=value`` options:
 
     * keys of the ensemble configuration (``rord.matching.ENSEMBLE_CONF``) or of the union rule
@@ -35,8 +31,7 @@ def load_pair_matcher(
     * values are JSON (``null``, ``true``, numbers, lists — their commas kept) or plain strings.
 
     ``guided:SPEC`` wraps SPEC in guided matching (``rord.pipelines.matchers.guided``, options ``g.KEY``).
-    A model's own ensemble rule (``ModelSpec.ensemble``, e.g. ``rord-ce-union``) applies when the
-    rule is left at 'auto'. ``conf``: extractor options (``max_keypoints``, ``max_edge``,
+    The preset's own ensemble rule applies unless ``:RULE`` names another. ``conf``: extractor options (``max_keypoints``, ``max_edge``,
     ``device`` …) under the spec's own ``x.`` options."""
     conf = dict(conf or {})
     if spec.startswith("guided:"):
@@ -53,23 +48,19 @@ def load_pair_matcher(
         m = LightGlueMatcher(base.split("+")[0], conf)
         m.name = spec
         return m
-    if base in NAMED_RULES:
-        model, match_conf = NAMED_RULES[base]
-        match_conf = dict(match_conf)
-    else:
-        model, _, rule = base.partition(":")
-        match_conf = {"rule": rule} if rule else {}
-    get_spec(model)  # an unknown name is a one-line error before any option is read
-    match_conf = model_ensemble(model, match_conf)  # 'rord-ce-union': its rule, then options
+    model, _, rule = base.partition(":")
+    get_preset(model)  # an unknown name is a one-line error before any option is read
+    # the preset's rule and options; ':RULE' names a rule with its own defaults instead
+    match_conf = matcher_conf(None if rule else model, {"rule": rule} if rule else None)
     for k, v in options(opts, spec).items():
         if k.startswith("x."):
             conf[k[2:]] = v
-        elif k in UNION_CONF and match_conf.get("rule") == "union":
-            match_conf["union"] = {**match_conf.get("union", {}), k: v}
+        elif k in UNION_CONF and match_conf["rule"] == "union":
+            match_conf["union"] = {**match_conf["union"], k: v}
         elif k in ENSEMBLE_CONF:
             match_conf[k] = v
         elif k in UNION_CONF:
-            match_conf["union"] = {**match_conf.get("union", {}), k: v}
+            match_conf["union"] = {**match_conf["union"], k: v}
         else:
             raise RordError(f"'{spec}': unknown option '{k}' (ensemble, union or x.<extractor>)")
     ex = load_model(model, weights, conf)
@@ -102,11 +93,3 @@ def options(opts: list[str], spec: str) -> dict:
         except ValueError:
             out[k] = v
     return out
-
-
-def register_rule(label: str, model: str, match_conf: dict) -> None:
-    """Make ``label`` a pair-matcher name: ``model``'s features with ensemble options ``match_conf``."""
-    NAMED_RULES[label] = (model, dict(match_conf))
-
-
-MatcherFactory = Callable[[dict | None], PairMatcher]

@@ -24,14 +24,16 @@ import numpy as np
 
 from rord.conf import merge_conf
 from rord.errors import RordError
-from rord.extractors.registry import REGISTRY, extraction_conf, load_model
 from rord.geometry.homography import ransac_similarity
 from rord.io.images import to_rgb_uint8
 from rord.matching import cyclic_shift, mutual_nn
+from rord.presets import extraction_conf, kind, load_model
 
 # -- rotation estimate ---------------------------------------------------------------------------
 ESTIMATE_CONF: dict[str, Any] = {
-    "model": "rord-ce",  # any rord model; 90°-equivariant ones vote over 4 orientations
+    # any preset (internal: the shipped network's two heads); 90°-equivariant nets vote over 4
+    # orientations
+    "model": "rotation-estimate",
     "max_edge": 480,  # the low-resolution pass: longer image edge (px)
     "max_keypoints": 1024,
     "views": [45],  # extra views of each image (RotatedViews); [] for none
@@ -84,7 +86,7 @@ class RotationEstimator:
         if extractor is None:
             c = self.conf
             ex_conf = extraction_conf(c["model"], c["device"], c["max_keypoints"], c["max_edge"])
-            if REGISTRY[c["model"]].source == "bundled":
+            if kind(c["model"]) == "bundled":
                 ex_conf["views"] = list(c["views"])
             extractor = load_model(c["model"], None, ex_conf)
         self.extractor = extractor

@@ -41,13 +41,14 @@ import numpy as np
 
 from rord.conf import merge_conf
 from rord.errors import RordError
-from rord.extractors.registry import REGISTRY, extraction_conf
 from rord.geometry.homography import rotation_homography, warp_points
+from rord.geometry.robust import ransac
 from rord.io.images import to_rgb_uint8
 from rord.matching import verify
 from rord.pipelines.matchers.lighterglue import LighterGlueMatcher
 from rord.pipelines.matchers.specs import LIGHTGLUE_NAMES, load_pair_matcher
 from rord.pipelines.rotation.estimate import ESTIMATE_CONF, RotationEstimator, wrap_deg
+from rord.presets import extraction_conf, is_preset, names
 from rord.types import Matches
 
 
@@ -110,18 +111,15 @@ FRONTEND_CONF: dict[str, Any] = {
 }
 
 
+# the quarter turns' quick verification: OpenCV's USAC MAGSAC++ at verification's confidence
+QUICK_VERIFY = {"backend": "opencv", "confidence": 0.999}
+
+
 def _quick_inliers(m: Matches, threshold: float, iters: int) -> int:
-    if len(m) < 8:
-        return 0
-    F, mask = cv2.findFundamentalMat(
-        m.pts0.astype(np.float64),
-        m.pts1.astype(np.float64),
-        cv2.USAC_MAGSAC,
-        threshold,
-        0.999,
-        iters,
+    est = ransac(
+        m.pts0, m.pts1, "fundamental", QUICK_VERIFY | {"threshold": threshold, "max_iters": iters}
     )
-    return int(mask.sum()) if F is not None and mask is not None else 0
+    return 0 if est is None else int(est[1].sum())
 
 
 class _Matched:
@@ -281,10 +279,10 @@ def load_upright_matcher(spec: str, conf: dict | None = None) -> Any:
     if spec == "xfeat+lighterglue":
         return LighterGlueMatcher(conf)
     base = spec.split(",")[0].split(":")[0]
-    if base not in (*LIGHTGLUE_NAMES, *REGISTRY):
-        known = ", ".join([*LIGHTGLUE_NAMES, "xfeat+lighterglue", *REGISTRY])
+    if base not in LIGHTGLUE_NAMES and not is_preset(base):
+        known = ", ".join([*LIGHTGLUE_NAMES, "xfeat+lighterglue", *names()])
         raise RordError(f"unknown upright matcher '{spec}' (known: {known})")
-    if base in REGISTRY and conf:
+    if is_preset(base) and conf:
         conf = extraction_conf(base, **{k: v for k, v in conf.items() if k in SHARED_FLAGS})
     return load_pair_matcher(spec, conf)
 

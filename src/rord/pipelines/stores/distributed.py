@@ -28,7 +28,6 @@ import h5py
 import torch
 
 from rord.errors import RordError
-from rord.extractors.registry import build_extractor
 from rord.io.h5store import (
     list_items,
     merge_parts,
@@ -41,6 +40,7 @@ from rord.io.h5store import (
 )
 from rord.pipelines.stores.extract import extract_names, extractor_meta
 from rord.pipelines.stores.match import match_conf, match_names, plan_matching, resolve_rule
+from rord.presets import build_from_spec
 
 _EXTRACTORS: dict[str, Any] = {}  # per worker process: models are built once, not per shard
 _METAS: dict[str, dict] = {}
@@ -107,7 +107,7 @@ def _worker_threads() -> int:
 def _extractor(spec: dict) -> Any:
     key = json.dumps(spec, sort_keys=True)
     if key not in _EXTRACTORS:
-        _EXTRACTORS[key] = build_extractor(spec)
+        _EXTRACTORS[key] = build_from_spec(spec)
     return _EXTRACTORS[key]
 
 
@@ -221,7 +221,7 @@ def extract_distributed(
 ) -> dict:
     """Extraction sharded over Dask workers into ``out`` (resumes like the single-process path).
 
-    ``spec`` holds the command-line model options (``rord.extractors.registry.SPEC_KEYS``); ``on_done(result,
+    ``spec`` holds the command-line model options (``rord.presets.SPEC_KEYS``); ``on_done(result,
     client)`` is called as each shard finishes (progress, tests).
     """
     out = Path(out).absolute()

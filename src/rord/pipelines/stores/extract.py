@@ -30,7 +30,6 @@ from rord.conf import file_digest
 from rord.errors import RordError
 from rord.extractors.dense import DenseExtractor, network_input, resize_bounded
 from rord.extractors.opencv import OpenCVExtractor
-from rord.extractors.registry import REGISTRY
 from rord.extractors.scale_views import ScaleViews
 from rord.extractors.views import RotatedViews
 from rord.io import h5store
@@ -43,6 +42,7 @@ from rord.io.h5store import (
     write_part,
 )
 from rord.io.images import read_image
+from rord.presets import bundled_file, requires
 from rord.progress import progress_bar
 from rord.types import Features, PointSet
 
@@ -57,9 +57,9 @@ def extractor_meta(extractor: Any, model: str, weights: Sequence[str] | None, fp
     each weights file's name and content SHA-256 (the bundled file when none is given), and a hash
     of the networks' parameters themselves."""
     files = [Path(w) for w in weights or []]
-    spec = REGISTRY.get(model)
-    if not files and spec is not None and spec.file is not None and spec.file.is_file():
-        files = [spec.file]
+    bundled = bundled_file(model)
+    if not files and bundled is not None and bundled.is_file():
+        files = [bundled]
     meta = {
         "kind": "features",
         "layout": "one keypoint set per image",
@@ -69,8 +69,9 @@ def extractor_meta(extractor: Any, model: str, weights: Sequence[str] | None, fp
         "extractor": describe_extractor(extractor),
         "fp16": bool(fp16),
     }
-    if spec is not None and spec.requires:  # peers: their weights ship inside these packages
-        meta["packages"] = {m: _package_version(m) for m in spec.requires}
+    packages = requires(model)
+    if packages:  # peers: their weights ship inside these packages
+        meta["packages"] = {m: _package_version(m) for m in packages}
     nets = _nets(extractor)
     if nets:
         h = hashlib.sha256()

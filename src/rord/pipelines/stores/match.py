@@ -16,7 +16,6 @@ import torch
 
 from rord.conf import merge_conf
 from rord.errors import RordError
-from rord.extractors.registry import model_ensemble
 from rord.io.h5store import (
     FeatureStore,
     merge_parts,
@@ -32,6 +31,7 @@ from rord.matching import match_heads, verify
 from rord.matching.ensemble import ENSEMBLE_CONF, ensemble_conf
 from rord.matching.verify import MIN_MATCHES, VERIFY_CONF
 from rord.pipelines.stores.extract import FLUSH_SECONDS, failure_reason
+from rord.presets import matcher_conf
 from rord.progress import progress_bar
 from rord.types import Features, PointSet, point_matches
 
@@ -39,7 +39,7 @@ MATCH_DEFAULTS = {
     "geometry": "none",
     "threshold": 3.0,
     "keep_fraction": ENSEMBLE_CONF["keep_fraction"],
-    "rule": ENSEMBLE_CONF["rule"],
+    "rule": None,  # None: the feature store's preset's own rule (resolve_rule)
 }
 
 
@@ -101,7 +101,7 @@ def match_pair(
     model = None
     if conf["geometry"] != "none":
         m = verify(m, {"geometry": conf["geometry"], "threshold": conf["threshold"]})
-        model = m.model
+        model = m.geometry_model
         keep = m.inliers
     else:
         keep = np.ones(len(m), bool)
@@ -209,7 +209,7 @@ def match_conf(conf: dict | None) -> dict:
     c = merge_conf(MATCH_DEFAULTS, conf)
     if c["geometry"] not in MIN_MATCHES:
         raise RordError(f"unknown geometry '{c['geometry']}' (homography, fundamental or none)")
-    ensemble_conf({"keep_fraction": c["keep_fraction"], "rule": c["rule"]})
+    ensemble_conf({"keep_fraction": c["keep_fraction"], "rule": c["rule"] or "auto"})
     return c
 
 
@@ -222,14 +222,16 @@ def pair_ensemble(conf: dict) -> dict:
 
 
 def resolve_rule(features: str | Path, conf: dict) -> dict:
-    """A rule left at 'auto' becomes the feature store's model's own (``ModelSpec.ensemble``:
-    'rord-ce-union' matches with the union rule and its options, as two-image matching does)."""
-    if conf["rule"] != "auto":
+    """A rule left out (None) becomes the feature store's preset's own (``rord.presets``: the
+    default matches with the union rule and its options, as two-image matching does)."""
+    if conf["rule"] is not None:
         return conf
     with FeatureStore(features) as store:
         model = store.meta.get("model")
-    own = model_ensemble(model, {"rule": "auto"})
-    return conf | {k: v for k, v in own.items() if k in ("rule", "union")}
+    own = matcher_conf(model)
+    return (
+        conf | {"rule": own["rule"]} | ({"union": own["union"]} if own["rule"] == "union" else {})
+    )
 
 
 def plan_matching(

@@ -92,7 +92,7 @@ def match_upright_pair(
     keep = np.ones(len(m), bool)
     if geometry != "none":
         m = verify(m, {"geometry": geometry, "threshold": threshold})
-        model, keep = m.model, m.inliers
+        model, keep = m.geometry_model, m.inliers
     info = m.info
     return {
         "keypoints0": m.pts0[keep].astype(np.float32),
