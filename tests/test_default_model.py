@@ -6,16 +6,11 @@ import pytest
 
 from rord.cli import main
 from rord.extractors.dense import DenseExtractor
-from rord.extractors.registry import (
-    BUNDLED_WEIGHTS,
-    DEFAULT_MODEL,
-    SFM_WEIGHTS,
-    get_spec,
-    load_model,
-)
+from rord.extractors.registry import BUNDLED_WEIGHTS, SFM_WEIGHTS
 from rord.extractors.scale_views import ScaleViews
 from rord.extractors.views import RotatedViews
 from rord.geometry.homography import corner_error
+from rord.presets import DEFAULT_MODEL, PRESETS, bundled_file, list_presets, load_model
 
 from .test_cli import rotated_pair
 
@@ -23,7 +18,7 @@ from .test_cli import rotated_pair
 def test_default_model_is_the_trained_network():
     assert BUNDLED_WEIGHTS.is_file(), "the package must ship its trained model"
     assert SFM_WEIGHTS.is_file(), "the package must ship the SfM-fine-tuned model"
-    assert get_spec(DEFAULT_MODEL).file == SFM_WEIGHTS
+    assert bundled_file(DEFAULT_MODEL) == SFM_WEIGHTS
     assert DEFAULT_MODEL == "rord-ce-union-sfm"
     ex = load_model(DEFAULT_MODEL, conf={"device": "cpu"})
     # the 90°-equivariant net, run on the image and on a 45° view of it, both also at half size
@@ -50,3 +45,66 @@ def test_default_model_recovers_rotations(real_photo, tmp_path, angle):
     )
     assert err < 3.0, f"{angle}°: corner error {err:.2f} px"
     assert res["num_inliers"] >= 30
+
+
+# what main's ``match_images`` gave before the preset table (commit 4d56400): v_graffiti 1 → 2
+# scaled to a 320 px longer edge, on the CPU; count and a hash of the (idx0, idx1) pairs
+PINNED = {
+    ("rord-ce-union-sfm", "homography"): (348, 315, "8d317de1b4f9604fcbd7b60b9cf1bd23055a2dbf"),
+    ("rord-ce-union-sfm", "none"): (348, 348, "8d317de1b4f9604fcbd7b60b9cf1bd23055a2dbf"),
+    ("rord-ce-sfm", "none"): (292, 292, "d70b0ffe7a37297835beb31f581b16e455c6dcf3"),
+}
+# and ``Matcher`` + ``verify``: the inlier matches of main's Matcher(geometry="homography")
+PINNED_API = (348, 315, "2d9acae477ec164f3b65721464b4d5f2d41ce8c9")
+
+
+def _graffiti_pair():
+    import cv2
+
+    from rord.io.images import read_image
+
+    from .conftest import HPATCHES
+
+    def small(x):
+        s = 320 / max(x.shape[:2])
+        size = (round(x.shape[1] * s), round(x.shape[0] * s))
+        return cv2.resize(x, size, interpolation=cv2.INTER_AREA)
+
+    g = HPATCHES / "v_graffiti"
+    return small(read_image(g / "1.ppm")), small(read_image(g / "2.jpg"))
+
+
+def test_presets_give_mains_matches():
+    """The preset table changed no match: the default and the precise alternative give main's."""
+    import hashlib
+
+    import numpy as np
+
+    import rord
+    from rord.pipelines.pair import match_images
+
+    def sha(a):
+        return hashlib.sha1(np.ascontiguousarray(a, np.int64).tobytes()).hexdigest()
+
+    a, b = _graffiti_pair()
+    for (model, geometry), want in PINNED.items():
+        m = match_images(a, b, model, geometry=geometry, extract_conf={"device": "cpu"})["matches"]
+        assert (len(m), m.num_inliers, sha(np.stack([m.idx0, m.idx1], 1))) == want, model
+    ex = rord.Extractor(device="cpu")
+    f0, f1 = ex.extract(a), ex.extract(b)
+    raw = rord.Matcher()({"image0": f0, "image1": f1})
+    geo = rord.verify(raw, f0, f1, geometry="homography")
+    got = (raw["num_matches"], geo["num_inliers"], sha(raw["matches"][geo["inliers"]]))
+    assert got == PINNED_API
+
+
+def test_public_presets_are_no_ablations():
+    public = [r["name"] for r in list_presets()]
+    assert public == list(PRESETS) and public[0] == DEFAULT_MODEL
+    assert set(public) == {
+        "rord-ce-union-sfm", "rord-ce-sfm", "vanilla-compact", "rord-compact", "rord-ce-compact",
+        "d2net-vgg16", "rord-vgg16", "rord-ce-vgg16", "sift", "orb",
+        "aliked-n16", "aliked-n16rot", "disk", "xfeat", "superpoint",
+    }  # fmt: skip
+    for p in PRESETS.values():  # plain data: the matching rule is the preset's
+        assert set(p) == {"description", "extractor", "matcher"} and "rule" in p["matcher"]

@@ -11,7 +11,6 @@ limit's memory use and the loading of original checkpoints.
 from __future__ import annotations
 
 import ast
-import dataclasses
 import json
 import os
 import struct
@@ -28,6 +27,7 @@ import torch
 from PIL import Image
 from safetensors.torch import save
 
+from rord import presets
 from rord.cli import main
 from rord.extractors import registry
 from rord.io.images import read_image
@@ -461,15 +461,13 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(
 
 def test_missing_bundled_weights_are_an_error_not_sift(F, monkeypatch, capfd, tmp_path):
     """Without its weights file the default model must not turn into SIFT silently."""
-    name = registry.DEFAULT_MODEL
-    spec = registry.REGISTRY[name]
-    monkeypatch.setitem(
-        registry.REGISTRY, name, dataclasses.replace(spec, file=tmp_path / "gone.safetensors")
-    )
+    name = presets.DEFAULT_MODEL
+    network = presets.PRESETS[name]["extractor"]["network"]
+    monkeypatch.setitem(registry.NETWORKS, network, tmp_path / "gone.safetensors")
     rc, out, err = run_case(["match", F["good.png"], F["good.png"]], capfd)
     assert rc == 2 and len(err.strip().splitlines()) == 1
     assert f"bundled weights of model '{name}' are missing" in err and "reinstall" in err
-    row = next(r for r in registry.list_models() if r["name"] == name)
+    row = next(r for r in presets.list_presets() if r["name"] == name)
     assert row["weights"].startswith("MISSING")
 
 

@@ -13,11 +13,11 @@ import pytest
 
 from rord.cli import main
 from rord.extractors import load_model
-from rord.extractors.registry import DEFAULT_MODEL, model_ensemble
 from rord.io.features import load_heads, load_npz, load_points, save_npz
 from rord.io.h5store import FeatureStore, read_matches
 from rord.io.images import read_image
 from rord.matching import match_heads
+from rord.presets import DEFAULT_MODEL, matcher_conf
 from rord.types import Features, PointSet, point_matches
 
 from .conftest import FREIBURG
@@ -159,7 +159,7 @@ def test_default_model_store_indexes_one_keypoint_set(tmp_path, default_model):
     n0 = len(fa["vanilla"])
     assert got["n0"] == got["distinct0"] == got["m0"] == n0  # one row per distinct point
     assert got["d0"] == [128, n0] and got["s0"] == [n0]
-    m = match_heads(fa, fb, model_ensemble(DEFAULT_MODEL))  # the default model's own rule
+    m = match_heads(fa, fb, matcher_conf(DEFAULT_MODEL))  # the default model's own rule
     pm = point_matches(m, PointSet.from_heads(fa), PointSet.from_heads(fb))
     order = np.argsort(pm.idx0)
     np.testing.assert_allclose(got["pts0"], pm.pts0[order], atol=1e-3)

@@ -12,7 +12,8 @@ import pytest
 import torch
 
 from rord.errors import RordError
-from rord.extractors import PEERS, load_peer, missing_requirement
+from rord.extractors import PEERS, load_peer
+from rord.extractors import peer_requirement as missing_requirement
 from rord.extractors.peers.deform_conv import deform_conv2d, torchvision_available
 from rord.geometry.homography import corner_error
 from rord.matching import match_heads, verify

@@ -15,8 +15,9 @@ import pytest
 import torch
 
 from rord.cli import build_parser, main
-from rord.extractors.registry import COMPACT_WEIGHTS, REGISTRY
+from rord.extractors.registry import COMPACT_WEIGHTS
 from rord.nets.weights import load_model_file
+from rord.presets import bundled_file
 from rord.train.run import LOCK_NAME
 from rord.train.trainer import train
 from tests.conftest import REPO, image_folder
@@ -470,7 +471,7 @@ def test_readme_train_command_parses_and_names_its_init_model():
     cmd = line.split("#")[0].split()
     args = build_parser().parse_args(cmd[1:])
     assert args.steps is not None  # the default (2000 steps) is not what a reader expects
-    assert args.init in REGISTRY and REGISTRY[args.init].source == "bundled"
+    assert bundled_file(args.init) is not None  # a preset on a shipped network
 
 
 def test_init_by_bundled_name_adopts_its_network(tmp_path, capsys, data):

@@ -1,4 +1,4 @@
-"""The named preset ``rord-ce-union`` (union rule, per-head pooling, locality vote, scale views
+"""The benchmarks' preset ``rord-ce-union`` (benchmarks/presets.json; union rule, per-head pooling, locality vote, scale views
 [2] upright + 45°): the same configuration in every entry point, and store matching that gives
 the matches of two-image matching."""
 
@@ -12,10 +12,10 @@ import pytest
 
 import rord
 from rord.cli import main
-from rord.extractors.registry import load_model, model_ensemble
 from rord.extractors.scale_views import ScaleViews
 from rord.io.h5store import read_matches
 from rord.pipelines.matchers.specs import load_pair_matcher
+from rord.presets import load_model, matcher_conf
 
 from .conftest import FREIBURG
 
@@ -31,28 +31,27 @@ def test_preset_configuration():
     ex = load_model(PRESET, conf={"device": "cpu"})
     assert isinstance(ex, ScaleViews) and ex.factors == [2.0] and ex.turns == [45]
     assert ex.heads == SETS
-    assert model_ensemble(PRESET) == UNION
-    assert model_ensemble(PRESET, {"rule": "auto", "keep_fraction": 0.5}) == {
-        **UNION,
-        "keep_fraction": 0.5,
-    }
-    # a rule given by the user wins; the plain default model keeps its own rule
-    assert model_ensemble(PRESET, {"rule": "consensus"}) == {"rule": "consensus"}
-    assert model_ensemble("rord-ce", {"rule": "auto"}) == {"rule": "auto"}
+    assert _sub(matcher_conf(PRESET), UNION) == UNION
+    half = matcher_conf(PRESET, {"keep_fraction": 0.5})
+    assert _sub(half, UNION) == UNION and half["keep_fraction"] == 0.5
+    # a rule given by the user wins; the plain ensemble keeps picking by the data ('auto')
+    assert matcher_conf(PRESET, {"rule": "consensus"})["rule"] == "consensus"
+    assert matcher_conf("rord-ce")["rule"] == "auto"
     # the pair-matcher spec of the same configuration, and options on top of the preset
-    assert load_pair_matcher(PRESET).match_conf == UNION
+    assert _sub(load_pair_matcher(PRESET).match_conf, UNION) == UNION
     m = load_pair_matcher(f"{PRESET},ratio=0.9,vote=count")
-    assert m.match_conf == {
+    want = {
         "rule": "union",
-        "union": {
-            "mode": "heads",
-            "vote": "count",
-            "vote_head": "rord",
-            "ratio": 0.9,
-        },
+        "union": {"mode": "heads", "vote": "count", "vote_head": "rord", "ratio": 0.9},
     }
-    assert rord.Matcher(model=PRESET).ensemble["rule"] == "union"
-    assert rord.Matcher(model=PRESET).ensemble["union"]["mode"] == "heads"
+    assert _sub(m.match_conf, want) == want
+    assert rord.Matcher(PRESET).conf["rule"] == "union"
+    assert rord.Matcher(PRESET).conf["union"]["mode"] == "heads"
+
+
+def _sub(conf: dict, keys: dict) -> dict:
+    """``conf`` restricted to the keys of ``keys`` (nested dicts too)."""
+    return {k: _sub(conf[k], v) if isinstance(v, dict) else conf[k] for k, v in keys.items()}
 
 
 def _nearest(kp: np.ndarray, ref: np.ndarray) -> np.ndarray:
@@ -99,17 +98,17 @@ def test_store_matching_gives_the_two_image_matches(tmp_path, capsys, pair):
     assert stored == two
     # the API with the model named gives them too
     ex = rord.Extractor(PRESET)
-    res = rord.Matcher(geometry="none", model=PRESET)(
-        ex(rord.read_image(a)), ex(rord.read_image(b))
+    res = rord.Matcher(PRESET)(
+        {"image0": ex.extract(rord.read_image(a)), "image1": ex.extract(rord.read_image(b))}
     )
     assert res["num_matches"] >= len(two)  # before the one-match-per-keypoint step
 
 
 def test_an_extractor_object_matches_with_its_models_rule():
     """match_images(load_model(NAME)) uses NAME's ensemble rule, as match_images(NAME) does."""
-    from rord.extractors.registry import load_model as load
     from rord.io.images import read_image
     from rord.pipelines.pair import match_images
+    from rord.presets import load_model as load
 
     a, b = read_image(FRAMES[0]), read_image(FRAMES[2])
     by_name = match_images(a, b, PRESET, geometry="none")["matches"]
