@@ -84,15 +84,11 @@ def test_union_with_the_bundled_model_on_a_rotated_photo():
 
 def test_union_options_reach_the_union_rule():
     m = load_pair_matcher("rord-ce:union,ratio=0.9,mode=heads,keep_fraction=0.7")
-    assert m.match_conf == {
-        "rule": "union",
-        "union": {"ratio": 0.9, "mode": "heads"},
-        "keep_fraction": 0.7,
-    }
-    assert load_pair_matcher("rord-ce:distance,ratio=0.8").match_conf == {
-        "rule": "distance",
-        "ratio": 0.8,
-    }
+    want = {"rule": "union", "union": {"ratio": 0.9, "mode": "heads"}, "keep_fraction": 0.7}
+    assert _sub(m.match_conf, want) == want  # the resolved conf (ENSEMBLE_CONF's keys, all)
+    assert m.match_conf["ratio"] is None  # the union rule's ratio, not the ensemble's
+    want = {"rule": "distance", "ratio": 0.8}
+    assert _sub(load_pair_matcher("rord-ce:distance,ratio=0.8").match_conf, want) == want
     with pytest.raises(RordError, match="unknown option 'nope'"):
         load_pair_matcher("rord-ce:union,nope=1")
     with pytest.raises(RordError, match="key=value"):
@@ -152,3 +148,8 @@ def test_plain_pairing_decides_clear_pairs_as_the_full_vote():
         assert res.info["orientation_step_deg"] == ref.info["orientation_step_deg"], angle
         np.testing.assert_array_equal(res.idx0, ref.idx0)
         assert len(res) > 100
+
+
+def _sub(conf: dict, keys: dict) -> dict:
+    """``conf`` restricted to the keys of ``keys`` (nested dicts too)."""
+    return {k: _sub(conf[k], v) if isinstance(v, dict) else conf[k] for k, v in keys.items()}
