@@ -9,11 +9,11 @@ import pytest
 import torch
 
 from rord.errors import RordError
-from rord.extractors import load_model
 from rord.io.images import list_images
 from rord.pipelines.pairs import sequential
 from rord.pipelines.stores.extract import extract_to_store, extractor_meta
 from rord.pipelines.stores.match import match_to_store
+from rord.presets import load_model
 
 pycolmap = pytest.importorskip("pycolmap")
 from rord.cli.colmap import cmd_colmap  # noqa: E402

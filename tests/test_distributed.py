@@ -10,12 +10,12 @@ import pytest
 import torch
 
 from rord.errors import RordError
-from rord.extractors import load_model
 from rord.io.h5store import parts_dir
 from rord.io.images import list_images
 from rord.pipelines.pairs import exhaustive
 from rord.pipelines.stores.extract import extract_to_store, extractor_meta
 from rord.pipelines.stores.match import match_to_store
+from rord.presets import load_model
 
 distributed = pytest.importorskip("distributed")
 from rord.pipelines.stores.distributed import extract_distributed, match_distributed  # noqa: E402

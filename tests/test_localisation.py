@@ -4,12 +4,12 @@ import numpy as np
 import pytest
 import torch
 
-from rord.extractors import load_model
 from rord.geometry.homography import warp_points
 from rord.matching import match_heads
 from rord.nets.base import fold_batchnorm
 from rord.nets.compact import CompactNet
 from rord.nets.equivariant import EquivariantNet, to_plain
+from rord.presets import load_model
 from rord.testing.pairs import centred, rotated_pair
 from rord.types import Features
 

@@ -12,12 +12,11 @@ import numpy as np
 import pytest
 
 from rord.cli import main
-from rord.extractors import load_model
 from rord.io.features import load_heads, load_npz, load_points, save_npz
 from rord.io.h5store import FeatureStore, read_matches
 from rord.io.images import read_image
 from rord.matching import match_heads
-from rord.presets import DEFAULT_MODEL, matcher_conf
+from rord.presets import DEFAULT_MODEL, load_model, matcher_conf
 from rord.types import Features, PointSet, point_matches
 
 from .conftest import FREIBURG

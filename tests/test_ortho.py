@@ -335,8 +335,8 @@ def test_authors_homographies_reproduce_their_views(name):
 
 @needs_data
 def test_authors_views_through_match_ortho_and_round_trip():
-    from rord.extractors import load_model
     from rord.io.images import read_image
+    from rord.presets import load_model
 
     a, b = read_image(DATA / "rgb" / "rgb4_1.jpg"), read_image(DATA / "rgb" / "rgb4_2.jpg")
     Ha, Hb = (

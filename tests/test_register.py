@@ -61,7 +61,7 @@ def rgbd_pair():
 
 
 def sift():
-    from rord.extractors import load_model
+    from rord.presets import load_model
 
     return load_model("sift", conf={"max_keypoints": 2000})
 
@@ -272,7 +272,7 @@ def test_cli_register_bad_input(tmp_path, capsys, rgbd_pair):
 def test_register_uses_the_ensemble_options(rgbd_pair, tmp_path, capsys):
     """`rord register` and ``register_rgbd`` pass the ensemble's rule and keep fraction on."""
     from rord.cli import main
-    from rord.extractors import load_model
+    from rord.presets import load_model
 
     rgb0, d0, rgb1, d1, _ = rgbd_pair
     ex = load_model("rord-ce", conf={"device": "cpu"})

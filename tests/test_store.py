@@ -17,7 +17,6 @@ import pytest
 import torch
 
 from rord.errors import RordError
-from rord.extractors import load_model
 from rord.extractors.dense import DenseExtractor
 from rord.io.h5store import FeatureStore, names_to_pair, parts_dir, read_matches
 from rord.io.images import list_images, read_image
@@ -27,6 +26,7 @@ from rord.nets.compact import CompactNet
 from rord.pipelines.pairs import by_radius, exhaustive, sequential
 from rord.pipelines.stores.extract import extract_to_store, extractor_meta, iter_extract
 from rord.pipelines.stores.match import match_to_store
+from rord.presets import load_model
 from rord.types import PointSet, point_matches
 
 from .conftest import FREIBURG, SHARED
@@ -192,7 +192,7 @@ KILL_SCRIPT = r"""
 import sys, time
 import torch
 torch.set_num_threads(1)
-from rord.extractors import load_model
+from rord.presets import load_model
 from rord.io.images import list_images
 from rord.pipelines.stores.extract import extract_to_store, extractor_meta
 import rord.io.h5store as st

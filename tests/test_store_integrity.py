@@ -15,13 +15,13 @@ import pytest
 from rord.cli import main
 from rord.conf import file_digest
 from rord.errors import RordError
-from rord.extractors import load_model
 from rord.extractors.registry import BUNDLED_WEIGHTS
 from rord.io.h5store import FAILED, FeatureStore, read_failed
 from rord.io.images import list_images
 from rord.pipelines.pairs import exhaustive
 from rord.pipelines.stores.extract import extract_to_store, extractor_meta
 from rord.pipelines.stores.match import match_to_store
+from rord.presets import load_model
 
 from .conftest import FREIBURG, image_folder
 

@@ -126,7 +126,7 @@ def test_killed_run_resumes_to_the_same_weights(tiny_data, tmp_path):
 
 
 def test_export_is_loadable_by_the_registry(tiny_data, tmp_path):
-    from rord.extractors import load_model
+    from rord.presets import load_model
 
     run = tmp_path / "run"
     train(tiny_conf(tiny_data, run, 2), progress=False)

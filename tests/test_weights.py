@@ -5,7 +5,6 @@ import pytest
 import torch
 
 from rord.errors import RordError
-from rord.extractors import load_model
 from rord.nets.vgg import D2NetVGG
 from rord.nets.weights import (
     ORIGINAL_PREFIX,
@@ -13,6 +12,7 @@ from rord.nets.weights import (
     load_d2net_vgg,
     read_original_state_dict,
 )
+from rord.presets import load_model
 
 
 def write_original(path, seed=0, shared_from=None, extra=None, drop=None):

@@ -1,7 +1,7 @@
 """Where an evaluated method's features come from, and their on-disk cache.
 
 Every benchmark takes its features from a :class:`FeatureSource`: a registry model
-(``rord.extractors.load_model``), a folder of precomputed D2-Net ``.npz`` files, or an external command
+(``rord.presets.load_model``), a folder of precomputed D2-Net ``.npz`` files, or an external command
 that writes one. Features are cached on disk per method (keyed by the method's fingerprint and the
 image's content), so re-running a benchmark or adding a method never re-extracts an image.
 """

@@ -4,8 +4,8 @@ Rules: 'distance' (the paper's): pool every head's MNN matches, merge duplicates
 ``keep_fraction`` with the lowest descriptor distance; 'consensus' (heads that describe the same
 keypoints): a match is kept when at least two heads found it; 'union' (``rord.matching.union``):
 a match found by either head, mutual over both; 'auto' picks consensus when the heads share
-keypoints. ``ENSEMBLE_CONF`` holds the defaults every command uses; a model may name its own rule
-(``rord.extractors.registry.model_ensemble``: ``rord-ce-union``).
+keypoints, else distance (the one meaning of 'auto'). ``ENSEMBLE_CONF`` holds the defaults; each
+preset names its own rule and options (``rord.presets``: the default's is the union rule).
 """
 
 from __future__ import annotations

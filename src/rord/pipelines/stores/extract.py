@@ -35,18 +35,14 @@ from rord.extractors.views import RotatedViews
 from rord.io import h5store
 from rord.io.h5store import (
     merge_parts,
-    part_name,
-    parts_dir,
     scan,
     store_lock,
-    write_part,
 )
 from rord.io.images import read_image
+from rord.pipelines.stores.parts import PartWriter, failure_reason
 from rord.presets import bundled_file, requires
 from rord.progress import progress_bar
 from rord.types import Features, PointSet
-
-FLUSH_SECONDS = 30.0  # a part is written at least this often, so a kill loses little work
 
 
 # -- extraction ----------------------------------------------------------------------------
@@ -274,12 +270,6 @@ def _run_batch(
         yield it["name"], f, None
 
 
-def failure_reason(e: BaseException) -> str:
-    """One line for the failure record: rord's own message, else the exception's type and text."""
-    text = " ".join(str(e).split()) or "no message"
-    return text if isinstance(e, RordError) else f"{type(e).__name__}: {text}"
-
-
 def extract_names(
     extractor: Any,
     root: Path,
@@ -296,64 +286,33 @@ def extract_names(
     """Extract ``names`` into parts of ``out`` (whole parts only); returns (#done, {name: reason}
     of the images that failed, which the parts record too).
 
-    A part is written every ``part_size`` images or ``FLUSH_SECONDS``, and on Ctrl-C, so an
-    interrupted run loses at most the images since the last part. With ``part`` (a Dask shard)
-    exactly one part of that name is written at the end, even an empty one: it marks the shard
-    done.
+    Parts are written as ``rord.pipelines.stores.parts.PartWriter`` says (every ``part_size``
+    images, ``FLUSH_SECONDS`` and on Ctrl-C; one part named ``part`` for a Dask shard).
     """
-    if part is not None:
-        part_size = None
-    pd = parts_dir(out)
     fp16 = bool(meta["fp16"])
-    buf: list[tuple[str, dict | None, str | None]] = []
-    index = {n: i for i, n in enumerate(names)}
-    failed: dict[str, str] = {}
-    done = 0
-    t_last = time.monotonic()
 
-    def flush() -> None:
-        nonlocal buf, t_last
-        if not buf and part is None:
-            return
-        buf.sort(key=lambda nf: index[nf[0]])
-        items = [n for n, _, _ in buf]
-        chunk = [(n, f) for n, f, err in buf if err is None]
-        bad = {n: err for n, _, err in buf if err is not None}
+    def write(f: h5py.File, name: str, points: PointSet) -> None:
+        h5store.write_features(f, name, points, fp16)
 
-        def fill(f: h5py.File) -> None:
-            for n, feats in chunk:
-                h5store.write_features(f, n, feats, fp16)
-
-        name = part or part_name("features", first_index + index[items[0]], items)
-        write_part(pd, name, meta, fill, bad)
-        buf, t_last = [], time.monotonic()
-
-    try:
+    with PartWriter(out, meta, "features", names, write, part_size, first_index, part) as parts:
         for name, feats, err in iter_extract(extractor, root, names, batch_size, num_workers):
             if err is not None:
-                failed[name] = err
-                buf.append((name, None, err))
+                parts.add(name, error=err)
             else:
-                try:  # the one-keypoint-set form, checked here: a bad set fails its image only
-                    points = PointSet.from_heads(feats)
-                    _check_storable(points)
-                except Exception as e:  # noqa: BLE001
-                    failed[name] = failure_reason(e)
-                    buf.append((name, None, failed[name]))
-                else:
-                    buf.append((name, points, None))
-                    done += 1
+                _add_points(parts, name, feats)
             if progress is not None:
                 progress(1)
-            full = part_size is not None and len(buf) >= part_size
-            if full or (part_size is not None and time.monotonic() - t_last > FLUSH_SECONDS):
-                flush()
-    except KeyboardInterrupt:
-        if part is None:
-            flush()
-        raise
-    flush()
-    return done, failed
+    return parts.done, parts.failed
+
+
+def _add_points(parts: PartWriter, name: str, feats: dict) -> None:
+    try:  # the one-keypoint-set form, checked here: a bad set fails its image only
+        points = PointSet.from_heads(feats)
+        _check_storable(points)
+    except Exception as e:  # noqa: BLE001
+        parts.add(name, error=failure_reason(e))
+    else:
+        parts.add(name, points)
 
 
 def _check_storable(points: PointSet) -> None:

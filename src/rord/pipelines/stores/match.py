@@ -20,17 +20,14 @@ from rord.io.h5store import (
     FeatureStore,
     merge_parts,
     names_to_pair,
-    part_name,
-    parts_dir,
     scan,
     store_lock,
     write_match,
-    write_part,
 )
 from rord.matching import match_heads, verify
 from rord.matching.ensemble import ENSEMBLE_CONF, ensemble_conf
 from rord.matching.verify import MIN_MATCHES, VERIFY_CONF
-from rord.pipelines.stores.extract import FLUSH_SECONDS, failure_reason
+from rord.pipelines.stores.parts import PartWriter, failure_reason
 from rord.presets import matcher_conf
 from rord.progress import progress_bar
 from rord.types import Features, PointSet, point_matches
@@ -153,54 +150,26 @@ def match_names(
 
     ``part``: write exactly one part of that name (a Dask shard), as ``extract_names``.
     """
-    if part is not None:
-        part_size = None
-    pd = parts_dir(out)
-    buf: list[tuple[str, dict | None, str | None]] = []
-    failed: dict[str, str] = {}
-    t_last = time.monotonic()
-    start = first_index
+    keys = [names_to_pair(a, b) for a, b in pairs]
 
-    def flush() -> None:
-        nonlocal buf, t_last, start
-        if not buf and part is None:
-            return
-        chunk = buf
-        items = [k for k, _, _ in chunk]
-        bad = {k: err for k, _, err in chunk if err is not None}
-
-        def fill(f: h5py.File) -> None:
-            for k, res, err in chunk:
-                if err is None:
-                    write_match(f, k, res, conf["geometry"])
-
-        write_part(pd, part or part_name("matches", start, items), meta, fill, bad)
-        start += len(chunk)
-        buf, t_last = [], time.monotonic()
+    def write(f: h5py.File, key: str, res: dict) -> None:
+        write_match(f, key, res, conf["geometry"])
 
     with FeatureStore(features) as store:
         cache = FeatureCache(store)
-        try:
-            for a, b in pairs:
-                key = names_to_pair(a, b)
+        with PartWriter(out, meta, "matches", keys, write, part_size, first_index, part) as parts:
+            for (a, b), key in zip(pairs, keys, strict=True):
                 try:  # one bad pair (unreadable features, a matcher error) must not lose the run
-                    res = match_pair(cache.get(a), cache.get(b), conf)
+                    parts.add(key, match_pair(cache.get(a), cache.get(b), conf))
                 except Exception as e:  # noqa: BLE001
-                    failed[key] = f"{a} {b}: {failure_reason(e)}"
-                    buf.append((key, None, failed[key]))
-                else:
-                    buf.append((key, res, None))
+                    parts.add(key, error=f"{a} {b}: {failure_reason(e)}")
                 if progress is not None:
                     progress(1)
-                full = part_size is not None and len(buf) >= part_size
-                if full or (part_size is not None and time.monotonic() - t_last > FLUSH_SECONDS):
-                    flush()
-        except KeyboardInterrupt:
-            if part is None:
-                flush()
-            raise
-        flush()
-        return {"pairs": len(pairs) - len(failed), "loads": cache.loads, "failed": failed}
+        return {
+            "pairs": len(pairs) - len(parts.failed),
+            "loads": cache.loads,
+            "failed": parts.failed,
+        }
 
 
 def match_conf(conf: dict | None) -> dict:

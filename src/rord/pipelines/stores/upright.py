@@ -34,16 +34,13 @@ from rord.errors import RordError
 from rord.io.h5store import (
     merge_parts,
     names_to_pair,
-    part_name,
-    parts_dir,
     scan,
     store_lock,
-    write_part,
 )
 from rord.io.images import read_image
 from rord.matching import verify
 from rord.pipelines.rotation.frontend import UprightFrontEnd
-from rord.pipelines.stores.extract import FLUSH_SECONDS, failure_reason
+from rord.pipelines.stores.parts import PartWriter, failure_reason
 from rord.progress import progress_bar
 
 KIND = "upright-matches"
@@ -169,58 +166,32 @@ def match_upright_to_store(
         keys = {names_to_pair(a, b) for a, b in plan}
         old = {} if retry_failed else {k: r for k, r in failed_before.items() if k in keys}
         todo = [(a, b) for a, b in plan if (k := names_to_pair(a, b)) not in done and k not in old]
-        pd = parts_dir(out)
-        buf: list[tuple[str, dict | None, str | None]] = []
-        failed: dict[str, str] = {}
-        start, t_last = 0, time.monotonic()
-
-        def flush() -> None:
-            nonlocal buf, start, t_last
-            if not buf:
-                return
-            chunk = buf
-            bad = {k: err for k, _, err in chunk if err is not None}
-
-            def fill(f: h5py.File) -> None:
-                for k, res, err in chunk:
-                    if err is None:
-                        write_upright_match(f, k, res)
-
-            items = [k for k, _, _ in chunk]
-            write_part(pd, part_name("matches", start, items), meta, fill, bad)
-            start += len(chunk)
-            buf, t_last = [], time.monotonic()
-
         t0 = time.perf_counter()
         images_cache: dict[str, np.ndarray] = {}
-        with progress_bar(len(todo), "match", "pairs", show_progress) as bar:
-            try:
-                for a, b in todo:
-                    key = names_to_pair(a, b)
-                    try:  # one bad image or pair must not lose the run
-                        for n in (a, b):
-                            if n not in images_cache:
-                                if len(images_cache) >= 8:
-                                    images_cache.pop(next(iter(images_cache)))
-                                images_cache[n] = read_image(root / n)
-                        res = match_upright_pair(
-                            frontend, images_cache[a], images_cache[b], geometry, threshold, (a, b)
-                        )
-                    except Exception as e:  # noqa: BLE001
-                        failed[key] = f"{a} {b}: {failure_reason(e)}"
-                        buf.append((key, None, failed[key]))
-                    else:
-                        stats[res["attrs"]["path"]] += 1
-                        buf.append((key, res, None))
-                    bar.update(1)
-                    if progress is not None:
-                        progress(1)
-                    if len(buf) >= part_size or time.monotonic() - t_last > FLUSH_SECONDS:
-                        flush()
-            except KeyboardInterrupt:
-                flush()
-                raise
-            flush()
+        keys = [names_to_pair(a, b) for a, b in todo]
+        with (
+            progress_bar(len(todo), "match", "pairs", show_progress) as bar,
+            PartWriter(out, meta, "matches", keys, write_upright_match, part_size) as parts,
+        ):
+            for (a, b), key in zip(todo, keys, strict=True):
+                try:  # one bad image or pair must not lose the run
+                    for n in (a, b):
+                        if n not in images_cache:
+                            if len(images_cache) >= 8:
+                                images_cache.pop(next(iter(images_cache)))
+                            images_cache[n] = read_image(root / n)
+                    res = match_upright_pair(
+                        frontend, images_cache[a], images_cache[b], geometry, threshold, (a, b)
+                    )
+                except Exception as e:  # noqa: BLE001
+                    parts.add(key, error=f"{a} {b}: {failure_reason(e)}")
+                else:
+                    stats[res["attrs"]["path"]] += 1
+                    parts.add(key, res)
+                bar.update(1)
+                if progress is not None:
+                    progress(1)
+        failed = parts.failed
         seconds = time.perf_counter() - t0
         merge_parts(out, meta)
     return {
