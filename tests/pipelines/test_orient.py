@@ -217,10 +217,47 @@ class CodedEstimator:
         return angle, 0.9, {"inliers": 100, "second": 10, "confident": True}
 
 
-def coded(scene: int, turn: float) -> np.ndarray:
+def coded(scene: int, turn: float, weak: bool = False) -> np.ndarray:
     img = np.full((32, 32, 3), 128, np.uint8)
-    img[0, 0] = (scene, round(turn / 2.0) % 180, 0)
+    img[0, 0] = (scene, round(turn / 2.0) % 180, int(weak))
     return img
+
+
+class WeakFirstPass(CodedEstimator):
+    """Pairs with a 'weak' image get 0.6 at the first pass (kept, but too weak to join an image
+    alone) and 0.95 at the retry pass, as a higher resolution does on hard pairs."""
+
+    def __init__(self, conf: dict | None = None, first: bool = True) -> None:
+        super().__init__(conf)
+        self.first = first
+        self.retry = None if not first else WeakFirstPass(first=False)
+
+    @property
+    def retry_estimator(self):
+        return self.retry
+
+    def features(self, image: np.ndarray) -> dict:
+        return super().features(image) | {"weak": bool(image[0, 0, 2])}
+
+    def estimate_features(self, f0: dict, f1: dict):
+        angle, conf, info = super().estimate_features(f0, f1)
+        if f0["weak"] or f1["weak"]:
+            conf = 0.6 if self.first else 0.95
+        return angle, conf, info
+
+
+def test_the_second_pass_estimates_only_the_pairs_that_leave_images_apart():
+    """'w' overlaps one image, through a pair too weak to join it alone at the first pass."""
+    images = {"a": coded(1, 0), "b": coded(1, 90), "c": coded(1, 0), "w": coded(1, 120, True)}
+    plan = [("a", "b"), ("a", "c"), ("b", "c"), ("c", "w")]
+    est = WeakFirstPass()
+    o = orient_collection(images, plan, {"retry": "never"}, progress=False, estimator=est)
+    assert o.not_oriented == ["w"] and "too weak" in o["w"].reason
+    est = WeakFirstPass()
+    o = orient_collection(images, plan, progress=False, estimator=est)
+    assert o.not_oriented == [] and o["w"].angle == pytest.approx(-120.0)
+    assert est.retry.described == 2  # w and its partner, once each
+    assert [(p["name0"], p["name1"]) for p in o.pairs if p["pass"] == 2] == [("c", "w")]
 
 
 def test_each_image_is_described_once_and_groups_are_reported():

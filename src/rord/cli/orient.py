@@ -107,8 +107,8 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
         "--retry",
         choices=RETRY_MODES,
         default=default_conf["retry"],
-        help="second pass at a higher resolution: for pairs that would join unconnected "
-        "images, for every unconfident pair, or never",
+        help="second pass at a higher resolution: for the best pairs of each image the first "
+        "pass left unoriented, for every pair not used, or never",
     )
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.set_defaults(func=cmd_orient)

@@ -10,14 +10,18 @@ pair:
    estimator fits each planned pair from the two feature sets (``estimate_features``);
 2. pairs: all of them for small collections (``exhaustive_max``), else each image with the next
    ``window`` ones (at most 2·window estimates per image), or the caller's own list (e.g.
-   ``rord.pipelines.pairs.by_radius``); pairs that would join images no confident pair connects
-   yet are estimated again at the estimator's retry resolution (``retry``);
+   ``rord.pipelines.pairs.by_radius``); the best few pairs of each image the first pass left
+   unoriented are estimated again at the estimator's retry resolution (``retry``);
 3. angular synchronisation on the circle (``synchronise``): the spectral solution (leading
    eigenvector of the confidence-weighted Hermitian matrix of e^{iθ_ij}), then iteratively
    reweighted refinement (Cauchy weights, a scale shrinking to ``robust_deg``), dropping the pairs
    whose residual exceeds ``reject_deg`` and solving again, per connected component. Estimates
    below ``min_confidence`` never enter: measured on real collections, the low vote margins were
-   the wrong (90–170° off) estimates;
+   the wrong (90–170° off) estimates. Components are then checked (``join_groups``): wrong
+   estimates between unrelated images (front and rear cameras, an image that overlaps nothing)
+   reach vote margins of 0.65 and, alone or agreeing by chance, would tie unrelated groups into
+   one frame; two groups share a frame only when the pairs between them agree on one offset by a
+   clear margin;
 4. each component's free offset puts the most images within ``offset_tol_deg`` of 0 (the circular
    mode; ties go to the circular median), so that images shot upright stay as shot.
 
@@ -65,9 +69,10 @@ default_conf: dict[str, Any] = {
     "pairs": "auto",  # 'auto' | 'exhaustive' | 'sequential' (when no pair list is given)
     "exhaustive_max": 30,  # auto: every pair up to this many images, sequential beyond
     "window": 5,  # sequential: each image with the next `window` (≤ 2·window estimates per image)
-    # second pass at the estimator's retry_max_edge, for the pairs that are not confident:
-    # 'bridges' (only those between images no confident pair connects yet), 'all', 'never'
+    # second pass at the estimator's retry_max_edge: 'bridges' (the pairs of the images the first
+    # pass left unoriented, `retry_partners` each), 'all' (every pair not used), 'never'
     "retry": "bridges",
+    "retry_partners": 3,
     "min_confidence": 0.3,  # an estimate enters the graph with at least this vote margin ...
     "min_inliers": 12,  # ... and at least this many similarity inliers
     "reject_deg": 20.0,  # pairs whose residual exceeds this are dropped and the rest re-solved
@@ -615,18 +620,20 @@ def _accepted(res: tuple, conf: dict) -> bool:
 
 
 def _bridges(
-    names: list[str], results: dict, pairs: list[tuple[str, str]], conf: dict
+    names: list[str], results: dict, plan: list[tuple[str, str]], c: dict
 ) -> list[tuple[str, str]]:
-    """Planned pairs not accepted whose images no accepted pair connects (yet)."""
-    index = {n: i for i, n in enumerate(names)}
-    acc = [(index[a], index[b]) for (a, b), r in results.items() if _accepted(r, conf)]
-    e = np.array(acc, np.int64).reshape(-1, 2)
-    lab = _components(len(names), e[:, 0], e[:, 1])
-    return [
-        p
-        for p in pairs
-        if p in results and not _accepted(results[p], conf) and lab[index[p[0]]] != lab[index[p[1]]]
-    ]
+    """The pairs worth a second pass: those of each image the first pass left unoriented, its
+    ``retry_partners`` best by first-pass confidence (bounded: each of those images is described
+    again at the higher resolution). Groups left apart stay apart: the pairs between a front and
+    a rear camera's images are not worth it."""
+    o = _solve(names, plan, results, {}, c)
+    lost = set(o.not_oriented)
+    todo: set[tuple[str, str]] = set()
+    for name in lost:
+        mine = [p for p in plan if p in results and name in p]
+        mine.sort(key=lambda p: -results[p][1])
+        todo |= set(mine[: c["retry_partners"]])
+    return [p for p in plan if p in todo]
 
 
 def orient_collection(
@@ -733,7 +740,7 @@ def _solve(
             if not (planned & use).any():
                 row.reason = "no confident pair (overlaps nothing?)"
             else:
-                row.reason = "its confident pairs disagree with the others"
+                row.reason = "its pairs are too weak or disagree with the others"
     pair_rows = []
     for m, (a, b) in enumerate(keys):
         angle, cf, info = results[(a, b)]
