@@ -155,11 +155,12 @@ def test_turn_for_never_turns_what_upright_matchers_tolerate():
 def test_orientation_file_round_trip(tmp_path):
     path = tmp_path / "o.txt"
     rows = [("a.jpg", 12.3456, 0.9), ("my  photo 2.png", -90.0, 1.0), ("lost.jpg", None, 0.0)]
-    write_orientation(path, rows, ["a comment"])
+    write_orientation(path, rows + [("b.jpg", -1e-9, 1.0)], ["a comment"])
     text = path.read_text()
+    assert "\nb.jpg 0.000 1.000\n" in text and "lost.jpg nan 0.000" in text
     assert text.startswith("#") and "# a comment" in text
     got = read_orientation(path)
-    assert list(got) == ["a.jpg", "my  photo 2.png", "lost.jpg"]
+    assert list(got) == ["a.jpg", "my  photo 2.png", "lost.jpg", "b.jpg"]
     assert got["a.jpg"] == pytest.approx(12.346) and got["my  photo 2.png"] == -90.0
     assert math.isnan(got["lost.jpg"])
     assert not list(tmp_path.glob(".*.tmp"))  # atomic: no temporary left

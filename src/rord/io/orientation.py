@@ -46,7 +46,7 @@ def write_orientation(
         if name in seen:
             raise RordError(f"image '{name}' appears twice in the orientation")
         seen.add(name)
-        a = "nan" if angle is None or not math.isfinite(angle) else f"{angle:.3f}"
+        a = "nan" if angle is None or not math.isfinite(angle) else f"{round(angle, 3) + 0.0:.3f}"
         lines.append(f"{name} {a} {float(confidence):.3f}")
     atomic_write_bytes(path, ("\n".join(lines) + "\n").encode())
 

@@ -788,7 +788,7 @@ def orientation_sheet(
         found = _boxed(img, thumb)
         if img is not None and r.oriented:
             turned = _boxed(fit_size(turn_image(img, r.angle)[0], thumb), thumb)
-            label = f"{r.angle:+.1f} deg (q{r.quarter}), conf {r.confidence:.2f}"
+            label = f"{round(r.angle, 1) + 0.0:+.1f} deg (q{r.quarter}), conf {r.confidence:.2f}"
         else:
             turned = _boxed(None, thumb)
             label = r.reason or "not oriented"
