@@ -20,9 +20,9 @@ from pathlib import Path
 import numpy as np
 
 from rord.io.images import read_image
-from rord.pipelines.rotation.orient import orient_collection
 from rord.pipelines.rotation.estimate import wrap_deg
 from rord.pipelines.rotation.frontend import turn_image
+from rord.pipelines.rotation.orient import orient_collection
 
 ROOT = Path(__file__).resolve().parents[1]
 

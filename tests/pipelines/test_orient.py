@@ -1,4 +1,4 @@
-"""Collection orientation (rord.pipelines.rotation.orient): the synchronisation on synthetic
+"""Collection orientation (rord.pipelines.rotation.orient, .sync): the synchronisation on synthetic
 graphs, the orientation file, the pipeline's bookkeeping with a stand-in estimator, the real
 estimator on turned copies of the HPatches graffiti frames (ground-truth homographies), and
 `rord orient`."""
@@ -17,14 +17,10 @@ from rord.io.images import read_image
 from rord.io.orientation import read_orientation, write_orientation
 from rord.pipelines.pairs import exhaustive, sequential
 from rord.pipelines.rotation import orient as orient_mod
-from rord.pipelines.rotation.orient import (
-    ImageOrientation,
-    choose_offset,
-    orient_collection,
-    synchronise,
-    turn_for,
-)
-from rord.pipelines.upright import homography_rotation, turn_image, wrap_deg
+from rord.pipelines.rotation.estimate import homography_rotation, wrap_deg
+from rord.pipelines.rotation.frontend import turn_image
+from rord.pipelines.rotation.orient import ImageOrientation, orient_collection
+from rord.pipelines.rotation.sync import choose_offset, synchronise, turn_for
 from tests.conftest import FREIBURG, HPATCHES
 
 

@@ -16,9 +16,10 @@ from rord.pipelines.rotation.orient import (
     collect_images,
     default_conf,
     orient_collection,
-    orientation_sheet,
 )
-from rord.pipelines.upright import ESTIMATE_CONF
+from rord.pipelines.rotation.sheet import orientation_sheet
+
+ESTIMATE_CONF = default_conf["estimate"]
 
 PAIR_CHOICES = ("auto", "exhaustive", "sequential", "radius")
 
