@@ -209,7 +209,8 @@ def test_docstring_examples_run():
 
 
 def test_public_names():
-    for name in ("Extractor", "Matcher", "verify", "match_pair", "match_upright", "list_presets"):
+    public = ("Extractor", "Matcher", "verify", "match_pair", "match_upright", "list_presets")
+    for name in (*public, "orient_collection", "read_orientation"):
         assert callable(getattr(rord, name)), name
     assert rord.list_models is rord.list_presets and rord.DEFAULT_MODEL == "rord-ce-union-sfm"
     assert rord.read_image and issubclass(rord.RordError, Exception)

@@ -24,7 +24,8 @@ _API = {
     "verify": "rord.api",
     "match_pair": "rord.api",
     "match_upright": "rord.pipelines.rotation.frontend",
-    # "orient_collection": "rord.pipelines.rotation.orient",  (issue #21; the lead exports it)
+    "orient_collection": "rord.pipelines.rotation.orient",
+    "read_orientation": "rord.io.orientation",
 }
 __all__ = [*_API, "__version__"]
 
