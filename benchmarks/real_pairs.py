@@ -4,7 +4,7 @@ through one fixed robust estimator (PoseLib LO-RANSAC when installed, the ``eval
 OpenCV USAC_MAGSAC, with a note). Prints markdown tables (see rord.eval.real_pairs).
 
     python benchmarks/real_pairs.py                     # the five methods on all default sets
-    python benchmarks/real_pairs.py --methods sift rord-ce-union --rot180 no --limit 10
+    python benchmarks/real_pairs.py --methods sift rord-ce-union --rotate180 no --limit 10
 
 Default sets (from ../shared/data): strecha_mvs (pose), oxford_affine + hpatches_subset/v_graffiti
 (homography), phototourism_samples (fundamental inliers). Giving any --pose-set /

@@ -136,7 +136,7 @@ def test_default_model_store_indexes_one_keypoint_set(tmp_path, default_model):
     for p in FRAMES[:2]:
         (imgs / p.name).write_bytes(p.read_bytes())
     out = tmp_path / "o"
-    argv = ["match", "--images", str(imgs), "--out", str(out), "--geometry", "none"]
+    argv = ["match-folder", "--images", str(imgs), "--out", str(out), "--geometry", "none"]
     assert main(argv) == 0
     a, b = FRAMES[0].name, FRAMES[1].name
     r = subprocess.run(

@@ -103,7 +103,7 @@ def test_resume_with_other_weights_of_the_same_name_is_refused(folder, tmp_path,
 
 def test_resume_with_other_matcher_options_is_refused(folder, tmp_path, capsys):
     out = tmp_path / "o"
-    base = ["match", "--images", str(folder), "--out", str(out), "--model", "sift"]
+    base = ["match-folder", "--images", str(folder), "--out", str(out), "--model", "sift"]
     assert main([*base, "--geometry", "none"]) == 0
     assert main([*base, "--geometry", "fundamental"]) == 2
     line = one_error_line(capsys)
@@ -162,7 +162,7 @@ def test_store_matching_records_a_failing_pair_and_completes(folder, tmp_path, c
     assert again["new"] == 0 and again["failed_now"] == 0 and len(again["failed"]) == 3
     pf = tmp_path / "pairs.txt"
     pf.write_text("".join(f"{a} {b}\n" for a, b in pairs))
-    argv = ["match", "--pairs", str(pf), "--features", str(feats), "--out", str(out)]
+    argv = ["match-store", "--pairs", str(pf), "--features", str(feats), "--out", str(out)]
     argv += ["--geometry", "none"]
     assert main(argv) == 1
     line = one_error_line(capsys)
@@ -261,7 +261,7 @@ def test_damaged_meta_is_one_line(small_store, tmp_path, capsys, damage, message
     with h5py.File(out, "a") as f:
         damage(f, names)
     m = tmp_path / "m.h5"
-    argv = ["match", "--pairs", str(_pairs(tmp_path, names)), "--features", str(out)]
+    argv = ["match-store", "--pairs", str(_pairs(tmp_path, names)), "--features", str(out)]
     assert main([*argv, "--out", str(m)]) == 2
     assert message in one_error_line(capsys) and not m.exists()
     root = Path(out).parent / "i"
@@ -292,7 +292,15 @@ def test_foreign_h5_is_one_line(tmp_path, capsys):
     bad.write_bytes(b"this is no hdf5 file at all")
     pairs = tmp_path / "p.txt"
     pairs.write_text("a.png b.png\n")
-    argv = ["match", "--pairs", str(pairs), "--features", str(bad), "--out", str(tmp_path / "m.h5")]
+    argv = [
+        "match-store",
+        "--pairs",
+        str(pairs),
+        "--features",
+        str(bad),
+        "--out",
+        str(tmp_path / "m.h5"),
+    ]
     assert main(argv) == 2
     assert "cannot open feature store" in one_error_line(capsys)
 
@@ -310,13 +318,13 @@ def test_binary_or_undecodable_lists_are_one_line(small_store, tmp_path, capsys,
     bad = tmp_path / "list.txt"
     bad.write_bytes(content)
     m = tmp_path / "m.h5"
-    assert main(["match", "--pairs", str(bad), "--features", str(out), "--out", str(m)]) == 2
+    assert main(["match-store", "--pairs", str(bad), "--features", str(out), "--out", str(m)]) == 2
     assert f"pair list {bad} {message}" in one_error_line(capsys) and not m.exists()
     s = tmp_path / "s.h5"
     assert main(["extract", "--images", str(bad), "--out", str(s), "--model", "sift"]) == 2
     assert f"image list {bad} {message}" in one_error_line(capsys) and not s.exists()
     p = tmp_path / "p.txt"
-    argv = ["pairs", "--images", str(out.parent / "i"), "--mode", "radius", "--radius", "1"]
+    argv = ["pairs", "--images", str(out.parent / "i"), "--pairs-mode", "radius", "--radius", "1"]
     assert main([*argv, "--positions", str(bad), "--out", str(p)]) == 2
     assert f"positions file {bad} {message}" in one_error_line(capsys) and not p.exists()
 
@@ -326,7 +334,9 @@ def test_lists_with_a_byte_order_mark_are_read(small_store, tmp_path, capsys):
     pairs = tmp_path / "pairs.txt"
     pairs.write_bytes(f"{names[0]} {names[1]}\n".encode("utf-8-sig"))
     m = tmp_path / "m.h5"
-    assert main(["match", "--pairs", str(pairs), "--features", str(out), "--out", str(m)]) == 0
+    assert (
+        main(["match-store", "--pairs", str(pairs), "--features", str(out), "--out", str(m)]) == 0
+    )
     with h5py.File(m, "r") as f:
         assert f"{names[0]}/{names[1]}" in f
     lst = out.parent / "i" / "list.txt"
@@ -361,7 +371,7 @@ def test_colliding_npz_stems_are_refused_before_writing(tmp_path, capsys):
 def test_match_images_folder_writes_the_three_files_and_resumes(tmp_path, capsys):
     root = image_folder(tmp_path / "i", 4)
     out = tmp_path / "out"
-    argv = ["match", "--images", str(root), "--out", str(out), "--model", "sift"]
+    argv = ["match-folder", "--images", str(root), "--out", str(out), "--model", "sift"]
     argv += ["--max-keypoints", "256"]
     assert main([*argv, "--pairs-mode", "sequential", "--window", "1"]) == 0
     assert sorted(p.name for p in out.iterdir() if not p.name.startswith(".")) == [
@@ -397,15 +407,16 @@ def test_match_images_folder_writes_the_three_files_and_resumes(tmp_path, capsys
 @pytest.mark.parametrize(
     "extra, message",
     [
-        (["--out", "{t}/x.h5"], "--out must be a folder with --images"),
+        (["--out", "{t}/x.h5"], "--out must be a folder"),
         (["--out", "{t}/o", "--pairs-mode", "radius"], "needs --positions FILE and --radius R"),
-        (["--out", "{t}/o", "--window", "0"], "--window must be at least 1"),
-        (["--out", "{t}/o", "--pairs", "p.txt"], "--images takes no image files, --pairs"),
+        (["--out", "{t}/o", "--pairs-mode", "sequential", "--window", "0"], "at least 1"),
+        (["--out", "{t}/o", "--window", "3"], "--window applies only with --pairs-mode sequential"),
+        (["--out", "{t}/o", "--radius", "3"], "--radius applies only with --pairs-mode radius"),
     ],
 )
 def test_match_images_folder_bad_options(tmp_path, capsys, extra, message):
     root = image_folder(tmp_path / "i", 2)
-    argv = ["match", "--images", str(root), "--model", "sift"]
+    argv = ["match-folder", "--images", str(root), "--model", "sift"]
     assert main([*argv, *[a.format(t=tmp_path) for a in extra]]) == 2
     assert message in one_error_line(capsys)
     assert not (tmp_path / "o").exists() and not (tmp_path / "x.h5").exists()

@@ -85,7 +85,7 @@ def test_store_matching_gives_the_two_image_matches(tmp_path, capsys, pair):
     for p in pair:
         (imgs / p.name).write_bytes(p.read_bytes())
     out = tmp_path / "o"
-    argv = ["match", "--images", str(imgs), "--out", str(out), "--model", PRESET]
+    argv = ["match-folder", "--images", str(imgs), "--out", str(out), "--model", PRESET]
     assert main([*argv, "--geometry", "none"]) == 0
     capsys.readouterr()
     with h5py.File(out / "features.h5", "r") as f:

@@ -277,7 +277,7 @@ def test_store_mode_records_rotation_and_path(tmp_path, photo, capsys):
     pairs = tmp_path / "pairs.txt"
     pairs.write_text("a.png sub/b100.png\na.png b180.png\nsub/b100.png a.png\n")
     out = tmp_path / "matches.h5"
-    argv = ["match", "--pairs", str(pairs), "--images", str(imgs), "--out", str(out)]
+    argv = ["match-store", "--pairs", str(pairs), "--images", str(imgs), "--out", str(out)]
     argv += ["--upright-matcher", "sift", "--geometry", "homography"]
     assert main(argv) == 0
     assert "2 pair(s) matched" in capsys.readouterr().out  # the reversed repeat is dropped
@@ -313,7 +313,7 @@ def test_store_mode_records_rotation_and_path(tmp_path, photo, capsys):
     err = np.linalg.norm(warp_points(H180, r["keypoints0"]) - r["keypoints1"], axis=1)
     assert np.median(err) < 1.0
     # errors: no --images, --features with the upright matcher, a missing image
-    base = ["match", "--pairs", str(pairs), "--upright-matcher", "sift"]
+    base = ["match-store", "--pairs", str(pairs), "--upright-matcher", "sift"]
     assert main([*base, "--out", str(tmp_path / "x.h5")]) == 2
     assert "--images" in capsys.readouterr().err
     assert main([*base, "--images", str(imgs), "--features", str(out), "--out", "y.h5"]) == 2
@@ -339,7 +339,7 @@ def test_store_mode_records_a_failed_pair_and_goes_on(tmp_path, photo, capsys):
     pairs = tmp_path / "pairs.txt"
     pairs.write_text("a.png broken.png\na.png b.png\n")
     out = tmp_path / "m.h5"
-    argv = ["match", "--pairs", str(pairs), "--images", str(imgs), "--out", str(out)]
+    argv = ["match-store", "--pairs", str(pairs), "--images", str(imgs), "--out", str(out)]
     argv += ["--upright-matcher", "sift", "--geometry", "homography"]
     assert main(argv) == 1
     err = capsys.readouterr().err

@@ -6,22 +6,25 @@ each command runs before any work (``check_outputs``)."""
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import os
 import sys
 import tempfile
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
 import cv2
+import numpy as np
 
-from rord.conf import atomic_write_json
+from rord.conf import atomic_write_bytes, atomic_write_json
 from rord.errors import RordError
 from rord.extractors.registry import DEFAULT_MODEL, SPEC_KEYS, build_extractor, model_ensemble
 from rord.io.images import write_image
 from rord.matching.ensemble import ENSEMBLE_CONF, RULES, ensemble_conf
 from rord.pipelines.pair import result_to_json
-from rord.viz import VIZ_CONF, draw_matches
+from rord.viz import VIZ_CONF, draw_matches, fit_size, stack_panels
 
 
 class HelpFormatter(argparse.HelpFormatter):
@@ -125,15 +128,18 @@ def get_ensemble_conf(args: argparse.Namespace) -> dict:
 
 
 def add_viz_args(p: argparse.ArgumentParser | Any, flag: str | None = "--viz") -> None:
-    """``--viz PATH`` (unless ``flag`` is None) and how the picture is drawn."""
+    """``--viz PATH`` (unless ``flag`` is None) and how the picture is drawn. The drawing options
+    default to None (``viz_conf`` fills in ``VIZ_CONF``), so that one given without ``--viz`` is
+    seen and refused."""
     if flag:
         p.add_argument(flag, default=None, metavar="PNG", help="write a picture of the matches")
     p.add_argument(
         "--viz-max-lines",
         type=int,
-        default=VIZ_CONF["max_lines"],
+        default=None,
         metavar="N",
-        help="draw at most N match lines (a seeded random subset; the title says how many)",
+        help="draw at most N match lines (a seeded random subset; the title says how many; "
+        f"default {VIZ_CONF['max_lines']})",
     )
     p.add_argument(
         "--viz-outliers", action="store_true", help="draw the outliers too (red; default: inliers)"
@@ -141,24 +147,61 @@ def add_viz_args(p: argparse.ArgumentParser | Any, flag: str | None = "--viz") -
     p.add_argument(
         "--viz-max-size",
         type=int,
-        default=VIZ_CONF["max_size"],
+        default=None,
         metavar="PX",
-        help="scale the picture down to this longer side (0: full size)",
+        help=f"scale the picture down to this longer side (0: full size; default "
+        f"{VIZ_CONF['max_size']})",
     )
 
 
+VIZ_OPTIONS = ("viz_max_lines", "viz_outliers", "viz_max_size")
+
+
 def viz_conf(args: argparse.Namespace) -> dict:
-    """The picture options of the command line (``rord.viz.VIZ_CONF`` keys)."""
+    """The picture options of the command line (``rord.viz.VIZ_CONF`` keys); on a command with
+    ``--viz``, a drawing option given without it is an error."""
+    if hasattr(args, "viz") and args.viz is None:
+        for name in VIZ_OPTIONS:
+            if getattr(args, name, None) not in (None, False):
+                raise RordError(f"{flag_of(name)} applies only with --viz PNG")
     conf = {
-        "max_lines": getattr(args, "viz_max_lines", VIZ_CONF["max_lines"]),
-        "outliers": getattr(args, "viz_outliers", VIZ_CONF["outliers"]),
-        "max_size": getattr(args, "viz_max_size", VIZ_CONF["max_size"]),
+        "max_lines": _or(getattr(args, "viz_max_lines", None), VIZ_CONF["max_lines"]),
+        "outliers": bool(getattr(args, "viz_outliers", False)),
+        "max_size": _or(getattr(args, "viz_max_size", None), VIZ_CONF["max_size"]),
     }
     if conf["max_lines"] < 0:
         raise RordError(f"--viz-max-lines must be >= 0, got {conf['max_lines']}")
     if conf["max_size"] and conf["max_size"] < 200:
         raise RordError(f"--viz-max-size must be 0 or at least 200 px, got {conf['max_size']}")
     return conf
+
+
+def _or(value: Any, default: Any) -> Any:
+    return default if value is None else value
+
+
+# -- options that do not apply to the mode given: one-line errors, not silence ------------------
+def flag_of(dest: str) -> str:
+    return "--" + dest.replace("_", "-")
+
+
+def set_command(p: argparse.ArgumentParser, func: Any) -> None:
+    """``p.set_defaults(func=func)``, and the options' defaults for ``given`` (call it last)."""
+    defaults = {a.dest: a.default for a in p._actions if a.option_strings}
+    p.set_defaults(func=func, option_defaults=defaults)
+
+
+def given(args: argparse.Namespace, dest: str) -> bool:
+    """Whether the command line set option ``dest`` to something other than its default."""
+    defaults = getattr(args, "option_defaults", {})
+    return getattr(args, dest, None) != defaults.get(dest)
+
+
+def refuse(args: argparse.Namespace, dests: tuple[str, ...] | list[str], why: str) -> None:
+    """One-line error for the first of ``dests`` the command line gave: '--flag why'."""
+    for d in dests:
+        if given(args, d):
+            raise RordError(f"{flag_of(d)} {why}")
 
 
 # -- output paths: checked before any work, so that a run never fails at its end ----------------
@@ -257,46 +300,132 @@ def human_out(args: argparse.Namespace) -> TextIO:
     return sys.stderr if getattr(args, "json", None) == STDOUT else sys.stdout
 
 
-def write_json_output(path: str, data: Any, args: argparse.Namespace) -> None:
-    """``--json PATH`` (atomic write, then 'wrote PATH') or ``--json -`` (the JSON on stdout)."""
+def write_json_output(path: str, data: Any, say: argparse.Namespace | TextIO) -> None:
+    """``--json PATH`` (atomic write, then 'wrote PATH' on ``say``: a stream, or the command's
+    namespace, see ``human_out``) or ``--json -`` (the JSON on stdout)."""
     if path == STDOUT:
         sys.stdout.write(json.dumps(data, indent=2) + "\n")
         sys.stdout.flush()
         return
     atomic_write_json(path, data)
-    print(f"wrote {path}", file=human_out(args))
+    out = human_out(say) if isinstance(say, argparse.Namespace) else say
+    print(f"wrote {path}", file=out)
 
 
-def report(
-    res: dict, args: argparse.Namespace, img0: Any, img1: Any, extra: dict | None = None
-) -> dict:
-    """Print a match result's summary line; write ``--json`` and ``--viz`` when asked."""
-    m = res["matches"]
-    data = result_to_json(res, args.model) | (extra or {})
-    n0, n1 = len(res["keypoints0"]), len(res["keypoints1"])
-    line = f"{n0} / {n1} keypoints, {len(m)} matches"
+@dataclass(frozen=True)
+class Outputs:
+    """Where a two-image result goes: ``--json`` (a file, or '-': stdout, the human lines then go
+    to stderr), ``--out`` (the matches as .npz arrays), ``--viz`` (a picture, drawn with
+    ``viz``)."""
+
+    json: str | None = None
+    out: str | None = None
+    viz: str | None = None
+    viz_options: dict = field(default_factory=lambda: dict(VIZ_CONF))
+
+    @property
+    def human(self) -> TextIO:
+        return sys.stderr if self.json == STDOUT else sys.stdout
+
+
+@dataclass
+class PairReport:
+    """What a two-image command reports, whichever way it matched: the summary ``lines``, the
+    JSON ``data``, the ``matches`` (in the original images) and the picture's ``title``;
+    ``top``: (view0, view1, matches, title) of a panel drawn above (the orthographic views);
+    ``keypoints``: each image's keypoints the matches' indices point into (None: the matcher has
+    no keypoint list, e.g. an upright matcher)."""
+
+    lines: list[str]
+    data: dict
+    matches: Any
+    title: str
+    top: tuple | None = None
+    keypoints: tuple[np.ndarray, np.ndarray] | None = None
+
+
+NPZ = (".npz",)
+
+
+def check_npz(path: str | None, flag: str = "--out") -> None:
+    if path and Path(path).suffix.lower() not in NPZ and not Path(path).exists():
+        raise RordError(
+            f"{flag} {path}: give a .npz file (the matches as arrays; --json writes JSON)"
+        )
+
+
+def matches_arrays(r: PairReport) -> dict[str, np.ndarray]:
+    """The ``--out`` .npz: points0/points1 (M×2 px), inliers (M bool), geometry, and the fitted
+    model when verified; with keypoint lists also keypoints0/1 and matches (M×2 indices)."""
+    m = r.matches
+    n = len(m)
+    out = {
+        "points0": np.asarray(m.pts0, np.float32).reshape(n, 2),
+        "points1": np.asarray(m.pts1, np.float32).reshape(n, 2),
+        "inliers": (np.zeros(n, bool) if m.inliers is None else np.asarray(m.inliers, bool)),
+        "geometry": np.array(m.geometry),
+    }
+    if m.model is not None:
+        out["model"] = np.asarray(m.model, np.float64)
+    if r.keypoints is not None:
+        out["keypoints0"] = np.asarray(r.keypoints[0], np.float32)
+        out["keypoints1"] = np.asarray(r.keypoints[1], np.float32)
+        out["matches"] = np.stack([m.idx0, m.idx1], 1).astype(np.int64).reshape(n, 2)
+    return out
+
+
+def report(r: PairReport, outputs: Outputs, img0: Any, img1: Any) -> None:
+    """The one report of every two-image command: the summary lines, then ``--json``, ``--out``
+    and ``--viz`` when asked."""
+    say = outputs.human
+    for line in r.lines:
+        print(line, file=say)
+    if outputs.json:
+        write_json_output(outputs.json, r.data, say)
+    if outputs.out:
+        buf = io.BytesIO()
+        np.savez(buf, **matches_arrays(r))
+        atomic_write_bytes(outputs.out, buf.getvalue())
+        print(f"wrote {outputs.out}", file=say)
+    if outputs.viz:
+        vconf = outputs.viz_options
+        m = r.matches
+        pic = draw_matches(
+            img0, img1, m.pts0, m.pts1, m.inliers if m.geometry != "none" else None,
+            title=r.title, **vconf,
+        )  # fmt: skip
+        if r.top is not None:
+            v0, v1, mo, title = r.top
+            top = draw_matches(
+                v0, v1, mo.pts0, mo.pts1, mo.inliers if mo.geometry != "none" else None,
+                title=title, **vconf,
+            )  # fmt: skip
+            pic = fit_size(stack_panels(top, pic), vconf["max_size"])
+        write_image(outputs.viz, pic)
+        print(f"wrote {outputs.viz}", file=say)
+
+
+def match_summary(m: Any, n0: int | None = None, n1: int | None = None) -> str:
+    """'1000 / 998 keypoints, 569 matches, 547 homography inliers (warning)'."""
+    line = f"{n0} / {n1} keypoints, {len(m)} matches" if n0 is not None else f"{len(m)} matches"
     if m.geometry != "none":
         line += f", {m.num_inliers} {m.geometry} inliers"
     if "verify" in m.info:
         line += f" ({m.info['verify']})"
-    out = human_out(args)
-    print(line, file=out)
-    if args.json:
-        write_json_output(args.json, data, args)
-    if args.viz:
-        pic = draw_matches(
-            img0,
-            img1,
-            m.pts0,
-            m.pts1,
-            m.inliers if m.geometry != "none" else None,
-            title=f"{args.model}: {_summary(m)}"
-            + (f" - {m.info['verify']}" if "verify" in m.info else ""),
-            **viz_conf(args),
-        )
-        write_image(args.viz, pic)
-        print(f"wrote {args.viz}", file=out)
-    return data
+    return line
+
+
+def extractor_report(res: dict, model: str, extra: dict | None = None) -> PairReport:
+    """The report of a ``match_images`` result (``rord match A B``, ``rord demo``)."""
+    m = res["matches"]
+    title = f"{model}: {_summary(m)}" + (f" - {m.info['verify']}" if "verify" in m.info else "")
+    return PairReport(
+        [match_summary(m, len(res["keypoints0"]), len(res["keypoints1"]))],
+        result_to_json(res, model) | (extra or {}),
+        m,
+        title,
+        keypoints=(res["keypoints0"].keypoints[:, :2], res["keypoints1"].keypoints[:, :2]),
+    )
 
 
 def _summary(m: Any) -> str:

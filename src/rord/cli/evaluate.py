@@ -13,6 +13,8 @@ from rord.cli.common import (
     add_extraction_args,
     check_outputs,
     get_ensemble_conf,
+    refuse,
+    set_command,
 )
 from rord.errors import RordError
 from rord.eval import hpatches as hp
@@ -67,18 +69,14 @@ def _method_args(p: argparse.ArgumentParser) -> None:
 def _sources(args: argparse.Namespace) -> list[FeatureSource]:
     if args.threads:
         torch.set_num_threads(args.threads)
-    if not (args.methods or args.features or args.features_cmd):
-        args.methods = ["sift"]
-    if args.no_cache:
-        args.cache = None
-    elif args.cache is None:
-        args.cache = str(Path(args.out) / "feature_cache")
+    methods = args.methods or ([] if args.features or args.features_cmd else ["sift"])
+    cache = None if args.no_cache else args.cache or str(Path(args.out) / "feature_cache")
     return make_sources(
-        args.methods,
+        methods,
         args.weights,
         args.features,
         args.features_cmd,
-        args.cache,
+        cache,
         args.top_k,
         args.device,
         args.max_keypoints,
@@ -89,6 +87,8 @@ def _sources(args: argparse.Namespace) -> list[FeatureSource]:
 
 # -- hpatches ----------------------------------------------------------------------------------
 def cmd_hpatches(args: argparse.Namespace) -> int:
+    if not args.ransac:
+        refuse(args, ("threshold",), "applies only with --ransac")
     ensemble = get_ensemble_conf(args)
     check_outputs(args, out="dir", cache="dir")
     seqs_arg = [s for spec in (args.sequences or []) for s in spec.split(",") if s]
@@ -103,7 +103,7 @@ def cmd_hpatches(args: argparse.Namespace) -> int:
     sources = _sources(args)
     results = hp.evaluate_methods(
         datasets, sources, match_conf=ensemble,
-        ransac_threshold=args.ransac_threshold if args.ransac else None, progress=True,
+        ransac_threshold=args.threshold if args.ransac else None, progress=True,
     )  # fmt: skip
     files = hp.write_outputs(results, args.out, datasets)
     print(hpatches_markdown(results, list(datasets)))
@@ -233,11 +233,11 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
         help="also RANSAC homography accuracy (mean corner error <= t)",
     )
     h.add_argument(
-        "--ransac-threshold", type=float, default=3.0, help="RANSAC inlier threshold (px)"
+        "--threshold", type=float, default=3.0, help="--ransac: RANSAC inlier threshold (px)"
     )
     h.add_argument("--out", default="rord_eval_hpatches", help="output folder")
     _method_args(h)
-    h.set_defaults(func=cmd_hpatches)
+    set_command(h, cmd_hpatches)
 
     r = sub.add_parser("rotate-hpatches", help="write Rotated HPatches (random in-plane rotations)")
     r.add_argument("src", help="hpatches-sequences-release folder (or one sequence)")

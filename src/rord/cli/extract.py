@@ -9,7 +9,14 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from rord.cli.common import add_model_args, check_outputs, extractor_spec, get_extractor
+from rord.cli.common import (
+    add_model_args,
+    check_outputs,
+    extractor_spec,
+    get_extractor,
+    refuse,
+    set_command,
+)
 from rord.errors import RordError
 from rord.io.features import save_npz
 from rord.io.images import list_images, read_image
@@ -30,6 +37,7 @@ def check_h5(path: str | None, flag: str) -> Path:
 def cmd_extract(args: argparse.Namespace) -> int:
     if args.out.endswith((".h5", ".hdf5")) or args.images:
         return extract_store(args)
+    refuse(args, STORE_ONLY, "applies only to an HDF5 store (--images DIR or --out features.h5)")
     if not args.inputs:
         raise RordError("no images given")
     check_outputs(args, out="dir")
@@ -80,34 +88,29 @@ def report_failures(failed: dict[str, str], total: int, what: str, store: Path) 
     return 1
 
 
-def extract_store(args: argparse.Namespace, out: Path | None = None) -> int:
+def extract_store(args: argparse.Namespace) -> int:
     """``rord extract --images DIR --out features.h5`` (resumes; Dask with --scheduler/--workers).
 
     Exit 0, or 1 when some images failed (each recorded in the store with its reason)."""
-    if out is None:  # not the folder pipeline (which checked its OUTDIR already)
-        check_outputs(args, inputs=(args.images,), out="file")
-    out = out or check_h5(args.out, "--out")
-    root, names = list_images(args.images, getattr(args, "inputs", None))
-    distributed = args.scheduler is not None or args.workers is not None
-    retry = bool(getattr(args, "retry_failed", False))
+    check_outputs(args, inputs=(args.images,), out="file")
+    out = check_h5(args.out, "--out")
+    root, names = list_images(args.images, args.inputs)
     t0 = time.perf_counter()
-    if distributed:
+    if args.scheduler is not None or args.workers is not None:
         res = extract_distributed(
-            root,
-            names,
-            out,
-            extractor_spec(args),
-            args.fp16,
-            args.scheduler,
-            args.workers,
-            retry_failed=retry,
-        )
+            root, names, out, extractor_spec(args), args.fp16, args.scheduler, args.workers,
+            retry_failed=args.retry_failed,
+        )  # fmt: skip
     else:
         set_threads()
         ex = get_extractor(args)
         meta = extractor_meta(ex, args.model, args.weights, args.fp16)
-        res = extract_to_store(ex, root, names, out, meta, retry_failed=retry)
-    wall = time.perf_counter() - t0
+        res = extract_to_store(ex, root, names, out, meta, retry_failed=args.retry_failed)
+    return print_extract_result(res, out, len(names), time.perf_counter() - t0)
+
+
+def print_extract_result(res: dict, out: Path, n_images: int, wall: float) -> int:
+    """The summary line of a store extraction (also ``rord match-folder``'s); the exit status."""
     rate = res["new"] / res["seconds"] if res["seconds"] > 0 and res["new"] else 0.0
     earlier = len(res["failed"]) - res["failed_now"]
     print(
@@ -119,7 +122,10 @@ def extract_store(args: argparse.Namespace, out: Path | None = None) -> int:
         + f"{wall:.1f} s"
     )
     failures = {n: f"{n}: {r}" if not r.startswith(n) else r for n, r in res["failed"].items()}
-    return report_failures(failures, len(names), "image(s)", out)
+    return report_failures(failures, n_images, "image(s)", out)
+
+
+STORE_ONLY = ("fp16", "retry_failed", "scheduler", "workers")
 
 
 def register_cli(sub: argparse._SubParsersAction) -> None:
@@ -145,7 +151,10 @@ def register_cli(sub: argparse._SubParsersAction) -> None:
         "--scheduler", default=None, help="Dask scheduler address, or 'local' (HDF5 mode)"
     )
     e.add_argument(
-        "--workers", type=int, default=None, help="number of Dask workers (local cluster)"
+        "--workers",
+        type=int,
+        default=None,
+        help="Dask workers of a local cluster (HDF5 mode; default: work in this process)",
     )
     add_model_args(e)
-    e.set_defaults(func=cmd_extract)
+    set_command(e, cmd_extract)

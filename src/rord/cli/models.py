@@ -3,19 +3,22 @@
 from __future__ import annotations
 
 import argparse
-import json
+import sys
 import time
 from pathlib import Path
 
 from rord.cli.common import (
+    Outputs,
     add_ensemble_args,
     add_model_args,
     add_viz_args,
     check_outputs,
+    extractor_report,
     get_ensemble_conf,
     get_extractor,
     report,
     viz_conf,
+    write_json_output,
 )
 from rord.extractors.registry import DEFAULT_MODEL, list_models
 from rord.geometry.homography import corner_error
@@ -26,7 +29,8 @@ from rord.testing.pairs import demo_pair
 def cmd_models(args: argparse.Namespace) -> int:
     rows = list_models()
     if args.json:
-        print(json.dumps(rows, indent=2))
+        check_outputs(args, json="json")
+        write_json_output(args.json, rows, sys.stdout)
         return 0
     w = max(len(r["name"]) for r in rows)
     for r in rows:
@@ -39,7 +43,7 @@ def cmd_models(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     out = Path(args.out)
     ensemble = get_ensemble_conf(args)
-    viz_conf(args)
+    vconf = viz_conf(args)
     check_outputs(args, out="dir")
     out.mkdir(parents=True, exist_ok=True)
     img0, img1, H = demo_pair(args.angle)
@@ -49,9 +53,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
         img0, img1, ex, geometry="homography", threshold=args.threshold, ensemble_conf=ensemble
     )
     err = corner_error(res["matches"].model, H, img0.shape[1], img0.shape[0])
-    args.json = str(out / "demo_matches.json")
-    args.viz = str(out / "demo_matches.png")
-    report(res, args, img0, img1, {"ground_truth_homography": H.tolist(), "corner_error_px": err})
+    extra = {"ground_truth_homography": H.tolist(), "corner_error_px": err}
+    outputs = Outputs(str(out / "demo_matches.json"), None, str(out / "demo_matches.png"), vconf)
+    report(extractor_report(res, args.model, extra), outputs, img0, img1)
     print(
         f"rotation {args.angle:g}°: mean corner error {err:.2f} px ({time.perf_counter() - t:.2f} s)"
     )
@@ -60,7 +64,14 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 def register_cli(sub: argparse._SubParsersAction) -> None:
     s = sub.add_parser("models", help="list the available models and where their weights are")
-    s.add_argument("--json", action="store_true", help="print the list as JSON")
+    s.add_argument(
+        "--json",
+        nargs="?",
+        const="-",
+        default=None,
+        metavar="PATH",
+        help="write the list as JSON to PATH ('-' or no PATH: stdout)",
+    )
     s.set_defaults(func=cmd_models)
 
     d = sub.add_parser("demo", help="match a built-in photo against a rotated copy of itself")

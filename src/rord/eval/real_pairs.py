@@ -499,13 +499,15 @@ def add_arguments(ap, shared: Path | None = None) -> None:
     )
     ap.add_argument("--max-edge", type=int, default=1024, help="images resized to this (K scaled)")
     ap.add_argument(
-        "--rot180",
+        "--rotate180",
         choices=["no", "yes", "both"],
         default="both",
         help="pose sets with the second image turned 180° (both: upright and turned)",
     )
     ap.add_argument(
-        "--homography-rot180", action="store_true", help="also the homography sets turned 180°"
+        "--homography-rotate180",
+        action="store_true",
+        help="also the homography sets turned 180°",
     )
     ap.add_argument("--limit", type=int, default=None, help="first N pairs of each pose set")
     ap.add_argument(
@@ -542,12 +544,12 @@ def build_tasks(args) -> list[Task]:
     hom = args.homography_set or ([] if given else defaults.get("homography", []))
     fun = args.fundamental_pairs or ([] if given else defaults.get("fundamental", []))
     tasks: list[Task] = []
-    turns = {"no": [False], "yes": [True], "both": [False, True]}[args.rot180]
+    turns = {"no": [False], "yes": [True], "both": [False, True]}[args.rotate180]
     for root in pose:
         for t in turns:
             tasks += pose_tasks(root, args.max_edge, t, limit=args.limit)
     for root in hom:
-        for t in [False, True] if args.homography_rot180 else [False]:
+        for t in [False, True] if args.homography_rotate180 else [False]:
             tasks += homography_tasks(root, args.max_edge, t)
     for f in fun:
         tasks += fundamental_tasks(f, args.max_edge)
