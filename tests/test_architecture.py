@@ -138,6 +138,7 @@ PIPELINE_LAYERS = [
     ["pairs", "pair", "matchers"],
     ["rotation", "rgbd", "colmap"],
     ["stores"],
+    ["folder"],
     ["reconstruct"],
 ]
 PIPELINE_LAYER = {part: i for i, parts in enumerate(PIPELINE_LAYERS) for part in parts}
