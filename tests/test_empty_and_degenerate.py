@@ -66,7 +66,7 @@ def test_match_with_an_empty_image_is_a_zero_match_result(blanks, tmp_path, caps
 def test_register_on_flat_images_is_one_line(blanks, capsys):
     cam = FREIBURG / "camera.txt"
     flat, depth = str(blanks / "flat.png"), str(blanks / "depth.png")
-    argv = ["register", "--rgb1", flat, "--depth1", depth, "--rgb2", flat, "--depth2", depth]
+    argv = ["register", "--rgb-a", flat, "--depth-a", depth, "--rgb-b", flat, "--depth-b", depth]
     assert main([*argv, "--camera", str(cam)]) == 2
     err = capsys.readouterr().err
     assert err.startswith("rord: error:") and len(err.strip().splitlines()) == 1

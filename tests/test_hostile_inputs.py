@@ -213,13 +213,13 @@ def ortho(F, region: str, camera: str | None = None) -> list[str]:
 def register(F, camera: str, *extra: str) -> list[str]:
     return [
         "register",
-        "--rgb1",
+        "--rgb-a",
         F["a"],
-        "--depth1",
+        "--depth-a",
         F["depth_a"],
-        "--rgb2",
+        "--rgb-b",
         F["b"],
-        "--depth2",
+        "--depth-b",
         F["depth_b"],
         "--camera",
         camera,

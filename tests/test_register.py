@@ -202,8 +202,8 @@ def test_register_bad_input(rgbd_pair):
 def _register_args() -> list[str]:
     """`rord register` on the RoRD demo pair with SIFT, without depth1 (each test adds its own)."""
     rgb, dep = DATA / "rgb", DATA / "depth"
-    return ["register", "--rgb1", str(rgb / "rgb1_1.jpg"), "--rgb2", str(rgb / "rgb1_2.jpg")] + [
-        "--depth2",
+    return ["register", "--rgb-a", str(rgb / "rgb1_1.jpg"), "--rgb-b", str(rgb / "rgb1_2.jpg")] + [
+        "--depth-b",
         str(dep / "depth1_2.png"),
         "--camera",
         str(DATA / "camera.txt"),
@@ -220,7 +220,7 @@ def test_cli_register_demo_pair_reports_residual(tmp_path, capsys):
     j = tmp_path / "r.json"
     rc = main(
         _register_args()
-        + ["--depth1", str(dep / "depth1_1.png")]
+        + ["--depth-a", str(dep / "depth1_1.png")]
         + ["--ortho-a", str(rgb / "rgb1_1.npy"), "--ortho-b", str(rgb / "rgb1_2.npy")]
         + ["--json", str(j)]
     )
@@ -241,8 +241,14 @@ def _rendered_register_args(rgbd_pair, tmp_path: Path) -> tuple[list[str], str]:
                       ("d1.png", d1)):  # fmt: skip
         cv2.imwrite(str(tmp_path / name), arr)
     (tmp_path / "camera.txt").write_text(f"{K[0, 0]} {K[1, 1]} {K[0, 2]} {K[1, 2]} 1000\n")
-    args = ["register", "--rgb1", str(tmp_path / "rgb0.png"), "--rgb2", str(tmp_path / "rgb1.png")]
-    args += ["--depth2", str(tmp_path / "d1.png"), "--camera", str(tmp_path / "camera.txt")]
+    args = [
+        "register",
+        "--rgb-a",
+        str(tmp_path / "rgb0.png"),
+        "--rgb-b",
+        str(tmp_path / "rgb1.png"),
+    ]
+    args += ["--depth-b", str(tmp_path / "d1.png"), "--camera", str(tmp_path / "camera.txt")]
     return [*args, "--model", "sift"], str(tmp_path / "d0.png")
 
 
@@ -257,7 +263,7 @@ def test_cli_register_bad_input(tmp_path, capsys, rgbd_pair):
         (str(tmp_path / "missing.png"), None, "not found"),
         (good_depth1, str(tmp_path / "nocam.txt"), "camera file not found"),
     ]:
-        argv = [*base, "--depth1", depth1]
+        argv = [*base, "--depth-a", depth1]
         if camera:
             argv[argv.index("--camera") + 1] = camera
         assert main(argv) == 2
@@ -265,7 +271,7 @@ def test_cli_register_bad_input(tmp_path, capsys, rgbd_pair):
         assert err.startswith("rord: error:") and "\n" not in err and msg in err
     zero = tmp_path / "zero.png"
     cv2.imwrite(str(zero), np.zeros((480, 640), np.uint16))
-    assert main([*base, "--depth1", str(zero)]) == 2
+    assert main([*base, "--depth-a", str(zero)]) == 2
     assert "no valid pixels" in capsys.readouterr().err
 
 
@@ -288,7 +294,7 @@ def test_register_uses_the_ensemble_options(rgbd_pair, tmp_path, capsys):
     assert n["distance", 0.5] > 20, n
     base, depth1 = _rendered_register_args(rgbd_pair, tmp_path)
     j = tmp_path / "r.json"
-    argv = [*base, "--depth1", depth1, "--model", "rord-ce", "--device", "cpu", "--json", str(j)]
+    argv = [*base, "--depth-a", depth1, "--model", "rord-ce", "--device", "cpu", "--json", str(j)]
     assert main([*argv, "--ensemble-rule", "distance", "--keep-fraction", "1.0"]) == 0
     assert json.loads(j.read_text())["num_matches"] == n["distance", 1.0]
     assert main([*argv, "--keep-fraction", "2"]) == 2
@@ -336,7 +342,7 @@ def test_cli_register_reports_support_and_warns(rgbd_pair, tmp_path, capsys):
 
     base, depth1 = _rendered_register_args(rgbd_pair, tmp_path)
     j = tmp_path / "r.json"
-    argv = [*base, "--depth1", depth1, "--json", str(j)]
+    argv = [*base, "--depth-a", depth1, "--json", str(j)]
     assert main(argv) == 0
     cap = capsys.readouterr()
     data = json.loads(j.read_text())
@@ -368,8 +374,8 @@ def test_cli_register_warns_on_the_issue_pair(tmp_path, capsys):
 
     rgb, dep = DATA / "rgb", DATA / "depth"
     j = tmp_path / "r.json"
-    argv = ["register", "--rgb1", str(rgb / "rgb2_1.jpg"), "--rgb2", str(rgb / "rgb2_2.jpg")]
-    argv += ["--depth1", str(dep / "depth2_1.png"), "--depth2", str(dep / "depth2_2.png")]
+    argv = ["register", "--rgb-a", str(rgb / "rgb2_1.jpg"), "--rgb-b", str(rgb / "rgb2_2.jpg")]
+    argv += ["--depth-a", str(dep / "depth2_1.png"), "--depth-b", str(dep / "depth2_2.png")]
     argv += ["--camera", str(DATA / "camera.txt"), "--model", "rord-ce", "--json", str(j)]
     assert main(argv) == 0
     weak = json.loads(j.read_text())

@@ -399,7 +399,7 @@ def test_pairs_cli_and_match_checks(images, tmp_path):
         images=str(images),
         features=None,
         out=str(out),
-        mode="sequential",
+        pairs_mode="sequential",
         window=1,
         positions=None,
         gps=False,

@@ -65,6 +65,7 @@ def test_resume_with_other_extraction_options_is_refused(folder, tmp_path, capsy
     base = ["extract", "--images", str(folder), "--out", str(out)]
     assert main([*base, "--max-keypoints", "100", "--max-edge", "640"]) == 0
     (folder / "new.png").write_bytes(FRAMES[2].read_bytes())
+    capsys.readouterr()  # the first run's progress lines, on a slow machine
     before = out.read_bytes()
     assert main(base) == 2
     line = one_error_line(capsys)
@@ -95,6 +96,7 @@ def test_resume_with_other_weights_of_the_same_name_is_refused(folder, tmp_path,
     out = tmp_path / "s.h5"
     base = ["extract", "--images", str(folder), "--out", str(out), "--max-keypoints", "64"]
     assert main([*base, "--weights", str(a)]) == 0
+    capsys.readouterr()  # the first run's progress lines, on a slow machine
     assert main([*base, "--weights", str(b)]) == 2
     line = one_error_line(capsys)
     assert f"was written with weights=m.safetensors (sha256 {file_digest(a)[:12]}…)" in line

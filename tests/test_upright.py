@@ -317,7 +317,7 @@ def test_store_mode_records_rotation_and_path(tmp_path, photo, capsys):
     assert main([*base, "--out", str(tmp_path / "x.h5")]) == 2
     assert "--images" in capsys.readouterr().err
     assert main([*base, "--images", str(imgs), "--features", str(out), "--out", "y.h5"]) == 2
-    assert "drop --features" in capsys.readouterr().err
+    assert "--features does not apply" in capsys.readouterr().err
     pairs.write_text("a.png missing.png\n")
     assert main([*base, "--images", str(imgs), "--out", str(tmp_path / "z.h5")]) == 2
     assert "missing.png" in capsys.readouterr().err

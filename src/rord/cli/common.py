@@ -193,8 +193,8 @@ def set_command(p: argparse.ArgumentParser, func: Any) -> None:
 
 def given(args: argparse.Namespace, dest: str) -> bool:
     """Whether the command line set option ``dest`` to something other than its default."""
-    defaults = getattr(args, "option_defaults", {})
-    return getattr(args, dest, None) != defaults.get(dest)
+    defaults = getattr(args, "option_defaults", {})  # none: not from the command line
+    return dest in defaults and getattr(args, dest, None) != defaults[dest]
 
 
 def refuse(args: argparse.Namespace, dests: tuple[str, ...] | list[str], why: str) -> None:

@@ -17,6 +17,8 @@ from rord.cli.common import (
     get_ensemble_conf,
     get_extractor,
     human_out,
+    refuse,
+    set_command,
     viz_conf,
     write_json_output,
 )
@@ -182,10 +184,10 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
         "goes to stderr and into the JSON ('warning'): a transform fitted to a handful of "
         "matches is often wrong. The exit code stays 0.",
     )
-    r.add_argument("--rgb1", required=True, help="first RGB image")
-    r.add_argument("--depth1", required=True, help="16-bit depth registered to --rgb1")
-    r.add_argument("--rgb2", required=True, help="second RGB image")
-    r.add_argument("--depth2", required=True, help="16-bit depth registered to --rgb2")
+    r.add_argument("--rgb-a", required=True, help="first RGB image")
+    r.add_argument("--depth-a", required=True, help="16-bit depth registered to --rgb-a")
+    r.add_argument("--rgb-b", required=True, help="second RGB image")
+    r.add_argument("--depth-b", required=True, help="16-bit depth registered to --rgb-b")
     r.add_argument("--camera", required=True, help="camera file: fx fy cx cy [depth_scale]")
     add_model_args(r)
     add_ensemble_args(r)
@@ -225,31 +227,33 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
         help="2D pre-filter of the matches before 3D RANSAC",
     )
     r.add_argument(
-        "--ortho-a", default=None, help="match in orthographic views: homography of rgb1"
+        "--ortho-a", default=None, help="match in orthographic views: homography of --rgb-a (.npy)"
     )
-    r.add_argument("--ortho-b", default=None, help="homography of rgb2 (.npy)")
+    r.add_argument("--ortho-b", default=None, help="homography of --rgb-b (.npy)")
     r.add_argument(
         "--ortho-size", type=int, default=400, help="size of the orthographic views (px)"
     )
-    r.set_defaults(func=cmd_register)
+    set_command(r, cmd_register)
 
 
 def cmd_register(args: argparse.Namespace) -> int:
+    if not (args.ortho_a or args.ortho_b):
+        refuse(args, ("ortho_size",), "applies only with --ortho-a or --ortho-b")
     ensemble = get_ensemble_conf(args)
     vconf = viz_conf(args)
     if not 0 <= args.min_inlier_ratio <= 1:
         raise RordError(f"--min-inlier-ratio must be in [0, 1], got {args.min_inlier_ratio:g}")
     if args.max_residual is not None and not args.max_residual > 0:
         raise RordError(f"--max-residual must be > 0 (m), got {args.max_residual:g}")
-    inputs = (args.rgb1, args.depth1, args.rgb2, args.depth2, args.camera)
+    inputs = (args.rgb_a, args.depth_a, args.rgb_b, args.depth_b, args.camera)
     check_outputs(args, inputs=inputs, json="json", viz="image", ply="file")
     cam = read_camera(args.camera)
-    rgb0, rgb1 = read_image(args.rgb1), read_image(args.rgb2)
-    for img, name in ((rgb0, args.rgb1), (rgb1, args.rgb2)):
+    rgb0, rgb1 = read_image(args.rgb_a), read_image(args.rgb_b)
+    for img, name in ((rgb0, args.rgb_a), (rgb1, args.rgb_b)):
         check_intrinsics(cam, img.shape, f"{args.camera} (for {name})")
-    d0, d1 = read_depth(args.depth1), read_depth(args.depth2)
-    check_depth_shape(d0, rgb0.shape, f"depth {args.depth1}")
-    check_depth_shape(d1, rgb1.shape, f"depth {args.depth2}")
+    d0, d1 = read_depth(args.depth_a), read_depth(args.depth_b)
+    check_depth_shape(d0, rgb0.shape, f"depth {args.depth_a}")
+    check_depth_shape(d1, rgb1.shape, f"depth {args.depth_b}")
     conf = {
         "icp": args.icp,
         "ply": args.ply,
