@@ -322,7 +322,9 @@ def test_cli_extract_and_match(images, tmp_path, capsys):
         assert 0 < g.attrs["num_inliers"] <= g.attrs["num_matches"]
         assert (g["matches0"][()] >= 0).sum() == g.attrs["num_inliers"]
         assert g["model"].shape == (3, 3)
-    assert main(["match-store", "--pairs", str(pairs), "--features", str(out), "--out", "x.txt"]) == 2
+    assert (
+        main(["match-store", "--pairs", str(pairs), "--features", str(out), "--out", "x.txt"]) == 2
+    )
 
 
 # -- inputs and pair lists -------------------------------------------------------------------
