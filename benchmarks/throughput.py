@@ -15,8 +15,8 @@ call), except for VGG16 at 1600 px, whose minutes-long runs hide that.
     python benchmarks/throughput.py --only --store sift rord-ce   # a user's store run, per model
 
 ``--store MODEL …``: the user's run of the issue tracker — 20 TUM fr2 frames (640×480; the
-repository's 4 frames without ../shared), ``rord pairs --mode sequential --window 5`` (85 pairs),
-``rord extract`` then ``rord match --pairs`` with fundamental verification, every model with the
+repository's 4 frames without ../shared), ``rord pairs --pairs-mode sequential --window 5`` (85 pairs),
+``rord extract`` then ``rord match-store`` with fundamental verification, every model with the
 same keypoint budget (``--max-keypoints`` per image), SIFT first and last (its rate is the mean of
 both, which brackets a change of load during the run).
 """

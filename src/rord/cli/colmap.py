@@ -47,7 +47,11 @@ def cmd_colmap(args: argparse.Namespace) -> int:
 def register_cli(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("colmap", help="export features.h5 + matches.h5 to COLMAP (pycolmap)")
     p.add_argument("--features", required=True, help="features.h5 (from `rord extract`)")
-    p.add_argument("--matches", required=True, help="matches.h5 (from `rord match --pairs`)")
+    p.add_argument(
+        "--matches",
+        required=True,
+        help="matches.h5 (from `rord match-store` or `rord match-folder`)",
+    )
     p.add_argument("--database", required=True, help="database.db to write (replaced)")
     p.add_argument(
         "--camera", default=None, help="shared intrinsics: 'MODEL p1 p2 …' or a file (fx fy cx cy)"

@@ -1,7 +1,7 @@
 """Store mode for the rotation front-end: a pair list matched by an upright matcher into an HDF5
 match store, with each pair's rotation and the path that found it.
 
-``rord match --pairs pairs.txt --images DIR --out matches.h5 --upright-matcher aliked+lightglue``.
+``rord match-store --pairs pairs.txt --images DIR --out matches.h5 --upright-matcher aliked+lightglue``.
 
 An upright matcher describes image 1 *turned* (by each pair's own rotation), so its keypoints
 belong to the pair and not to the image: there is no per-image features.h5 to index. Each pair
