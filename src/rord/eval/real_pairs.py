@@ -505,9 +505,7 @@ def add_arguments(ap, shared: Path | None = None) -> None:
         help="pose sets with the second image turned 180° (both: upright and turned)",
     )
     ap.add_argument(
-        "--homography-rotate180",
-        action="store_true",
-        help="also the homography sets turned 180°",
+        "--homography-rotate180", action="store_true", help="also the homography sets at 180°"
     )
     ap.add_argument("--limit", type=int, default=None, help="first N pairs of each pose set")
     ap.add_argument(
