@@ -394,12 +394,17 @@ def test_cli_bad_input_is_one_line_and_nonzero(tmp_path, capsys, coded_cli):
                 str(tmp_path / "a.png"),
                 "--out",
                 str(tmp_path / "o.txt"),
-                "--pairs",
+                "--pairs-mode",
                 "radius",
             ]
         )
         == 2
     )
     assert capsys.readouterr().err.strip() == (
-        "rord: error: --pairs radius needs --positions FILE and --radius R"
+        "rord: error: --pairs-mode radius needs --positions FILE and --radius R"
+    )
+    a = str(tmp_path / "a.png")
+    assert main(["orient", a, "--out", out, "--window", "3", "--pairs-mode", "exhaustive"]) == 2
+    assert capsys.readouterr().err.strip() == (
+        "rord: error: --window applies only with --pairs-mode sequential or auto"
     )

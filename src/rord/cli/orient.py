@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
-from rord.cli.common import check_outputs
+from rord.cli.common import check_outputs, refuse, set_command
 from rord.errors import RordError
 from rord.io.images import write_image
 from rord.io.pairs import read_pairs, read_positions
@@ -21,27 +20,29 @@ from rord.pipelines.rotation.sheet import orientation_sheet
 
 ESTIMATE_CONF = default_conf["estimate"]
 
-PAIR_CHOICES = ("auto", "exhaustive", "sequential", "radius")
+PAIRS_MODES = ("auto", "exhaustive", "sequential", "radius")
+RADIUS_ONLY = ("positions", "gps", "radius", "max_neighbours")
 
 
 def _pairs(args: argparse.Namespace, names: list[str]):
-    """A pair mode for orient_collection, or the list (radius, a pair-list file)."""
-    if args.pairs in ("auto", "exhaustive", "sequential"):
-        return args.pairs
-    if args.pairs == "radius":
-        if args.positions is None or args.radius is None:
-            raise RordError("--pairs radius needs --positions FILE and --radius R")
-        pos = read_positions(args.positions, gps=args.gps)
-        return by_radius(names, pos, args.radius, args.max_neighbours)
-    if not Path(args.pairs).is_file():
-        raise RordError(
-            f"--pairs {args.pairs}: neither a mode ({', '.join(PAIR_CHOICES)}) nor a pair list"
-        )
-    return read_pairs(args.pairs)
+    """A pair mode for orient_collection, or the list (radius, a pair-list file); the options of
+    another mode are one-line errors, as in ``rord pairs``."""
+    if args.pairs is not None:
+        refuse(args, ("pairs_mode", "window", *RADIUS_ONLY), "does not apply with --pairs FILE")
+        return read_pairs(args.pairs)
+    if args.pairs_mode not in ("auto", "sequential"):
+        refuse(args, ("window",), "applies only with --pairs-mode sequential or auto")
+    if args.pairs_mode != "radius":
+        refuse(args, RADIUS_ONLY, "applies only with --pairs-mode radius")
+        return args.pairs_mode
+    if args.positions is None or args.radius is None:
+        raise RordError("--pairs-mode radius needs --positions FILE and --radius R")
+    pos = read_positions(args.positions, gps=args.gps)
+    return by_radius(names, pos, args.radius, args.max_neighbours)
 
 
 def cmd_orient(args: argparse.Namespace) -> int:
-    check_outputs(args, inputs=tuple(args.images), out="file", viz="image")
+    check_outputs(args, inputs=(*args.images, args.pairs, args.positions), out="file", viz="image")
     if args.window < 1:
         raise RordError(f"--window must be at least 1 (got {args.window})")
     sources, problems = collect_images(args.images)
@@ -81,13 +82,12 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="orientation file to write")
     p.add_argument("--viz", default=None, metavar="PNG", help="contact sheet: as found / turned")
     p.add_argument(
-        "--pairs",
+        "--pairs-mode",
+        choices=PAIRS_MODES,
         default="auto",
-        metavar="MODE",
-        help="auto (exhaustive up to "
-        f"{default_conf['exhaustive_max']} images, else sequential), exhaustive, sequential, "
-        "radius, or a pair-list file",
+        help=f"auto: exhaustive up to {default_conf['exhaustive_max']} images, else sequential",
     )
+    p.add_argument("--pairs", default=None, metavar="FILE", help="or the pairs of this list")
     p.add_argument("--window", type=int, default=default_conf["window"], help="sequential: K")
     p.add_argument("--positions", default=None, help="radius: file of 'name x y z' or poses")
     p.add_argument("--gps", action="store_true", help="positions are 'name lat lon [alt]'")
@@ -112,4 +112,4 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
         "pass left unoriented, for every pair not used, or never",
     )
     p.add_argument("--quiet", action="store_true", help="no progress lines")
-    p.set_defaults(func=cmd_orient)
+    set_command(p, cmd_orient)
