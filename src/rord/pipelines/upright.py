@@ -138,27 +138,37 @@ class RotationEstimator:
         out = self.estimate_features(f0, f1)
         out[2]["timings"] = {"extract": t1 - t0, "fit": time.perf_counter() - t1}
         out[2]["max_edge"] = self.conf["max_edge"]
-        retry = self.conf["retry_max_edge"]
-        if not out[2]["confident"] and retry and retry > self.conf["max_edge"]:
-            if self._retry is None:
-                self._retry = RotationEstimator(
-                    self.conf
-                    | {
-                        "max_edge": retry,
-                        "max_keypoints": self.conf["retry_max_keypoints"],
-                        "retry_max_edge": None,
-                    }
-                )
-            again = self._retry.estimate(img0, img1, keys)
+        retry = self.retry_estimator
+        if not out[2]["confident"] and retry is not None:
+            again = retry.estimate(img0, img1, keys)
             again[2]["timings"] = {
                 k: v + out[2]["timings"][k] for k, v in again[2]["timings"].items()
             }
-            again[2]["first_pass"] = {k: out[2][k] for k in ("inliers", "second", "confident")}
-            first, second = out[2], again[2]
-            if second["confident"] or (not first["confident"] and again[1] > out[1]):
-                return again
-            out[2]["timings"] = again[2]["timings"]
+            best = better_estimate(out, again)
+            if best is out:
+                out[2]["timings"] = again[2]["timings"]
+            return best
         return out
+
+    @property
+    def retry_estimator(self) -> RotationEstimator | None:
+        """The estimator of the second, higher-resolution pass (``retry_max_edge``), built on
+        first use; None when there is none. A caller that keeps features of many images asks it
+        for the retry pass's features and ``estimate_features``, then picks with
+        ``better_estimate``."""
+        retry = self.conf["retry_max_edge"]
+        if not retry or retry <= self.conf["max_edge"]:
+            return None
+        if self._retry is None:
+            self._retry = RotationEstimator(
+                self.conf
+                | {
+                    "max_edge": retry,
+                    "max_keypoints": self.conf["retry_max_keypoints"],
+                    "retry_max_edge": None,
+                }
+            )
+        return self._retry
 
     def candidates(self, f0: dict, f1: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Pooled mutual-NN matches under every relative orientation and view pairing:
@@ -301,6 +311,16 @@ def _joint(feats: dict, names: list[str]):
 
 def _fit_similarity(p0: np.ndarray, p1: np.ndarray, thr: float, iters: int):
     return ransac_similarity(p0.astype(np.float64), p1.astype(np.float64), thr, iters, 0.999)
+
+
+def better_estimate(first: tuple[float, float, dict], again: tuple[float, float, dict]):
+    """Of a first-pass estimate that was not confident and the retry pass's estimate of the same
+    pair, the one to keep: the retry when it is confident, or when neither is and the retry's
+    vote margin is larger. The retry's info records the first pass (``first_pass``)."""
+    again[2]["first_pass"] = {k: first[2][k] for k in ("inliers", "second", "confident")}
+    if again[2]["confident"] or (not first[2]["confident"] and again[1] > first[1]):
+        return again
+    return first
 
 
 _ESTIMATORS: dict[str, RotationEstimator] = {}

@@ -1,0 +1,122 @@
+"""Collection orientation (``rord.pipelines.rotation.orient``) on real photos turned by known angles.
+
+Each strecha scene's images (1536×1024) are turned by seeded angles, uniform 0–360° ("uniform") or
+random quarter turns ("quarter"), and the collection is oriented. The error of an image is its
+angle minus the truth (−turn), after the one offset that best aligns the two (circular median);
+"wrong quarters" counts errors above 45°. The as-shot strecha cameras are close to upright, so the
+truth is the turn alone up to their small rolls.
+
+    python benchmarks/orient.py --scenes fountain-P11 Herz-Jesus-P8 --settings uniform quarter
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+from rord.io.images import read_image
+from rord.pipelines.rotation.orient import orient_collection
+from rord.pipelines.upright import turn_image, wrap_deg
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def shared_data() -> Path:
+    """../shared/data beside the checkout, or two levels up (a worktree in /work/wt/NAME)."""
+    for base in (ROOT.parent, ROOT.parents[1]):
+        if (base / "shared" / "data").is_dir():
+            return base / "shared" / "data"
+    raise SystemExit("needs ../shared/data (strecha_mvs)")
+
+
+def turns(setting: str, n: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    if setting == "uniform":
+        return rng.uniform(0.0, 360.0, n)
+    if setting == "quarter":
+        return 90.0 * rng.integers(0, 4, n)
+    if setting == "none":
+        return np.zeros(n)
+    raise SystemExit(f"unknown setting {setting!r}")
+
+
+def errors(est: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """|est − truth| after the common offset (circular median of the differences; nan kept)."""
+    d = wrap_deg(est - truth)
+    ok = np.isfinite(d)
+    if not ok.any():
+        return d
+    cand = d[ok]
+    spread = np.abs(wrap_deg(cand[:, None] - cand[None, :])).sum(1)
+    off = cand[np.argmin(spread)]
+    return np.abs(wrap_deg(d - off))
+
+
+def run(scene: str, setting: str, seed: int, conf: dict) -> dict:
+    folder = shared_data() / "strecha_mvs" / "images" / scene
+    paths = sorted(folder.glob("*.jpg"))
+    angles = turns(setting, len(paths), seed)
+    images = {p.name: turn_image(read_image(p), float(a))[0] for p, a in zip(paths, angles)}
+    t0 = time.perf_counter()
+    o = orient_collection(images, conf=conf, progress=False)
+    seconds = time.perf_counter() - t0
+    est = np.array([o[p.name].angle for p in paths])
+    err = errors(est, -angles)
+    fin = err[np.isfinite(err)]
+    return {
+        "scene": scene,
+        "setting": setting,
+        "images": len(paths),
+        "oriented": len(o.oriented),
+        "groups": o.components,
+        "median": float(np.median(fin)) if len(fin) else float("nan"),
+        "max": float(fin.max()) if len(fin) else float("nan"),
+        "wrong_q": int((fin > 45.0).sum()),
+        "pairs": len(o.pairs),
+        "second_pass": sum(1 for p in o.pairs if p["pass"] == 2),
+        "kept": sum(1 for p in o.pairs if p["kept"]),
+        "seconds": seconds,
+        "describe": o.timings.get("describe", 0.0) + o.timings.get("describe_retry", 0.0),
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenes", nargs="+", default=["fountain-P11", "Herz-Jesus-P8"])
+    ap.add_argument("--settings", nargs="+", default=["uniform", "quarter"])
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--pairs", default="auto", help="auto | exhaustive | sequential")
+    ap.add_argument("--window", type=int, default=5)
+    ap.add_argument("--retry", default="bridges", help="bridges | all | never")
+    ap.add_argument("--device", default="cpu")
+    args = ap.parse_args()
+    conf = {
+        "pairs": args.pairs,
+        "window": args.window,
+        "retry": args.retry,
+        "estimate": {"device": args.device},
+    }
+    head = (
+        f"{'scene':<15} {'setting':<8} {'images':>6} {'oriented':>8} {'groups':>6} "
+        f"{'median°':>8} {'max°':>7} {'wrong q':>7} {'pairs':>5} {'2nd':>4} {'kept':>5} "
+        f"{'s':>6} {'descr s':>7}"
+    )
+    print(head)
+    print("-" * len(head))
+    for scene in args.scenes:
+        for setting in args.settings:
+            r = run(scene, setting, args.seed, conf)
+            print(
+                f"{r['scene']:<15} {r['setting']:<8} {r['images']:>6} {r['oriented']:>8} "
+                f"{r['groups']:>6} {r['median']:>8.2f} {r['max']:>7.2f} {r['wrong_q']:>7} "
+                f"{r['pairs']:>5} {r['second_pass']:>4} {r['kept']:>5} {r['seconds']:>6.1f} "
+                f"{r['describe']:>7.1f}",
+                flush=True,
+            )
+
+
+if __name__ == "__main__":
+    main()
