@@ -42,6 +42,10 @@ UNION_CONF = {
     # its locality_k nearest matches in image 0 are among its nearest in image 1 (None: off)
     "locality_k": None,
     "locality_min": 2,
+    # the known rotation of image 1 w.r.t. image 0 (counter-clockwise degrees, e.g. from a
+    # collection's orientation): only the view pairing and 90° shift it implies are tried, no vote
+    # (None: the vote)
+    "rotation_deg": None,
 }
 
 
@@ -133,6 +137,21 @@ def _mutual_on_candidates(i0: np.ndarray, i1: np.ndarray, sim: np.ndarray) -> np
     return out & keep
 
 
+def implied_pairing(h: str, f0: dict, f1: dict, rotation_deg: float) -> tuple[str, str, int]:
+    """(set in image 0, set in image 1, 90° shift) of head ``h`` whose rotation is nearest
+    ``rotation_deg`` (image 1 shows image 0 turned by it); ties go to the plain pairing."""
+    best, best_err = (h, h, 0), np.inf
+    for n0, n1 in view_pairs(h, f0, f1):
+        g = f0[n0].group if f0[n0].group > 1 and f0[n0].group == f1[n1].group else 1
+        for k in range(g):
+            # the pairing's rotation as ``head_pairings`` reports it is clockwise on screen
+            angle = k * 360 / g + view_angle(n1) - view_angle(n0)
+            err = abs((angle + rotation_deg + 180.0) % 360.0 - 180.0)
+            if err < best_err - 1e-9:
+                best, best_err = (n0, n1, k), err
+    return best
+
+
 def head_pairings(
     f0: dict[str, Features], f1: dict[str, Features], conf: dict | None = None
 ) -> tuple[list[str], dict, dict[str, int]]:
@@ -143,8 +162,12 @@ def head_pairings(
     voter = conf["vote_head"]
     if voter is not None and voter not in heads:
         voter = None  # a model without that head: every head votes
-    shift = _plain_pairing(f0, f1, voter or heads[0], conf) if heads else None
-    if shift is not None:  # the plain pairing suffices: every head there, at that shift
+    known = conf.get("rotation_deg")
+    shift = _plain_pairing(f0, f1, voter or heads[0], conf) if heads and known is None else None
+    if known is not None:  # the rotation is known: its pairing, nothing voted
+        heads_to_vote, voter = [], None
+        pairings = {h: implied_pairing(h, f0, f1, float(known)) for h in heads}
+    elif shift is not None:  # the plain pairing suffices: every head there, at that shift
         heads_to_vote, voter = [], None
         pairings = {h: (h, h, shift) for h in heads}
     else:

@@ -48,7 +48,6 @@ from rord.errors import RordError
 from rord.io.images import list_images, read_image, to_rgb_uint8
 from rord.io.orientation import write_orientation
 from rord.pipelines.pairs import exhaustive, sequential
-
 from rord.pipelines.rotation.estimate import (
     ESTIMATE_CONF,
     RotationEstimator,

@@ -43,6 +43,7 @@ from rord.io.h5store import (
     write_part,
 )
 from rord.io.images import read_image
+from rord.pipelines.stores.oriented import features_to_original, turn_for_extraction, write_turn
 from rord.progress import progress_bar
 from rord.types import Features, PointSet
 
@@ -138,10 +139,13 @@ def _batchable(extractor: Any) -> bool:
 class _ImageDataset:
     """Decoding (and, for dense single-scale nets, resizing + normalising) of one image."""
 
-    def __init__(self, root: Path, names: Sequence[str], extractor: Any) -> None:
+    def __init__(
+        self, root: Path, names: Sequence[str], extractor: Any, turns: dict | None = None
+    ) -> None:
         self.root, self.names = Path(root), list(names)
         self.dense = _batchable(extractor)
         self.input_conf = extractor.input_conf if self.dense else None
+        self.turns = turns or {}  # name -> (turn, angle): rord.pipelines.stores.oriented
 
     def __len__(self) -> int:
         return len(self.names)
@@ -152,8 +156,11 @@ class _ImageDataset:
             rgb = read_image(self.root / name)
         except Exception as e:  # noqa: BLE001 - any image that cannot be read is recorded
             return {"name": name, "error": failure_reason(e)}
+        size0 = (rgb.shape[1], rgb.shape[0])
+        rgb, H = turn_for_extraction(rgb, self.turns.get(name, (0.0, 0.0))[0])
+        back = None if H is None else (H, size0)  # features go back to the original's pixels
         if not self.dense:
-            return {"name": name, "rgb": rgb, "error": None}
+            return {"name": name, "rgb": rgb, "error": None, "back": back}
         c = self.input_conf
         h0, w0 = rgb.shape[:2]
         small, f = resize_bounded(rgb, c["max_edge"], c["max_sum_edges"])  # as extract does
@@ -164,6 +171,7 @@ class _ImageDataset:
             "size": (w0, h0),
             "f": f,
             "error": None,
+            "back": back,
         }
 
 
@@ -206,6 +214,7 @@ def iter_extract(
     names: Sequence[str],
     batch_size: int | None = None,
     num_workers: int | None = None,
+    turns: dict | None = None,
 ) -> Iterator[tuple[str, dict[str, Features] | None, str | None]]:
     """Yield (name, {head: Features} or None, error or None) for every image, in any order.
 
@@ -213,13 +222,15 @@ def iter_extract(
     1 on CPU, where batching is no faster); everything else image by image. Images are decoded
     (and, for dense nets, resized and normalised) ahead in ``num_workers`` threads. Results
     equal ``extractor.extract(read_image(path))`` (tested); on CPU they are bit-identical.
+    ``turns`` (name → (turn, angle), ``rord.pipelines.stores.oriented``): each image is turned
+    before extraction and its keypoints come back in the original image's pixels.
     """
     dense = _batchable(extractor)
     if batch_size is None:
         batch_size = 8 if dense and extractor.device.type == "cuda" else 1
     if num_workers is None:
         num_workers = default_loader_workers(len(names))
-    ds = _ImageDataset(root, names, extractor)
+    ds = _ImageDataset(root, names, extractor, turns)
     loader = prefetch(ds.__getitem__, range(len(ds)), num_workers, 2 * batch_size + num_workers)
     buckets: dict[tuple, list[dict]] = {}
     pending = 0
@@ -233,7 +244,7 @@ def iter_extract(
             except Exception as e:  # noqa: BLE001 - one bad image must not lose the run
                 yield item["name"], None, failure_reason(e)
                 continue
-            yield item["name"], feats, None
+            yield item["name"], _back(feats, item["back"]), None
             continue
         key = tuple(item["x"].shape)
         buckets.setdefault(key, []).append(item)
@@ -270,7 +281,11 @@ def _run_batch(
             yield from _run_batch(extractor, [it])
         return
     for it, f in zip(items, feats):
-        yield it["name"], f, None
+        yield it["name"], _back(f, it["back"]), None
+
+
+def _back(feats: dict[str, Features], back: tuple | None) -> dict[str, Features]:
+    return feats if back is None else features_to_original(feats, *back)
 
 
 def failure_reason(e: BaseException) -> str:
@@ -291,6 +306,7 @@ def extract_names(
     num_workers: int | None = None,
     progress: Callable[[int], None] | None = None,
     part: str | None = None,
+    turns: dict | None = None,
 ) -> tuple[int, dict[str, str]]:
     """Extract ``names`` into parts of ``out`` (whole parts only); returns (#done, {name: reason}
     of the images that failed, which the parts record too).
@@ -322,13 +338,17 @@ def extract_names(
         def fill(f: h5py.File) -> None:
             for n, feats in chunk:
                 h5store.write_features(f, n, feats, fp16)
+                if turns and n in turns:
+                    write_turn(f[n], *turns[n])
 
         name = part or part_name("features", first_index + index[items[0]], items)
         write_part(pd, name, meta, fill, bad)
         buf, t_last = [], time.monotonic()
 
     try:
-        for name, feats, err in iter_extract(extractor, root, names, batch_size, num_workers):
+        for name, feats, err in iter_extract(
+            extractor, root, names, batch_size, num_workers, turns
+        ):
             if err is not None:
                 failed[name] = err
                 buf.append((name, None, err))
@@ -372,8 +392,11 @@ def extract_to_store(
     num_workers: int | None = None,
     show_progress: bool = True,
     retry_failed: bool = False,
+    turns: dict | None = None,
 ) -> dict:
     """Single-process extraction into features.h5, resuming whatever an earlier run left.
+    ``turns``: upright by an orientation (``rord.pipelines.stores.oriented``; its
+    ``orientation_meta`` belongs in ``meta``).
 
     Returns counts and ``failed`` ({name: reason} of this list's images that failed, now or in an
     earlier run: those are recorded in the store and skipped unless ``retry_failed``)."""
@@ -399,6 +422,7 @@ def extract_to_store(
                     batch_size,
                     num_workers,
                     bar.update,
+                    turns=turns,
                 )
         seconds = time.perf_counter() - t0
         merge_parts(out, meta)

@@ -147,11 +147,14 @@ def match_names(
     part_size: int | None = 256,
     progress: Callable[[int], None] | None = None,
     part: str | None = None,
+    pair_fn: Callable[..., dict] | None = None,
 ) -> dict:
     """Match ``pairs`` into parts of ``out``; returns counts (pairs, feature loads) and
     ``failed`` ({pair key: reason} of the pairs that failed, which the parts record too).
 
     ``part``: write exactly one part of that name (a Dask shard), as ``extract_names``.
+    ``pair_fn(name0, name1, entry0, entry1, conf)``: matches one pair instead of ``match_pair``
+    (entries as ``FeatureCache.get``; ``rord.pipelines.stores.glue``).
     """
     if part is not None:
         part_size = None
@@ -184,7 +187,10 @@ def match_names(
             for a, b in pairs:
                 key = names_to_pair(a, b)
                 try:  # one bad pair (unreadable features, a matcher error) must not lose the run
-                    res = match_pair(cache.get(a), cache.get(b), conf)
+                    if pair_fn is None:
+                        res = match_pair(cache.get(a), cache.get(b), conf)
+                    else:
+                        res = pair_fn(a, b, cache.get(a), cache.get(b), conf)
                 except Exception as e:  # noqa: BLE001
                     failed[key] = f"{a} {b}: {failure_reason(e)}"
                     buf.append((key, None, failed[key]))
@@ -238,11 +244,12 @@ def plan_matching(
     out: Path,
     conf: dict,
     retry_failed: bool = False,
+    extra_meta: dict | None = None,
 ) -> tuple[dict, list[tuple[str, str]], int, dict[str, str]]:
     """(meta, pairs still to match, #skipped, {pair key: reason} of this list's pairs that failed
     in an earlier run and are not retried) for a matching run."""
     with FeatureStore(features) as store:
-        meta = match_meta(store, conf)
+        meta = match_meta(store, conf) | (extra_meta or {})
         plan = plan_pairs(pairs, store.names())
     done, failed = scan(out, meta)
     keys = {names_to_pair(a, b) for a, b in plan}
@@ -259,8 +266,12 @@ def match_to_store(
     part_size: int | None = 256,
     show_progress: bool = True,
     retry_failed: bool = False,
+    pair_fn: Callable[..., dict] | None = None,
+    extra_meta: dict | None = None,
 ) -> dict:
     """Single-process matching of a pair list into matches.h5 (resumes like extraction).
+    ``pair_fn`` (see ``match_names``) with ``extra_meta`` (its settings, in the store's meta):
+    another matcher over the same store loop (``rord.pipelines.stores.glue``).
 
     ``failed``: {pair key: reason} of the list's pairs that failed (now, or earlier and not
     retried); they are recorded in the store."""
@@ -269,12 +280,16 @@ def match_to_store(
     if not features.is_file():
         raise RordError(f"feature store not found: {features}")
     with store_lock(out):
-        meta, todo, skipped, old = plan_matching(features, pairs, out, conf, retry_failed)
+        meta, todo, skipped, old = plan_matching(
+            features, pairs, out, conf, retry_failed, extra_meta
+        )
         t0 = time.perf_counter()
         stats: dict = {"pairs": 0, "loads": 0, "failed": {}}
         if todo:
             with progress_bar(len(todo), "match", "pairs", show_progress) as bar:
-                stats = match_names(features, todo, out, meta, conf, 0, part_size, bar.update)
+                stats = match_names(
+                    features, todo, out, meta, conf, 0, part_size, bar.update, pair_fn=pair_fn
+                )
         seconds = time.perf_counter() - t0
         merge_parts(out, meta)
     return {
