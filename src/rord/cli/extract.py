@@ -16,6 +16,7 @@ from rord.io.images import list_images, read_image
 from rord.pipelines.stores.distributed import extract_distributed
 from rord.pipelines.stores.extract import extract_to_store, extractor_meta
 from rord.pipelines.stores.match import set_threads
+from rord.pipelines.stores.oriented import KEEP_DEG, orientation_meta, read_turns
 from rord.types import PointSet
 
 
@@ -32,6 +33,8 @@ def cmd_extract(args: argparse.Namespace) -> int:
         return extract_store(args)
     if not args.inputs:
         raise RordError("no images given")
+    if getattr(args, "orientation", None):
+        raise RordError("--orientation needs the HDF5 store mode (--images DIR --out features.h5)")
     check_outputs(args, out="dir")
     out = Path(args.out)
     targets = npz_targets(args.inputs, out)  # before anything is built or written
@@ -90,6 +93,11 @@ def extract_store(args: argparse.Namespace, out: Path | None = None) -> int:
     root, names = list_images(args.images, getattr(args, "inputs", None))
     distributed = args.scheduler is not None or args.workers is not None
     retry = bool(getattr(args, "retry_failed", False))
+    orientation = getattr(args, "orientation", None)
+    turn = getattr(args, "turn", "quarter")
+    turns = read_turns(orientation, names, turn, KEEP_DEG) if orientation else None
+    if turns and distributed:
+        raise RordError("--orientation works in one process; leave out --scheduler/--workers")
     t0 = time.perf_counter()
     if distributed:
         res = extract_distributed(
@@ -106,7 +114,9 @@ def extract_store(args: argparse.Namespace, out: Path | None = None) -> int:
         set_threads()
         ex = get_extractor(args)
         meta = extractor_meta(ex, args.model, args.weights, args.fp16)
-        res = extract_to_store(ex, root, names, out, meta, retry_failed=retry)
+        if turns:
+            meta["orientation"] = orientation_meta(turns, turn, KEEP_DEG)
+        res = extract_to_store(ex, root, names, out, meta, retry_failed=retry, turns=turns)
     wall = time.perf_counter() - t0
     rate = res["new"] / res["seconds"] if res["seconds"] > 0 and res["new"] else 0.0
     earlier = len(res["failed"]) - res["failed_now"]
@@ -146,6 +156,19 @@ def register_cli(sub: argparse._SubParsersAction) -> None:
     )
     e.add_argument(
         "--workers", type=int, default=None, help="number of Dask workers (local cluster)"
+    )
+    e.add_argument(
+        "--orientation",
+        default=None,
+        metavar="FILE",
+        help="HDF5 mode: an orientation file (`rord orient`): each image is turned upright before "
+        "extraction (angles within 25° stay unturned), keypoints stored in the original pixels",
+    )
+    e.add_argument(
+        "--turn",
+        default="quarter",
+        choices=["quarter", "continuous"],
+        help="with --orientation: the nearest quarter turn (lossless) or the angle itself",
     )
     add_model_args(e)
     e.set_defaults(func=cmd_extract)

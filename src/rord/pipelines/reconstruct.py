@@ -165,6 +165,9 @@ def reconstruct(
         raise RordError(f"unknown turn '{c['turn']}' (quarter or continuous)")
     pipe = pipeline(c["matcher"])
     root, names = list_images(images)
+    given = (
+        read_turns(c["orientation"], names, c["turn"], c["keep_deg"]) if c["orientation"] else None
+    )
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     state = _State(out, settings(c, names, root))
@@ -175,8 +178,8 @@ def reconstruct(
     orient_file = out / "orientation.txt"
     turns: dict[str, tuple[float, float]] = {}
     not_oriented: list[str] = []
-    if c["orientation"] is not None:
-        turns = read_turns(c["orientation"], names, c["turn"], c["keep_deg"])
+    if given is not None:
+        turns = given
     elif c["orient"]:
         if not state.done("orient", orient_file):
             t0 = time.perf_counter()

@@ -1,0 +1,415 @@
+"""Collections at any rotation: photos to a COLMAP model (``rord reconstruct``) against the LIDAR
+cameras of strecha_mvs (issue #21 part 5).
+
+Each scene's images are resized to ``--max-edge`` and written as JPEG (quality 95) as shot
+("asshot"), each turned by a seeded random quarter turn ("quarter"), or by a seeded uniform
+0–360° angle on an enlarged canvas ("uniform"). Methods, on the same files:
+
+* ``colmap-sift``: COLMAP's own pipeline through pycolmap (SIFT extraction, exhaustive matching
+  with its verification, incremental mapping) — the anchor every SfM user knows;
+* ``aliked-lg``: ALIKED + LightGlue without orientation (what hloc does);
+* ``orient-aliked-lg``: orientation, then ALIKED + LightGlue on the upright store;
+* ``orient-rord``: orientation, then rord's own features and store matcher at the implied rotation;
+* ``rord``: rord's own features without orientation.
+
+Reported per scene, setting and method: images registered (all models), the orientation error per
+image (median / max after the one common offset, "wrong q" = errors over 45°; truth = the camera's
+own roll from the LIDAR rotation minus the turn applied), relative pose AUC@5/10/20 over ALL image
+pairs against the LIDAR cameras (a pair not registered in one model is a failure, error ∞; the
+model's cameras are turned back by the known turns before comparing), and wall time per stage.
+A figure draws each run's registered camera centres from above, aligned to the ground truth by a
+similarity, over the ground truth.
+
+    python benchmarks/reconstruct.py --scenes fountain-P11 Herz-Jesus-P8 \\
+        --settings asshot quarter uniform --methods colmap-sift aliked-lg orient-aliked-lg \\
+        --max-edge 1024
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import shutil
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from rord.io.images import read_image, write_image
+from rord.pipelines.reconstruct import reconstruct
+from rord.pipelines.rotation.estimate import wrap_deg
+from rord.pipelines.rotation.frontend import turn_image
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENES = ["fountain-P11", "Herz-Jesus-P8", "entry-P10", "castle-P19"]
+SETTINGS = ["asshot", "quarter", "uniform"]
+METHODS = {
+    "colmap-sift": None,
+    "aliked-lg": {"matcher": "aliked+lightglue", "orient": False},
+    "orient-aliked-lg": {"matcher": "aliked+lightglue", "orient": True},
+    "orient-rord": {"matcher": "rord", "orient": True},
+    "rord": {"matcher": "rord", "orient": False},
+}
+THRESHOLDS = (5.0, 10.0, 20.0)
+
+
+def shared_data() -> Path:
+    """../shared/data beside the checkout, or two levels up (a worktree in /work/wt/NAME)."""
+    for base in (ROOT.parent, ROOT.parents[1]):
+        if (base / "shared" / "data").is_dir():
+            return base / "shared" / "data"
+    raise SystemExit("needs ../shared/data (strecha_mvs)")
+
+
+# -- ground truth ---------------------------------------------------------------------------------
+def read_gt(scene: str) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """name → (R world→camera, camera centre) from the LIDAR ``.camera`` files."""
+    out = {}
+    for p in sorted((shared_data() / "strecha_mvs" / "cameras" / scene).glob("*.camera")):
+        v = np.array(p.read_text().split(), np.float64)
+        Rc, C = v[12:21].reshape(3, 3), v[21:24]
+        out[p.name.removesuffix(".camera")] = (Rc.T, C)
+    return out
+
+
+def gt_rolls(gt: dict) -> dict[str, float]:
+    """Each camera's own upright angle (the counter-clockwise turn that puts the scene's up, the
+    mean of the cameras' up axes, straight up on screen)."""
+    up = np.mean([-R[1] for R, _ in gt.values()], 0)
+    up /= np.linalg.norm(up)
+    out = {}
+    for n, (R, _) in gt.items():
+        u = R @ up
+        out[n] = float(wrap_deg(90.0 - math.degrees(math.atan2(-u[1], u[0]))))
+    return out
+
+
+def turn_rotation(rho_deg: float) -> np.ndarray:
+    """The camera rotation of an image turned counter-clockwise by rho on screen (x right, y
+    down): its camera coordinates are Rz · the original's."""
+    c, s = math.cos(math.radians(rho_deg)), math.sin(math.radians(rho_deg))
+    return np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def angle_deg(R: np.ndarray) -> float:
+    return math.degrees(math.acos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)))
+
+
+def vec_angle(a: np.ndarray, b: np.ndarray) -> float:
+    n = np.linalg.norm(a) * np.linalg.norm(b)
+    return math.degrees(math.acos(np.clip(a @ b / n, -1.0, 1.0))) if n > 0 else 180.0
+
+
+def pose_auc(errors: list[float], thresholds=THRESHOLDS) -> list[float]:
+    """Area under the recall-vs-error curve up to each threshold (failures = ∞), as SuperGlue."""
+    e = np.sort(np.asarray(errors, np.float64))
+    recall = (np.arange(len(e)) + 1) / len(e)
+    e, recall = np.r_[0.0, e], np.r_[0.0, recall]
+    out = []
+    for t in thresholds:
+        k = np.searchsorted(e, t)
+        x, y = np.r_[e[:k], t], np.r_[recall[:k], recall[k - 1]]
+        out.append(float(np.trapezoid(y, x) / t))
+    return out
+
+
+def read_models(sparse: Path) -> list:
+    import pycolmap
+
+    dirs = (
+        [sparse]
+        if (sparse / "images.bin").exists()
+        else sorted(d for d in sparse.iterdir() if d.is_dir() and (d / "images.bin").exists())
+        if sparse.is_dir()
+        else []
+    )
+    return [pycolmap.Reconstruction(str(d)) for d in dirs]
+
+
+def evaluate(models: list, gt: dict, turns: dict[str, float]) -> dict:
+    """Registered images, pose AUC over all pairs, and the camera centres for the figure."""
+    poses, model_of = {}, {}
+    for k, rec in enumerate(models):
+        for iid in rec.reg_image_ids():
+            im = rec.images[iid]
+            if im.name in poses:  # in two models: keep the first (largest)
+                continue
+            T = im.cam_from_world() if callable(im.cam_from_world) else im.cam_from_world
+            R, t = np.asarray(T.rotation.matrix()), np.asarray(T.translation)
+            Rz = turn_rotation(turns.get(im.name, 0.0))
+            poses[im.name] = (Rz.T @ R, Rz.T @ t)  # the original (unturned) camera
+            model_of[im.name] = k
+    names = sorted(gt)
+    errs = []
+    for i, a in enumerate(names):
+        for b in names[i + 1 :]:
+            if a not in poses or b not in poses or model_of[a] != model_of[b]:
+                errs.append(math.inf)
+                continue
+            (Ra, ta), (Rb, tb) = poses[a], poses[b]
+            Rab, tab = Rb @ Ra.T, tb - Rb @ Ra.T @ ta
+            (Ga, Ca), (Gb, Cb) = gt[a], gt[b]
+            ga, gb = -Ga @ Ca, -Gb @ Cb
+            Gab, gab = Gb @ Ga.T, gb - Gb @ Ga.T @ ga
+            errs.append(max(angle_deg(Rab.T @ Gab), vec_angle(tab, gab)))
+    centres = {n: -R.T @ t for n, (R, t) in poses.items() if model_of[n] == 0}
+    return {
+        "registered": len(poses),
+        "auc": pose_auc(errs),
+        "centres": centres,
+    }
+
+
+def orientation_errors(path: Path, truth: dict[str, float]) -> dict:
+    """Median / max error (degrees, after the best common offset) and wrong quarters."""
+    from rord.io.orientation import read_orientation
+
+    if not path.is_file():
+        return {}
+    est = read_orientation(path)
+    names = sorted(truth)
+    d = wrap_deg(
+        np.array([est.get(n, math.nan) for n in names]) - np.array([truth[n] for n in names])
+    )
+    ok = np.isfinite(d)
+    if not ok.any():
+        return {"median": math.nan, "max": math.nan, "wrong_q": 0, "oriented": 0}
+    cand = d[ok]
+    off = cand[np.argmin(np.abs(wrap_deg(cand[:, None] - cand[None, :])).sum(1))]
+    err = np.abs(wrap_deg(cand - off))
+    return {
+        "median": float(np.median(err)),
+        "max": float(err.max()),
+        "wrong_q": int((err > 45).sum()),
+        "le5": float((err <= 5).mean()),
+        "oriented": int(ok.sum()),
+    }
+
+
+# -- the runs -------------------------------------------------------------------------------------
+def prepare(scene: str, setting: str, max_edge: int, seed: int, work: Path) -> tuple[Path, dict]:
+    """The setting's image folder (written once) and name → turn applied."""
+    src = sorted((shared_data() / "strecha_mvs" / "images" / scene).glob("*.jpg"))
+    rng = np.random.default_rng([seed, SCENES.index(scene) if scene in SCENES else 99])
+    if setting == "asshot":
+        angles = np.zeros(len(src))
+    elif setting == "quarter":
+        angles = 90.0 * rng.integers(0, 4, len(src))
+    elif setting == "uniform":
+        angles = rng.uniform(0.0, 360.0, len(src))
+    else:
+        raise SystemExit(f"unknown setting {setting!r}")
+    turns = {p.name: float(a) for p, a in zip(src, angles)}
+    folder = work / "images" / f"{scene}-{setting}-{max_edge}-{seed}"
+    if not folder.is_dir():
+        tmp = folder.with_name(folder.name + ".tmp")
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        for p in src:
+            img = read_image(p)
+            f = max_edge / max(img.shape[:2])
+            if f < 1:
+                img = cv2.resize(img, None, fx=f, fy=f, interpolation=cv2.INTER_AREA)
+            img = turn_image(img, turns[p.name])[0]
+            write_image(tmp / p.name, img)  # .jpg: JPEG (write_image picks by suffix)
+        tmp.rename(folder)
+    return folder, turns
+
+
+def run_colmap_sift(images: Path, out: Path) -> dict:
+    import pycolmap
+
+    from rord.pipelines.colmap import quiet
+
+    shutil.rmtree(out, ignore_errors=True)
+    out.mkdir(parents=True)
+    db, sparse = out / "database.db", out / "sparse"
+    sparse.mkdir()
+    t = {}
+    with quiet(pycolmap):
+        t0 = time.perf_counter()
+        pycolmap.extract_features(
+            db, images, camera_mode=pycolmap.CameraMode.AUTO, device=pycolmap.Device.cpu
+        )
+        t["extract"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
+        t["match"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        pycolmap.incremental_mapping(db, images, sparse)
+        t["map"] = time.perf_counter() - t0
+    return {"timings": t, "sparse": sparse}
+
+
+def run_method(method: str, images: Path, out: Path, shared_orientation: Path | None) -> dict:
+    if METHODS[method] is None:
+        return run_colmap_sift(images, out)
+    conf = dict(METHODS[method])
+    if conf["orient"] and shared_orientation is not None and shared_orientation.is_file():
+        conf["orientation"] = str(shared_orientation)  # oriented once per setting
+    shutil.rmtree(out, ignore_errors=True)
+    sparse = reconstruct(images, out, conf, progress=False)
+    summary = json.loads((out / "summary.json").read_text())
+    return {"timings": summary["timings"], "sparse": sparse, "summary": summary}
+
+
+def fmt(x: float, spec: str = ".2f") -> str:
+    return "-" if x is None or (isinstance(x, float) and not math.isfinite(x)) else format(x, spec)
+
+
+def figure(rows: list[dict], gt_all: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    keys = sorted(
+        {(r["scene"], r["setting"]) for r in rows},
+        key=lambda k: (SCENES.index(k[0]), SETTINGS.index(k[1])),
+    )
+    methods = [m for m in METHODS if any(r["method"] == m for r in rows)]
+    fig, axes = plt.subplots(
+        len(keys), len(methods), figsize=(3 * len(methods), 3 * len(keys)), squeeze=False
+    )
+    for i, (scene, setting) in enumerate(keys):
+        gt = gt_all[scene]
+        up = np.mean([-R[1] for R, _ in gt.values()], 0)
+        up /= np.linalg.norm(up)
+        e1 = np.cross(up, [1.0, 0, 0] if abs(up[0]) < 0.9 else [0, 1.0, 0])
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(up, e1)
+
+        def top(X, e1=e1, e2=e2):  # seen from above
+            return np.c_[X @ e1, X @ e2]
+
+        G = np.array([gt[n][1] for n in sorted(gt)])
+        for j, m in enumerate(methods):
+            ax = axes[i, j]
+            ax.scatter(*top(G).T, s=30, facecolors="none", edgecolors="0.5", label="LIDAR")
+            r = next(
+                (r for r in rows if (r["scene"], r["setting"], r["method"]) == (scene, setting, m)),
+                None,
+            )
+            if r is not None and len(r["centres"]) >= 3:
+                names = sorted(r["centres"])
+                X = np.array([r["centres"][n] for n in names])
+                Y = np.array([gt[n][1] for n in names])
+                A = similarity(X, Y)
+                ax.scatter(*top(A(X)).T, s=14, marker="x", c="tab:red", label="model")
+            ax.set_title(
+                f"{scene} {setting}\n{m}: {r['registered'] if r else 0}/{len(gt)}", fontsize=8
+            )
+            ax.set_aspect("equal")
+            ax.set_xticks([])
+            ax.set_yticks([])
+    axes[0, 0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def similarity(X: np.ndarray, Y: np.ndarray):
+    """Umeyama: s, R, t minimising |s R X + t − Y|, as a function of X."""
+    mx, my = X.mean(0), Y.mean(0)
+    Xc, Yc = X - mx, Y - my
+    U, S, Vt = np.linalg.svd(Yc.T @ Xc / len(X))
+    D = np.eye(3)
+    if np.linalg.det(U @ Vt) < 0:
+        D[2, 2] = -1
+    R = U @ D @ Vt
+    s = np.trace(np.diag(S) @ D) / max(Xc.var(0).sum(), 1e-12)
+    return lambda Z: s * Z @ R.T + (my - s * R @ mx)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenes", nargs="+", default=SCENES[:2], choices=SCENES)
+    ap.add_argument("--settings", nargs="+", default=SETTINGS, choices=SETTINGS)
+    ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
+    ap.add_argument("--max-edge", type=int, default=1024)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--work", default="/tmp/rord_bench_reconstruct", help="images and outputs")
+    ap.add_argument(
+        "--figure", default=None, help="PNG of the camera centres (default: WORK/cameras.png)"
+    )
+    ap.add_argument("--json", default=None, help="all numbers as JSON (default: WORK/results.json)")
+    args = ap.parse_args()
+    work = Path(args.work)
+    work.mkdir(parents=True, exist_ok=True)
+    head = (
+        f"{'scene':<14} {'setting':<8} {'method':<17} {'reg':>5} {'ori med/max°':>13} {'wq':>3} "
+        f"{'AUC@5':>6} {'@10':>6} {'@20':>6} {'orient':>7} {'extract':>7} {'match':>6} "
+        f"{'v+map':>6} {'total s':>8}"
+    )
+    print(head)
+    print("-" * len(head), flush=True)
+    rows, gt_all = [], {}
+    for scene in args.scenes:
+        gt = read_gt(scene)
+        gt_all[scene] = gt
+        rolls = gt_rolls(gt)
+        for setting in args.settings:
+            images, turns = prepare(scene, setting, args.max_edge, args.seed, work)
+            truth = {n: float(wrap_deg(rolls[n] - turns[n])) for n in gt}
+            shared = None
+            for method in args.methods:
+                out = work / "runs" / images.name / method
+                t0 = time.perf_counter()
+                try:
+                    res = run_method(method, images, out, shared)
+                except Exception as e:  # noqa: BLE001 - one failed run is a row, not the end
+                    print(f"{scene:<14} {setting:<8} {method:<17} FAILED: {e}", flush=True)
+                    continue
+                wall = time.perf_counter() - t0
+                t = res["timings"]
+                if METHODS[method] and METHODS[method]["orient"]:
+                    if shared is None:
+                        shared = out / "orientation.txt"
+                        orient_s = t.get("orient", 0.0)
+                    t["orient"] = orient_s  # shared: the first oriented method's time
+                ori = (
+                    orientation_errors(shared, truth)
+                    if METHODS[method] and METHODS[method]["orient"]
+                    else {}
+                )
+                ev = evaluate(read_models(Path(res["sparse"])), gt, turns)
+                total = sum(v for k, v in t.items() if k != "total_this_run")
+                row = {
+                    "scene": scene,
+                    "setting": setting,
+                    "method": method,
+                    "images": len(gt),
+                    "registered": ev["registered"],
+                    "auc": ev["auc"],
+                    "orientation": ori,
+                    "timings": t,
+                    "total": total,
+                    "wall": wall,
+                    "centres": {n: c.tolist() for n, c in ev["centres"].items()},
+                }
+                rows.append(row)
+                print(
+                    f"{scene:<14} {setting:<8} {method:<17} {ev['registered']:>2}/{len(gt):<2} "
+                    f"{fmt(ori.get('median'), '.1f'):>6}/{fmt(ori.get('max'), '.1f'):<6} "
+                    f"{ori.get('wrong_q', '-'):>3} "
+                    + " ".join(f"{a:>6.3f}" for a in ev["auc"])
+                    + f" {fmt(t.get('orient'), '.1f'):>7} {fmt(t.get('extract'), '.1f'):>7} "
+                    f"{fmt(t.get('match', 0) + t.get('pairs', 0), '.1f'):>6} "
+                    f"{fmt(t.get('verify', 0) + t.get('map', 0), '.1f'):>6} {total:>8.1f}",
+                    flush=True,
+                )
+                (work / "results.partial.json").write_text(json.dumps(rows))
+    for r in rows:
+        r["centres"] = {n: np.asarray(c) for n, c in r["centres"].items()}
+    fig_path = Path(args.figure or work / "cameras.png")
+    figure(rows, gt_all, fig_path)
+    for r in rows:
+        r["centres"] = {n: c.tolist() for n, c in r["centres"].items()}
+    Path(args.json or work / "results.json").write_text(json.dumps(rows, indent=1))
+    print(f"figure: {fig_path}")
+
+
+if __name__ == "__main__":
+    main()
