@@ -33,7 +33,14 @@ import tempfile
 import time
 from pathlib import Path
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+DATA = next(
+    (
+        b / "shared" / "data"
+        for b in Path(__file__).resolve().parents[1:3]  # beside the checkout, or a worktree's
+        if (b / "shared" / "data").is_dir()
+    ),
+    Path(__file__).resolve().parents[1].parent / "shared" / "data",
+)
 SIZES = {"640": (640, 480), "1600": (1600, 1200)}
 CONFIGS = [  # (title, model, multiscale)
     ("compact (default-model stand-in), 2 heads", "compact", False),
@@ -186,7 +193,10 @@ def dask_vs_single(n_images: int, threads: int) -> list[dict]:
 
 
 def store_rows(models: list[str], threads: int, max_kp: int) -> list[dict]:
-    """Extraction and store matching of a sequential pair list, per bundled / OpenCV model."""
+    """Extraction and store matching of a sequential pair list, per bundled / OpenCV model.
+    ``MODEL+orient``: the store extracted with an orientation (the frames are upright: every
+    angle 0) and matched by ``rord.pipelines.stores.glue.match_store``, which fixes each pair's
+    rotation from it (one 90° shift and view pairing instead of the vote)."""
     import shutil
 
     import torch
@@ -195,7 +205,9 @@ def store_rows(models: list[str], threads: int, max_kp: int) -> list[dict]:
     from rord.io.images import list_images
     from rord.pipelines.pairs import sequential
     from rord.pipelines.stores.extract import extract_to_store, extractor_meta
+    from rord.pipelines.stores.glue import match_store
     from rord.pipelines.stores.match import match_to_store
+    from rord.pipelines.stores.oriented import orientation_meta
 
     torch.set_num_threads(threads)
     frames = sorted((DATA / "tum_fr2_desk" / "rgb").glob("*.png"))[:20]
@@ -210,21 +222,38 @@ def store_rows(models: list[str], threads: int, max_kp: int) -> list[dict]:
             shutil.copy(f, tmp / "images" / f.name)
         root, names = list_images(tmp / "images")
         pairs = sequential(names, 5)
-        for run, model in enumerate(order):
+        for run, label in enumerate(order):
+            model = label.removesuffix("+orient")
+            turns = {n: (0.0, 0.0) for n in names} if label != model else None
             ex = load_model(model, conf={"max_keypoints": max_kp})
             meta = extractor_meta(ex, model, None, False)
+            if turns:
+                meta["orientation"] = orientation_meta(turns, "quarter", 25.0)
             extract_to_store(ex, root, names[:1], tmp / f"warm{run}.h5", meta, show_progress=False)
             feats, matches = tmp / f"f{run}.h5", tmp / f"m{run}.h5"
             t = time.perf_counter()
-            extract_to_store(ex, root, names, feats, meta, show_progress=False)
+            extract_to_store(ex, root, names, feats, meta, show_progress=False, turns=turns)
             ext_s = time.perf_counter() - t
             t = time.perf_counter()
-            res = match_to_store(feats, pairs, matches, {"geometry": "fundamental"}, None, False)
+            if turns:
+                res = match_store(
+                    feats,
+                    pairs,
+                    matches,
+                    None,
+                    {"geometry": "fundamental"},
+                    None,
+                    show_progress=False,
+                )
+            else:
+                res = match_to_store(
+                    feats, pairs, matches, {"geometry": "fundamental"}, None, False
+                )
             match_s = time.perf_counter() - t
             assert res["new"] == len(pairs), res
             rows.append(
                 {
-                    "model": model,
+                    "model": label,
                     "images": len(names),
                     "pairs": len(pairs),
                     "img_per_s": len(names) / ext_s,
