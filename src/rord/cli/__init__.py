@@ -7,13 +7,13 @@ from __future__ import annotations
 import argparse
 import sys
 
-from rord.cli import colmap, evaluate, extract, match, models, ortho, pairs, train
+from rord.cli import colmap, evaluate, extract, match, models, orient, ortho, pairs, train
 from rord.cli.common import Parser
 from rord.conf import package_version
 from rord.errors import RordError
 
 # the command families, in the order `rord --help` lists them
-FAMILIES = [extract, match, models, train, ortho, evaluate, pairs, colmap]
+FAMILIES = [extract, match, models, train, ortho, evaluate, pairs, orient, colmap]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -74,6 +74,9 @@ default_conf: dict[str, Any] = {
     "robust_deg": 10.0,  # scale of the Cauchy weights of the refinement (final value)
     "irls_iters": 50,
     "max_rounds": 100,  # solve / drop rounds at most
+    # joining groups of images: the pairs between them must agree (see join_groups)
+    "min_margin": 0.5,  # vote margin of the offset the pairs between two groups agree on
+    "join_confidence": 0.7,  # a join resting on one pair needs this confidence
     "offset_tol_deg": 20.0,  # the offset puts the most images within this of 0
     "keep_deg": 25.0,  # never worse: |angle| ≤ this is left unturned (turn_for)
 }
@@ -166,36 +169,25 @@ def _refine(
     return z
 
 
-def synchronise(
+def _robust(
     n: int,
-    edges: np.ndarray | Sequence[tuple[int, int]],
-    theta_deg: np.ndarray | Sequence[float],
-    weight: np.ndarray | Sequence[float] | None = None,
-    reject_deg: float = default_conf["reject_deg"],
-    robust_deg: float = default_conf["robust_deg"],
-    irls_iters: int = default_conf["irls_iters"],
-    max_rounds: int = default_conf["max_rounds"],
-) -> Sync:
-    """Angles φ of ``n`` nodes from relative angles θ_ij ≈ φ_j − φ_i (degrees) on ``edges``
-    (i, j), with weights (the estimates' confidences; 0 = not used): spectral solution, robust
-    refinement, then rounds of dropping the edges whose residual exceeds ``reject_deg`` (those at
-    least half the worst one's, so a spoilt neighbour of an outlier gets another chance) and
-    solving again from the last solution, per connected component. Nodes left without an edge are
-    unsolved."""
-    e = np.asarray(edges, np.int64).reshape(-1, 2)
-    th = np.radians(np.asarray(theta_deg, np.float64).reshape(-1))
-    w = np.ones(len(e)) if weight is None else np.asarray(weight, np.float64).reshape(-1)
-    if len(th) != len(e) or len(w) != len(e):
-        raise RordError(f"{len(e)} edges, {len(th)} angles and {len(w)} weights do not match")
-    if len(e) and (e.min() < 0 or e.max() >= n):
-        raise RordError(f"an edge names a node outside 0..{n - 1}")
-    active = (w > 0) & np.isfinite(w) & np.isfinite(th) & (e[:, 0] != e[:, 1])
-    t = np.exp(1j * th)
-    ei, ej = e[:, 0], e[:, 1]
+    ei: np.ndarray,
+    ej: np.ndarray,
+    t: np.ndarray,
+    w: np.ndarray,
+    active: np.ndarray,
+    reject_deg: float,
+    robust_deg: float,
+    irls_iters: int,
+    max_rounds: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """Spectral start and robust refinement per component, then rounds of dropping the pairs
+    whose residual exceeds ``reject_deg``: (phases, kept mask, residuals in degrees, rounds)."""
     rounds = 0
-    r = np.zeros(len(e))
+    r = np.zeros(len(ei))
     z = np.ones(n, complex)
-    for rounds in range(1, max_rounds + 1):
+    for _ in range(max_rounds):
+        rounds += 1
         a = np.flatnonzero(active)
         H = _matrix(n, ei[a], ej[a], t[a], w[a])
         labels = _components(n, ei[a], ej[a])
@@ -210,6 +202,58 @@ def synchronise(
             break
         worst = np.abs(r[bad]).max()
         active &= ~(bad & (np.abs(r) >= max(reject_deg, 0.5 * worst)))
+    return z, active, r, rounds
+
+
+def synchronise(
+    n: int,
+    edges: np.ndarray | Sequence[tuple[int, int]],
+    theta_deg: np.ndarray | Sequence[float],
+    weight: np.ndarray | Sequence[float] | None = None,
+    reject_deg: float = default_conf["reject_deg"],
+    robust_deg: float = default_conf["robust_deg"],
+    irls_iters: int = default_conf["irls_iters"],
+    max_rounds: int = default_conf["max_rounds"],
+    min_margin: float | None = default_conf["min_margin"],
+    join_confidence: float = default_conf["join_confidence"],
+) -> Sync:
+    """Angles φ of ``n`` nodes from relative angles θ_ij ≈ φ_j − φ_i (degrees) on ``edges``
+    (i, j), with weights (the estimates' confidences; 0 = not used): spectral solution, robust
+    refinement, then rounds of dropping the edges whose residual exceeds ``reject_deg`` (those at
+    least half the worst one's, so a spoilt neighbour of an outlier gets another chance) and
+    solving again from the last solution, per connected component. Nodes left without an edge are
+    unsolved. Then, unless ``min_margin`` is None, the components are checked: groups are grown
+    from the kept pairs (``join_groups``), and when the pairs between two parts disagree too much
+    to join them, the parts are solved apart (each its own frame)."""
+    e = np.asarray(edges, np.int64).reshape(-1, 2)
+    th = np.radians(np.asarray(theta_deg, np.float64).reshape(-1))
+    w = np.ones(len(e)) if weight is None else np.asarray(weight, np.float64).reshape(-1)
+    if len(th) != len(e) or len(w) != len(e):
+        raise RordError(f"{len(e)} edges, {len(th)} angles and {len(w)} weights do not match")
+    if len(e) and (e.min() < 0 or e.max() >= n):
+        raise RordError(f"an edge names a node outside 0..{n - 1}")
+    active = (w > 0) & np.isfinite(w) & np.isfinite(th) & (e[:, 0] != e[:, 1])
+    t = np.exp(1j * th)
+    ei, ej = e[:, 0], e[:, 1]
+    opts = (reject_deg, robust_deg, irls_iters, max_rounds)
+    z, kept, r, rounds = _robust(n, ei, ej, t, w, active.copy(), *opts)
+    if min_margin is not None:
+        a = np.flatnonzero(active)
+        groups = join_groups(
+            n,
+            e[a],
+            np.degrees(th[a]),
+            w[a],
+            reject_deg,
+            min_margin,
+            join_confidence,
+            support=kept[a],
+        )
+        same = groups[ei] == groups[ej]
+        if (kept & ~same).any():  # groups the solution had joined are apart: solve again
+            z, kept, r, more = _robust(n, ei, ej, t, w, active & same, *opts)
+            rounds += more
+    active = kept
     a = np.flatnonzero(active)
     labels = _components(n, ei[a], ej[a])
     has_edge = np.zeros(n, bool)
@@ -224,6 +268,91 @@ def synchronise(
     phi = np.where(has_edge, np.degrees(np.angle(z)), np.nan)
     residual = np.where(active, r, np.nan)
     return Sync(phi, comp, active, residual, rounds)
+
+
+def join_groups(
+    n: int,
+    edges: np.ndarray,
+    theta_deg: np.ndarray,
+    weight: np.ndarray,
+    tol_deg: float = default_conf["reject_deg"],
+    min_margin: float = default_conf["min_margin"],
+    join_confidence: float = default_conf["join_confidence"],
+    support: np.ndarray | None = None,
+) -> np.ndarray:
+    """Group label per node: which images share one frame, grown greedily from single images.
+
+    Why: a wrong estimate that alone links two groups (a front and a rear camera, an image that
+    overlaps nothing) has no cycle to contradict it, and measured wrong estimates reach vote
+    margins of 0.65; but wrong estimates are random, so the pairs between two unrelated groups
+    disagree with each other. Two groups are joined when the weight w₁ of the pairs between them
+    that agree (within ``tol_deg``) on one offset beats the weight w₂ of those agreeing on any
+    other by a vote margin 1 − w₂/w₁ of at least ``min_margin`` (as the pair estimate's own
+    confidence), and rests on two pairs or on one of at least ``join_confidence``; the best
+    supported join first, the bundles of pairs recomputed after each. ``support``: the pairs that
+    may agree (those a robust solution kept; so that a wrong pair does not seed a group); the
+    others count against a join only.
+    """
+    e = np.asarray(edges, np.int64).reshape(-1, 2)
+    th = np.asarray(theta_deg, np.float64).reshape(-1)
+    w = np.asarray(weight, np.float64).reshape(-1)
+    sup = np.ones(len(e), bool) if support is None else np.asarray(support, bool).reshape(-1)
+    group = np.arange(n)
+    members: dict[int, list[int]] = {k: [k] for k in range(n)}
+    phi = np.zeros(n)  # each node's angle in its group's frame
+    bundles: dict[tuple[int, int], list[int]] = {}
+    for m, (i, j) in enumerate(e):
+        if i != j:
+            bundles.setdefault((min(i, j), max(i, j)), []).append(m)
+
+    def score(key: tuple[int, int]) -> tuple[float, bool, float]:
+        """(agreeing weight, joinable, offset of key[1]'s frame in key[0]'s)."""
+        every = np.array(bundles[key])
+        i, j = e[every, 0], e[every, 1]
+        d = wrap_deg(th[every] - (phi[j] - phi[i]))
+        d = np.where(group[i] == key[0], d, -d)  # key[1]'s frame in key[0]'s, by each pair
+        we = w[every]
+        agree = np.abs(wrap_deg(d[:, None] - d[None, :])) <= tol_deg
+        s_ok = sup[every]
+        if not s_ok.any():
+            return 0.0, False, 0.0
+        support = agree @ (we * s_ok)
+        best = int(np.argmax(np.where(s_ok, support, -1.0)))
+        ok = agree[best] & s_ok
+        s1 = float(support[best])
+        # the best offset the other pairs agree on (kept or not): the competitor
+        rest = ~agree[best]
+        s2 = float((agree[np.ix_(rest, rest)] @ we[rest]).max()) if rest.any() else 0.0
+        joinable = s1 * (1.0 - min_margin) >= s2 and (ok.sum() >= 2 or s1 >= join_confidence)
+        ang = np.radians(wrap_deg(d[ok] - d[best]))
+        off = d[best] + np.degrees(np.arctan2((we[ok] * np.sin(ang)).sum(), we[ok] @ np.cos(ang)))
+        return s1, joinable, float(off)
+
+    scores = {k: score(k) for k in bundles}
+    while True:
+        best_key = max(
+            (k for k, v in scores.items() if v[1]), key=lambda k: scores[k][0], default=None
+        )
+        if best_key is None:
+            break
+        a, b = best_key
+        off = scores[best_key][2]
+        for k in members[b]:
+            phi[k] = wrap_deg(phi[k] + off)
+            group[k] = a
+        members[a] += members.pop(b)
+        del bundles[best_key], scores[best_key]
+        touched = set()
+        for key in [k for k in bundles if b in k]:
+            other = key[0] if key[1] == b else key[1]
+            new = (min(a, other), max(a, other))
+            bundles.setdefault(new, []).extend(bundles.pop(key))
+            scores.pop(key)
+            touched.add(new)
+        touched |= {k for k in bundles if a in k}
+        for key in touched:
+            scores[key] = score(key)
+    return group
 
 
 def choose_offset(phi_deg: np.ndarray, tol_deg: float = default_conf["offset_tol_deg"]) -> float:
@@ -528,7 +657,7 @@ def orient_collection(
     results, t_desc, t_fit = _estimate_all(
         est, plan, sources, bad, "orient: estimating pairs", progress
     )
-    for p, r in results.items():
+    for r in results.values():
         r[2]["pass"] = 1
     timings = {"describe": t_desc, "fit": t_fit}
     retry_est = est.retry_estimator if c["retry"] != "never" else None
@@ -579,6 +708,8 @@ def _solve(
         c["robust_deg"],
         c["irls_iters"],
         c["max_rounds"],
+        c["min_margin"],
+        c["join_confidence"],
     )
     rows = [ImageOrientation(n) for n in names]
     for comp in range(int(sync.component.max(initial=-1)) + 1):
