@@ -4,9 +4,11 @@ Each strecha scene's images (1536×1024) are turned by seeded angles, uniform 0�
 random quarter turns ("quarter"), and the collection is oriented. The error of an image is its
 angle minus the truth (−turn), after the one offset that best aligns the two (circular median);
 "wrong quarters" counts errors above 45°. The as-shot strecha cameras are close to upright, so the
-truth is the turn alone up to their small rolls.
+truth is the turn alone up to their small rolls. A scene "A+B" mixes two scenes in one collection
+(each must come out as its own group; "(mixed!)" when a group holds both).
 
-    python benchmarks/orient.py --scenes fountain-P11 Herz-Jesus-P8 --settings uniform quarter
+    python benchmarks/orient.py --scenes fountain-P11 Herz-Jesus-P8 fountain-P11+Herz-Jesus-P8 \
+        --settings uniform quarter
 """
 
 from __future__ import annotations
@@ -56,22 +58,36 @@ def errors(est: np.ndarray, truth: np.ndarray) -> np.ndarray:
 
 
 def run(scene: str, setting: str, seed: int, conf: dict) -> dict:
-    folder = shared_data() / "strecha_mvs" / "images" / scene
-    paths = sorted(folder.glob("*.jpg"))
+    """``scene``: a strecha scene, or several joined by '+' (one mixed folder: each scene must
+    come out as its own group; errors after one offset per scene)."""
+    parts = scene.split("+")
+    paths = [
+        p
+        for part in parts
+        for p in sorted((shared_data() / "strecha_mvs" / "images" / part).glob("*.jpg"))
+    ]
     angles = turns(setting, len(paths), seed)
-    images = {p.name: turn_image(read_image(p), float(a))[0] for p, a in zip(paths, angles)}
+    names = [f"{p.parent.name}/{p.name}" for p in paths]
+    images = {n: turn_image(read_image(p), float(a))[0] for n, p, a in zip(names, paths, angles)}
     t0 = time.perf_counter()
     o = orient_collection(images, conf=conf, progress=False)
     seconds = time.perf_counter() - t0
-    est = np.array([o[p.name].angle for p in paths])
-    err = errors(est, -angles)
+    est = np.array([o[n].angle for n in names])
+    err = np.full(len(names), np.nan)
+    split = True
+    for part in parts:
+        idx = np.array([k for k, p in enumerate(paths) if p.parent.name == part])
+        err[idx] = errors(est[idx], -angles[idx])
+        comps = {o[names[k]].component for k in idx} - {-1}
+        others = {o[names[k]].component for k in range(len(names)) if k not in idx}
+        split &= not (comps & others)
     fin = err[np.isfinite(err)]
     return {
         "scene": scene,
         "setting": setting,
         "images": len(paths),
         "oriented": len(o.oriented),
-        "groups": o.components,
+        "groups": f"{o.components}" + ("" if split or len(parts) == 1 else " (mixed!)"),
         "median": float(np.median(fin)) if len(fin) else float("nan"),
         "max": float(fin.max()) if len(fin) else float("nan"),
         "wrong_q": int((fin > 45.0).sum()),
@@ -100,7 +116,7 @@ def main() -> None:
         "estimate": {"device": args.device},
     }
     head = (
-        f"{'scene':<15} {'setting':<8} {'images':>6} {'oriented':>8} {'groups':>6} "
+        f"{'scene':<28} {'setting':<8} {'images':>6} {'oriented':>8} {'groups':>6} "
         f"{'median°':>8} {'max°':>7} {'wrong q':>7} {'pairs':>5} {'2nd':>4} {'kept':>5} "
         f"{'s':>6} {'descr s':>7}"
     )
@@ -110,7 +126,7 @@ def main() -> None:
         for setting in args.settings:
             r = run(scene, setting, args.seed, conf)
             print(
-                f"{r['scene']:<15} {r['setting']:<8} {r['images']:>6} {r['oriented']:>8} "
+                f"{r['scene']:<28} {r['setting']:<8} {r['images']:>6} {r['oriented']:>8} "
                 f"{r['groups']:>6} {r['median']:>8.2f} {r['max']:>7.2f} {r['wrong_q']:>7} "
                 f"{r['pairs']:>5} {r['second_pass']:>4} {r['kept']:>5} {r['seconds']:>6.1f} "
                 f"{r['describe']:>7.1f}",

@@ -675,8 +675,9 @@ def orient_collection(
                 r[2]["pass"] = 2
                 results[p] = better_estimate(results[p], r)
             timings |= {"describe_retry": t_desc2, "fit_retry": t_fit2}
+    planned = {x for p in plan for x in p}
     for name in names:  # images no pair was planned for are still read (named when unreadable)
-        if name not in bad and not any(name in p for p in plan):
+        if name not in bad and name not in planned:
             try:
                 _load(sources[name])
             except RordError as e:
