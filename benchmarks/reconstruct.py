@@ -37,6 +37,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from rord.errors import RordError
 from rord.io.images import read_image, write_image
 from rord.pipelines.reconstruct import reconstruct
 from rord.pipelines.rotation.estimate import wrap_deg
@@ -223,6 +224,9 @@ def run_colmap_sift(images: Path, out: Path) -> dict:
 
     from rord.pipelines.colmap import quiet
 
+    done = out / "timings.json"
+    if done.is_file():  # an earlier run of the benchmark: reused
+        return {"timings": json.loads(done.read_text()), "sparse": out / "sparse"}
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir(parents=True)
     db, sparse = out / "database.db", out / "sparse"
@@ -240,17 +244,25 @@ def run_colmap_sift(images: Path, out: Path) -> dict:
         t0 = time.perf_counter()
         pycolmap.incremental_mapping(db, images, sparse)
         t["map"] = time.perf_counter() - t0
+    done.write_text(json.dumps(t))
     return {"timings": t, "sparse": sparse}
 
 
-def run_method(method: str, images: Path, out: Path, shared_orientation: Path | None) -> dict:
+def run_method(
+    method: str, images: Path, out: Path, shared_orientation: Path | None, extra: dict
+) -> dict:
     if METHODS[method] is None:
         return run_colmap_sift(images, out)
-    conf = dict(METHODS[method])
+    conf = dict(METHODS[method]) | extra
     if conf["orient"] and shared_orientation is not None and shared_orientation.is_file():
         conf["orientation"] = str(shared_orientation)  # oriented once per setting
-    shutil.rmtree(out, ignore_errors=True)
-    sparse = reconstruct(images, out, conf, progress=False)
+    try:  # an earlier run with the same settings resumes (its stages' times are kept)
+        sparse = reconstruct(images, out, conf, progress=False)
+    except RordError as e:
+        if "other settings" not in str(e):
+            raise
+        shutil.rmtree(out, ignore_errors=True)
+        sparse = reconstruct(images, out, conf, progress=False)
     summary = json.loads((out / "summary.json").read_text())
     return {"timings": summary["timings"], "sparse": sparse, "summary": summary}
 
@@ -330,12 +342,20 @@ def main() -> None:
     ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
     ap.add_argument("--max-edge", type=int, default=1024)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--max-keypoints", type=int, default=1024, help="rord's pipelines (hloc's ALIKED default)"
+    )
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (1: shared cores)")
     ap.add_argument("--work", default="/tmp/rord_bench_reconstruct", help="images and outputs")
     ap.add_argument(
         "--figure", default=None, help="PNG of the camera centres (default: WORK/cameras.png)"
     )
     ap.add_argument("--json", default=None, help="all numbers as JSON (default: WORK/results.json)")
     args = ap.parse_args()
+    import torch
+
+    torch.set_num_threads(args.threads)
+    extra = {"max_keypoints": args.max_keypoints}
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     head = (
@@ -358,7 +378,7 @@ def main() -> None:
                 out = work / "runs" / images.name / method
                 t0 = time.perf_counter()
                 try:
-                    res = run_method(method, images, out, shared)
+                    res = run_method(method, images, out, shared, extra)
                 except Exception as e:  # noqa: BLE001 - one failed run is a row, not the end
                     print(f"{scene:<14} {setting:<8} {method:<17} FAILED: {e}", flush=True)
                     continue

@@ -113,11 +113,13 @@ def export_colmap(
     single_camera: bool = False,
     verify: bool = True,
     min_matches: int = 15,
+    camera_per_size: bool = False,
 ) -> dict:
     """Write ``database`` (replaced atomically) with cameras, keypoints, matches, two-view geometry.
 
     ``camera``: known intrinsics shared by all images (implies one camera); otherwise COLMAP's
-    prior, one camera per image unless ``single_camera``. Pairs with fewer than ``min_matches``
+    prior, one camera per image unless ``single_camera`` (or, with ``camera_per_size``, one per
+    image size, as COLMAP's AUTO camera mode does for images without EXIF). Pairs with fewer than ``min_matches``
     matches are left out (COLMAP would reject them anyway). Self-pairs are skipped.
     """
     pycolmap = _pycolmap()
@@ -143,13 +145,17 @@ def export_colmap(
             db = pycolmap.Database.open(str(tmp))
             ids: dict[str, int] = {}
             cam_id = rig_id = None
+            by_size: dict[tuple, tuple] = {}
             for n in names:
-                if cam_id is None or not shared:
+                if camera_per_size and not shared and sizes[n] in by_size:
+                    cam_id, sensor, rig_id = by_size[sizes[n]]
+                elif cam_id is None or not shared:
                     cam_id = db.write_camera(_make_camera(pycolmap, sizes[n], camera))
                     sensor = pycolmap.sensor_t(type=pycolmap.SensorType.CAMERA, id=cam_id)
                     rig = pycolmap.Rig()
                     rig.add_ref_sensor(sensor)
                     rig_id = db.write_rig(rig)
+                    by_size[sizes[n]] = (cam_id, sensor, rig_id)
                 image_id = db.write_image(pycolmap.Image(name=n, camera_id=cam_id))
                 frame = pycolmap.Frame()
                 frame.rig_id = rig_id

@@ -34,7 +34,6 @@ from typing import Any
 from rord.conf import atomic_write_bytes, atomic_write_json, merge_conf
 from rord.errors import RordError
 from rord.extractors.registry import DEFAULT_MODEL, REGISTRY, extraction_conf, load_model
-from rord.io.h5store import FeatureStore
 from rord.io.images import list_images
 from rord.io.pairs import read_pairs, write_pairs
 from rord.pipelines import colmap
@@ -69,7 +68,7 @@ default_conf: dict[str, Any] = {
     "exhaustive_max": 40,
     "window": 10,
     "camera": None,  # 'MODEL p1 p2 …' or a camera file (rord.pipelines.colmap.parse_camera)
-    "single_camera": "auto",  # 'auto': one camera when all images have one size; True / False
+    "single_camera": "auto",  # 'auto': one camera per image size (COLMAP's AUTO); True / False
     "min_matches": 15,
     "mapper": None,  # pycolmap.IncrementalPipelineOptions fields
 }
@@ -267,10 +266,15 @@ def reconstruct(
         t0 = time.perf_counter()
         camera = colmap.parse_camera(c["camera"]) if c["camera"] else None
         single = c["single_camera"]
-        if single == "auto":
-            single = _one_size(features)
         stats = colmap.export_colmap(
-            features, matches, database, camera, bool(single), True, c["min_matches"]
+            features,
+            matches,
+            database,
+            camera,
+            single is True,
+            True,
+            c["min_matches"],
+            camera_per_size=single == "auto",
         )
         state.finish("verify", {"seconds": time.perf_counter() - t0, **stats})
     timings["verify"] = state.data["stages"]["verify"]["seconds"]
@@ -290,12 +294,6 @@ def reconstruct(
     atomic_write_json(out / "summary.json", summary)
     atomic_write_bytes(out / "summary.txt", (summary_text(summary) + "\n").encode())
     return sparse
-
-
-def _one_size(features: Path) -> bool:
-    with FeatureStore(features) as fs:
-        sizes = {tuple(int(v) for v in fs.file[n]["image_size"][()]) for n in fs.names()}
-    return len(sizes) == 1
 
 
 def _map(database: Path, root: Path, sparse: Path, mapper: dict) -> list[dict]:
