@@ -90,6 +90,12 @@ def test_turns_follow_the_never_worse_rule_and_name_checks():
     assert t["a"][0] == 0.0 and t["b"][0] == 90.0 and t["c"][0] == 0.0 and t["d"][0] == 180.0
     assert t["e"][0] == 0.0 and math.isnan(t["e"][1])  # not in the file: unturned
     assert image_turns({"b": 40.0}, ["b"], "continuous")["b"][0] == 40.0
+    # auto: lossless quarter turns where they leave what the matcher tolerates, else the angle
+    assert image_turns({"b": 100.0, "c": 40.0, "d": 10.0}, ["b", "c", "d"], "auto") == {
+        "b": (90.0, 100.0),
+        "c": (40.0, 40.0),
+        "d": (0.0, 10.0),
+    }
     with pytest.raises(RordError, match="names image 'zzz'"):
         image_turns({"zzz": 0.0}, ["a"])
     m1 = orientation_meta(image_turns({"a": 91.0}, ["a"]), "quarter", 25.0)

@@ -94,7 +94,7 @@ def extract_store(args: argparse.Namespace, out: Path | None = None) -> int:
     distributed = args.scheduler is not None or args.workers is not None
     retry = bool(getattr(args, "retry_failed", False))
     orientation = getattr(args, "orientation", None)
-    turn = getattr(args, "turn", "quarter")
+    turn = getattr(args, "turn", "auto")
     turns = read_turns(orientation, names, turn, KEEP_DEG) if orientation else None
     if turns and distributed:
         raise RordError("--orientation works in one process; leave out --scheduler/--workers")
@@ -166,9 +166,10 @@ def register_cli(sub: argparse._SubParsersAction) -> None:
     )
     e.add_argument(
         "--turn",
-        default="quarter",
-        choices=["quarter", "continuous"],
-        help="with --orientation: the nearest quarter turn (lossless) or the angle itself",
+        default="auto",
+        choices=["auto", "quarter", "continuous"],
+        help="with --orientation: auto (default; the nearest quarter turn when it leaves at most "
+        "25°, else the angle), quarter (lossless) or continuous (the angle itself)",
     )
     add_model_args(e)
     e.set_defaults(func=cmd_extract)

@@ -64,9 +64,10 @@ def register_cli(sub: argparse._SubParsersAction) -> None:
     )
     r.add_argument(
         "--turn",
-        default="quarter",
-        choices=["quarter", "continuous"],
-        help="turn images by the nearest quarter turn (lossless, default) or by the angle itself",
+        default="auto",
+        choices=["auto", "quarter", "continuous"],
+        help="auto (default): the nearest quarter turn (lossless) when it leaves at most 25°, else "
+        "the angle itself; quarter: always the nearest quarter turn; continuous: the angle",
     )
     r.add_argument("--camera", default=None, help="'MODEL p1 p2 …' or a camera file (fx fy cx cy)")
     r.add_argument(

@@ -42,7 +42,7 @@ from rord.pipelines.rotation.orient import default_conf as ORIENT_CONF
 from rord.pipelines.rotation.orient import orient_collection
 from rord.pipelines.stores.extract import extract_to_store, extractor_meta
 from rord.pipelines.stores.glue import GLUE_FEATURES, glue_missing, match_store
-from rord.pipelines.stores.oriented import orientation_meta, read_turns
+from rord.pipelines.stores.oriented import MODES, orientation_meta, read_turns
 
 # --matcher: the pipelines (a registry model name also works: its features, rord's matcher)
 PIPELINES: dict[str, dict[str, Any]] = {
@@ -57,7 +57,9 @@ STAGES = ("orient", "extract", "pairs", "match", "verify", "map")
 default_conf: dict[str, Any] = {
     "matcher": "auto",  # a PIPELINES key or a model name; 'auto': the most accurate installed
     "orient": True,  # False: the plain upright pipeline
-    "turn": "quarter",  # 'quarter' (lossless turns) | 'continuous' (any angle, enlarged canvas)
+    # 'auto': the nearest quarter turn (lossless) when it leaves ≤ keep_deg, else the angle on an
+    # enlarged canvas; 'quarter' | 'continuous' (rord.pipelines.stores.oriented.image_turns)
+    "turn": "auto",
     "keep_deg": ORIENT_CONF["keep_deg"],  # |angle| ≤ this stays unturned (never worse)
     "orientation": None,  # an orientation file to use instead of the orient stage
     "orient_conf": None,  # rord.pipelines.rotation.orient.default_conf options
@@ -160,8 +162,8 @@ def reconstruct(
     named in ``out/summary.txt``; an error only when nothing could be reconstructed at all."""
     t_all = time.perf_counter()
     c = merge_conf(default_conf, conf)
-    if c["turn"] not in ("quarter", "continuous"):
-        raise RordError(f"unknown turn '{c['turn']}' (quarter or continuous)")
+    if c["turn"] not in MODES:
+        raise RordError(f"unknown turn '{c['turn']}' ({', '.join(MODES)})")
     pipe = pipeline(c["matcher"])
     root, names = list_images(images)
     given = (

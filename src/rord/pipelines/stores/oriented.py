@@ -38,6 +38,7 @@ from rord.types import Features
 TURN_ATTR = "turn_deg"
 ANGLE_ATTR = "orientation_deg"
 KEEP_DEG = default_conf["keep_deg"]
+MODES = (*TURN_MODES, "auto")
 
 
 def image_turns(
@@ -49,9 +50,13 @@ def image_turns(
 ) -> dict[str, tuple[float, float]]:
     """name → (turn applied, orientation angle) for the images ``names``; an orientation that
     names an image not among them is an error (one line), images it does not name stay unturned
-    with a nan angle (as images that could not be oriented)."""
-    if mode not in TURN_MODES:
-        raise RordError(f"unknown turn mode '{mode}' (known: {', '.join(TURN_MODES)})")
+    with a nan angle (as images that could not be oriented).
+
+    ``mode``: 'quarter' (nearest quarter turn, lossless), 'continuous' (the angle itself), or
+    'auto': the nearest quarter turn when it leaves at most ``keep_deg`` (what the matcher
+    tolerates), else the angle itself — lossless where that is enough, upright where it is not."""
+    if mode not in MODES:
+        raise RordError(f"unknown turn mode '{mode}' (known: {', '.join(MODES)})")
     known = set(names)
     extra = [n for n in angles if n not in known]
     if extra:
@@ -60,7 +65,10 @@ def image_turns(
     out = {}
     for n in names:
         a = float(angles.get(n, math.nan))
-        out[n] = (turn_for(a, mode, keep_deg), a)
+        t = turn_for(a, "quarter" if mode == "auto" else mode, keep_deg)
+        if mode == "auto" and math.isfinite(a) and abs(wrap_deg(a - t)) > keep_deg:
+            t = float(wrap_deg(a))
+        out[n] = (t, a)
     return out
 
 
