@@ -17,6 +17,7 @@ from rord.cli import (
     orient,
     ortho,
     pairs,
+    reconstruct,
     store,
     train,
 )
@@ -25,7 +26,20 @@ from rord.conf import package_version
 from rord.errors import RordError
 
 # the command families, in the order `rord --help` lists them
-FAMILIES = [extract, match, store, folder, pairs, orient, models, train, ortho, evaluate, colmap]
+FAMILIES = [
+    extract,
+    match,
+    store,
+    folder,
+    pairs,
+    orient,
+    reconstruct,
+    models,
+    train,
+    ortho,
+    evaluate,
+    colmap,
+]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -23,6 +23,7 @@ from rord.io.images import list_images, read_image
 from rord.pipelines.stores.distributed import extract_distributed
 from rord.pipelines.stores.extract import extract_to_store, extractor_meta
 from rord.pipelines.stores.match import set_threads
+from rord.pipelines.stores.oriented import KEEP_DEG, orientation_meta, read_turns
 from rord.types import PointSet
 
 
@@ -92,9 +93,12 @@ def extract_store(args: argparse.Namespace) -> int:
     """``rord extract --images DIR --out features.h5`` (resumes; Dask with --scheduler/--workers).
 
     Exit 0, or 1 when some images failed (each recorded in the store with its reason)."""
-    check_outputs(args, inputs=(args.images,), out="file")
+    check_outputs(args, inputs=(args.images, args.orientation), out="file")
     out = check_h5(args.out, "--out")
     root, names = list_images(args.images, args.inputs)
+    turns = read_turns(args.orientation, names, args.turn, KEEP_DEG) if args.orientation else None
+    if turns and (args.scheduler is not None or args.workers is not None):
+        raise RordError("--orientation works in one process; leave out --scheduler/--workers")
     t0 = time.perf_counter()
     if args.scheduler is not None or args.workers is not None:
         res = extract_distributed(
@@ -105,7 +109,11 @@ def extract_store(args: argparse.Namespace) -> int:
         set_threads()
         ex = get_extractor(args)
         meta = extractor_meta(ex, args.model, args.weights, args.fp16)
-        res = extract_to_store(ex, root, names, out, meta, retry_failed=args.retry_failed)
+        if turns:
+            meta["orientation"] = orientation_meta(turns, args.turn, KEEP_DEG)
+        res = extract_to_store(
+            ex, root, names, out, meta, retry_failed=args.retry_failed, turns=turns
+        )
     return print_extract_result(res, out, len(names), time.perf_counter() - t0)
 
 
@@ -125,7 +133,7 @@ def print_extract_result(res: dict, out: Path, n_images: int, wall: float) -> in
     return report_failures(failures, n_images, "image(s)", out)
 
 
-STORE_ONLY = ("fp16", "retry_failed", "scheduler", "workers")
+STORE_ONLY = ("fp16", "retry_failed", "scheduler", "workers", "orientation", "turn")
 
 
 def register_cli(sub: argparse._SubParsersAction) -> None:
@@ -155,6 +163,20 @@ def register_cli(sub: argparse._SubParsersAction) -> None:
         type=int,
         default=None,
         help="Dask workers of a local cluster (HDF5 mode; default: work in this process)",
+    )
+    e.add_argument(
+        "--orientation",
+        default=None,
+        metavar="FILE",
+        help="HDF5 mode: an orientation file (`rord orient`): each image is turned upright before "
+        "extraction (angles within 25° stay unturned), keypoints stored in the original pixels",
+    )
+    e.add_argument(
+        "--turn",
+        default="auto",
+        choices=["auto", "quarter", "continuous"],
+        help="with --orientation: auto (default; the nearest quarter turn when it leaves at most "
+        "25°, else the angle), quarter (lossless) or continuous (the angle itself)",
     )
     add_model_args(e)
     set_command(e, cmd_extract)

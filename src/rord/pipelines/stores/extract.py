@@ -39,6 +39,7 @@ from rord.io.h5store import (
     store_lock,
 )
 from rord.io.images import read_image
+from rord.pipelines.stores.oriented import features_to_original, turn_for_extraction, write_turn
 from rord.pipelines.stores.parts import PartWriter, failure_reason
 from rord.presets import bundled_file, requires
 from rord.progress import progress_bar
@@ -135,10 +136,13 @@ def _batchable(extractor: Any) -> bool:
 class _ImageDataset:
     """Decoding (and, for dense single-scale nets, resizing + normalising) of one image."""
 
-    def __init__(self, root: Path, names: Sequence[str], extractor: Any) -> None:
+    def __init__(
+        self, root: Path, names: Sequence[str], extractor: Any, turns: dict | None = None
+    ) -> None:
         self.root, self.names = Path(root), list(names)
         self.dense = _batchable(extractor)
         self.input_conf = extractor.input_conf if self.dense else None
+        self.turns = turns or {}  # name -> (turn, angle): rord.pipelines.stores.oriented
 
     def __len__(self) -> int:
         return len(self.names)
@@ -149,8 +153,11 @@ class _ImageDataset:
             rgb = read_image(self.root / name)
         except Exception as e:  # noqa: BLE001 - any image that cannot be read is recorded
             return {"name": name, "error": failure_reason(e)}
+        size0 = (rgb.shape[1], rgb.shape[0])
+        rgb, H = turn_for_extraction(rgb, self.turns.get(name, (0.0, 0.0))[0])
+        back = None if H is None else (H, size0)  # features go back to the original's pixels
         if not self.dense:
-            return {"name": name, "rgb": rgb, "error": None}
+            return {"name": name, "rgb": rgb, "error": None, "back": back}
         c = self.input_conf
         h0, w0 = rgb.shape[:2]
         small, f = resize_bounded(rgb, c["max_edge"], c["max_sum_edges"])  # as extract does
@@ -161,6 +168,7 @@ class _ImageDataset:
             "size": (w0, h0),
             "f": f,
             "error": None,
+            "back": back,
         }
 
 
@@ -203,6 +211,7 @@ def iter_extract(
     names: Sequence[str],
     batch_size: int | None = None,
     num_workers: int | None = None,
+    turns: dict | None = None,
 ) -> Iterator[tuple[str, dict[str, Features] | None, str | None]]:
     """Yield (name, {head: Features} or None, error or None) for every image, in any order.
 
@@ -210,13 +219,15 @@ def iter_extract(
     1 on CPU, where batching is no faster); everything else image by image. Images are decoded
     (and, for dense nets, resized and normalised) ahead in ``num_workers`` threads. Results
     equal ``extractor.extract(read_image(path))`` (tested); on CPU they are bit-identical.
+    ``turns`` (name → (turn, angle), ``rord.pipelines.stores.oriented``): each image is turned
+    before extraction and its keypoints come back in the original image's pixels.
     """
     dense = _batchable(extractor)
     if batch_size is None:
         batch_size = 8 if dense and extractor.device.type == "cuda" else 1
     if num_workers is None:
         num_workers = default_loader_workers(len(names))
-    ds = _ImageDataset(root, names, extractor)
+    ds = _ImageDataset(root, names, extractor, turns)
     loader = prefetch(ds.__getitem__, range(len(ds)), num_workers, 2 * batch_size + num_workers)
     buckets: dict[tuple, list[dict]] = {}
     pending = 0
@@ -230,7 +241,7 @@ def iter_extract(
             except Exception as e:  # noqa: BLE001 - one bad image must not lose the run
                 yield item["name"], None, failure_reason(e)
                 continue
-            yield item["name"], feats, None
+            yield item["name"], _back(feats, item["back"]), None
             continue
         key = tuple(item["x"].shape)
         buckets.setdefault(key, []).append(item)
@@ -267,7 +278,11 @@ def _run_batch(
             yield from _run_batch(extractor, [it])
         return
     for it, f in zip(items, feats):
-        yield it["name"], f, None
+        yield it["name"], _back(f, it["back"]), None
+
+
+def _back(feats: dict[str, Features], back: tuple | None) -> dict[str, Features]:
+    return feats if back is None else features_to_original(feats, *back)
 
 
 def extract_names(
@@ -282,6 +297,7 @@ def extract_names(
     num_workers: int | None = None,
     progress: Callable[[int], None] | None = None,
     part: str | None = None,
+    turns: dict | None = None,
 ) -> tuple[int, dict[str, str]]:
     """Extract ``names`` into parts of ``out`` (whole parts only); returns (#done, {name: reason}
     of the images that failed, which the parts record too).
@@ -293,9 +309,13 @@ def extract_names(
 
     def write(f: h5py.File, name: str, points: PointSet) -> None:
         h5store.write_features(f, name, points, fp16)
+        if turns and name in turns:  # the turn that made it upright (keypoints: original pixels)
+            write_turn(f[name], *turns[name])
 
     with PartWriter(out, meta, "features", names, write, part_size, first_index, part) as parts:
-        for name, feats, err in iter_extract(extractor, root, names, batch_size, num_workers):
+        for name, feats, err in iter_extract(
+            extractor, root, names, batch_size, num_workers, turns
+        ):
             if err is not None:
                 parts.add(name, error=err)
             else:
@@ -332,8 +352,11 @@ def extract_to_store(
     num_workers: int | None = None,
     show_progress: bool = True,
     retry_failed: bool = False,
+    turns: dict | None = None,
 ) -> dict:
     """Single-process extraction into features.h5, resuming whatever an earlier run left.
+    ``turns``: upright by an orientation (``rord.pipelines.stores.oriented``; its
+    ``orientation_meta`` belongs in ``meta``).
 
     Returns counts and ``failed`` ({name: reason} of this list's images that failed, now or in an
     earlier run: those are recorded in the store and skipped unless ``retry_failed``)."""
@@ -359,6 +382,7 @@ def extract_to_store(
                     batch_size,
                     num_workers,
                     bar.update,
+                    turns=turns,
                 )
         seconds = time.perf_counter() - t0
         merge_parts(out, meta)
