@@ -7,13 +7,19 @@ import json
 import sys
 from pathlib import Path
 
-from rord.cli.common import check_outputs
+from rord.cli.common import check_outputs, refuse, set_command
 from rord.pipelines.reconstruct import PIPELINES, reconstruct, summary_text
 from rord.pipelines.stores.match import set_threads
 
 
 def cmd_reconstruct(args: argparse.Namespace) -> int:
-    check_outputs(args, inputs=(args.images,), out="dir")
+    check_outputs(args, inputs=(args.images, args.orientation, args.pairs), out="dir")
+    if args.no_orient:
+        refuse(args, ("orientation", "turn"), "does not apply with --no-orient")
+    if args.pairs is not None:
+        refuse(args, ("pairs_mode", "window"), "does not apply with --pairs FILE")
+    elif args.pairs_mode == "exhaustive":
+        refuse(args, ("window",), "applies only with --pairs-mode sequential or auto")
     conf = {
         "matcher": args.matcher,
         "orient": not args.no_orient,
@@ -22,7 +28,7 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
         "max_edge": args.max_edge,
         "max_keypoints": args.max_keypoints,
         "device": args.device,
-        "pairs": args.pairs,
+        "pairs": args.pairs or args.pairs_mode,
         "window": args.window,
         "camera": args.camera,
     }
@@ -71,11 +77,17 @@ def register_cli(sub: argparse._SubParsersAction) -> None:
     )
     r.add_argument("--camera", default=None, help="'MODEL p1 p2 …' or a camera file (fx fy cx cy)")
     r.add_argument(
-        "--pairs", default="auto", help="auto | exhaustive | sequential | a pair list file"
+        "--pairs-mode",
+        choices=("auto", "exhaustive", "sequential"),
+        default="auto",
+        help="auto: exhaustive for small collections, else sequential",
     )
+    r.add_argument("--pairs", default=None, metavar="FILE", help="or the pairs of this list")
     r.add_argument("--window", type=int, default=10, help="sequential pairs: the next N images")
     r.add_argument("--max-edge", type=int, default=None, help="extraction: longer image edge (px)")
-    r.add_argument("--max-keypoints", type=int, default=None)
+    r.add_argument(
+        "--max-keypoints", type=int, default=None, help="extraction: keypoint cap per image"
+    )
     r.add_argument("--device", default=None, help="cpu | cuda")
     r.add_argument("--quiet", action="store_true", help="no progress lines")
-    r.set_defaults(func=cmd_reconstruct)
+    set_command(r, cmd_reconstruct)
