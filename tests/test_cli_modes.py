@@ -118,7 +118,29 @@ STORE_INAPPLICABLE = [
     (["--upright-matcher", "sift", "--images", "i", "--workers", "2"], "--workers does not"),
     (["--upright-matcher", "sift", "--features", "f.h5"], "--features does not apply"),
     (["--upright-matcher", "sift", "--keep-fraction", "0.3"], "--keep-fraction does not"),
+    (["--upright-matcher", "sift", "--matcher", "disk+lightglue"], "--matcher does not apply"),
+    (
+        ["--features", "f.h5", "--matcher", "aliked+lightglue", "--keep-fraction", "0.3"],
+        "--keep-fraction does not apply with --matcher aliked+lightglue",
+    ),
 ]
+
+
+def test_match_store_learned_matcher_needs_a_store_of_its_features(tmp_path, capsys):
+    from tests.conftest import FREIBURG
+
+    feats, out = tmp_path / "f.h5", tmp_path / "m.h5"
+    argv = ["extract", "--images", str(FREIBURG), "--out", str(feats), "--model", "sift"]
+    assert main([*argv, "--max-keypoints", "64"]) == 0
+    names = sorted(p.name for p in FREIBURG.glob("*.png"))[:2]
+    (tmp_path / "p.txt").write_text(" ".join(names) + "\n")
+    capsys.readouterr()
+    argv = ["match-store", "--pairs", str(tmp_path / "p.txt"), "--features", str(feats)]
+    assert main([*argv, "--out", str(out), "--matcher", "aliked+lightglue"]) == 2
+    assert "'aliked+lightglue' matches stores of 'aliked-n16' features" in one_error_line(capsys)
+    assert not out.exists()
+    assert main([*argv, "--out", str(out)]) == 0  # rord's own matcher on any store
+    assert out.is_file()
 
 
 @pytest.mark.parametrize("extra, message", STORE_INAPPLICABLE)

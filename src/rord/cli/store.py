@@ -18,13 +18,25 @@ from rord.cli.common import (
 from rord.cli.extract import check_h5, report_failures
 from rord.cli.match import add_upright_args, add_verify_args, upright_frontend
 from rord.errors import RordError
+from rord.io.h5store import FeatureStore
 from rord.io.pairs import read_pairs
 from rord.pipelines.stores.distributed import match_distributed
-from rord.pipelines.stores.match import match_conf, match_to_store, set_threads
+from rord.pipelines.stores.glue import GLUE_FEATURES
+from rord.pipelines.stores.glue import match_store as match_feature_store
+from rord.pipelines.stores.match import match_conf, set_threads
 from rord.pipelines.stores.upright import match_upright_to_store
 from rord.presets import DEFAULT_MODEL
 
-FEATURE_STORE_ONLY = ("features", "keep_fraction", "ensemble_rule", "scheduler", "workers")
+FEATURE_STORE_ONLY = (
+    "features",
+    "matcher",
+    "no_orientation",
+    "keep_fraction",
+    "ensemble_rule",
+    "scheduler",
+    "workers",
+)
+STORE_MATCHERS = ("rord", *GLUE_FEATURES)
 UPRIGHT_ONLY = ("images", "model", "device", "max_keypoints", "quarter_turns", "min_confidence")
 
 
@@ -42,6 +54,10 @@ def match_store(args: argparse.Namespace) -> int:
     """``rord match-store --pairs pairs.txt --features features.h5 --out matches.h5``.
 
     Exit 0, or 1 when some pairs failed (each recorded in the store with its reason)."""
+    glue = args.matcher != "rord"
+    if glue:
+        why = f"does not apply with --matcher {args.matcher} (rord's own matcher only)"
+        refuse(args, ("keep_fraction", "ensemble_rule", "no_orientation"), why)
     check_outputs(args, inputs=(args.pairs, args.features), out="file")
     features = check_h5(args.features, "--features")
     out = check_h5(args.out, "--out")
@@ -58,13 +74,34 @@ def match_store(args: argparse.Namespace) -> int:
     )
     t0 = time.perf_counter()
     if args.scheduler is not None or args.workers is not None:
+        if glue or not args.no_orientation and _oriented(features):
+            raise RordError(
+                "--scheduler/--workers match with rord's own matcher on an upright store; for a "
+                "learned matcher or an oriented store leave them out (or give --no-orientation)"
+            )
         res = match_distributed(
             features, pairs, out, conf, args.scheduler, args.workers, retry_failed=args.retry_failed
         )
     else:
         set_threads()
-        res = match_to_store(features, pairs, out, conf, retry_failed=args.retry_failed)
+        res = match_feature_store(
+            features,
+            pairs,
+            out,
+            matcher=args.matcher if glue else None,
+            conf=conf,
+            use_orientation=not args.no_orientation,
+            retry_failed=args.retry_failed,
+        )
     return print_match_result(res, out, time.perf_counter() - t0)
+
+
+def _oriented(features: Path) -> bool:
+    """Whether the store was extracted upright by an orientation (``rord extract --orientation``)."""
+    if not features.is_file():
+        return False
+    with FeatureStore(features) as store:
+        return "orientation" in store.meta
 
 
 def print_match_result(res: dict, out: Path, seconds: float) -> int:
@@ -144,6 +181,18 @@ def register_cli(sub: argparse._SubParsersAction) -> None:
     m.add_argument("--pairs", required=True, help="pair list (one 'name0 name1' a line)")
     m.add_argument("--features", default=None, help="features.h5 (from `rord extract`)")
     m.add_argument("--out", required=True, help="matches.h5 to write (resumes)")
+    m.add_argument(
+        "--matcher",
+        choices=STORE_MATCHERS,
+        default="rord",
+        help="rord: rord's own matcher (on an oriented store only the rotation the orientation "
+        "implies is tried); a learned matcher for a store of its features (aliked-n16, disk, xfeat)",
+    )
+    m.add_argument(
+        "--no-orientation",
+        action="store_true",
+        help="rord's matcher on an oriented store: search every rotation instead of the implied one",
+    )
     add_verify_args(m, "fundamental")
     add_ensemble_args(m)
     add_resume_args(m)

@@ -140,7 +140,9 @@ def match_store(
     turns = store_turns(features) if oriented else {}
     if matcher is None:
         if not (use_orientation and oriented):
-            return match_to_store(features, pairs, out, conf, show_progress=show_progress)
+            return match_to_store(
+                features, pairs, out, conf, show_progress=show_progress, retry_failed=retry_failed
+            )
         fn = OrientedPairs(turns)
         res = match_to_store(
             features,
