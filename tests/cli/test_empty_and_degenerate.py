@@ -12,8 +12,7 @@ import pytest
 from rord.cli import main
 from rord.matching import cyclic_shift, match_heads, mutual_nn_oriented, verify
 from rord.types import Features, Matches
-
-from .conftest import FREIBURG
+from tests.conftest import FREIBURG
 
 PHOTO = sorted(FREIBURG.glob("*.png"))[0]
 

@@ -22,8 +22,7 @@ from rord.geometry.rigid import icp_point_to_plane, kabsch, ransac_rigid, to_mat
 from rord.pipelines.rgbd import REGISTER_CONF, register_rgbd, rigid_from_matches, support
 from rord.testing.scenes import TexturedPlane, noise_texture, render_planes
 from rord.viz import title_bar_height
-
-from .conftest import SHARED
+from tests.conftest import SHARED
 
 torch.set_num_threads(1)
 DATA = SHARED / "diverseview_demo"

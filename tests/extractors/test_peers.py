@@ -18,8 +18,7 @@ from rord.extractors.peers.deform_conv import deform_conv2d, torchvision_availab
 from rord.geometry.homography import corner_error
 from rord.matching import match_heads, verify
 from rord.testing.pairs import centred, rotated_pair
-
-from .conftest import FREIBURG
+from tests.conftest import FREIBURG
 
 torch.set_num_threads(1)
 

@@ -19,8 +19,7 @@ from rord.io.features import load_heads, save_npz
 from rord.io.homography import read_homography
 from rord.io.images import read_image, write_image
 from rord.types import Features
-
-from .conftest import FREIBURG, HPATCHES, SHARED
+from tests.conftest import FREIBURG, HPATCHES, SHARED
 
 torch.set_num_threads(1)
 

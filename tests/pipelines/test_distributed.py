@@ -19,8 +19,7 @@ from rord.presets import load_model
 
 distributed = pytest.importorskip("distributed")
 from rord.pipelines.stores.distributed import extract_distributed, match_distributed  # noqa: E402
-
-from .conftest import image_folder  # noqa: E402
+from tests.conftest import image_folder  # noqa: E402
 
 torch.set_num_threads(1)
 SPEC = {

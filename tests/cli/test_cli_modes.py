@@ -191,7 +191,7 @@ def test_options_of_other_commands_are_parse_errors(argv, capsys):
 
 def test_no_double_spellings_across_commands():
     """One name per concept: the spellings that used to differ are gone."""
-    from tests.test_cli_help import walk
+    from tests.cli.test_cli_help import walk
 
     flags = {o for _, _, a in walk(build_parser()) for o in a.option_strings}
     for old in ("--rot180", "--homography-rot180", "--ransac-threshold"):

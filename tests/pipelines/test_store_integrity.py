@@ -22,8 +22,7 @@ from rord.pipelines.pairs import exhaustive
 from rord.pipelines.stores.extract import extract_to_store, extractor_meta
 from rord.pipelines.stores.match import match_to_store
 from rord.presets import load_model
-
-from .conftest import FREIBURG, image_folder
+from tests.conftest import FREIBURG, image_folder
 
 FRAMES = sorted(FREIBURG.glob("*.png"))
 

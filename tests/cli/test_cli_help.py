@@ -13,7 +13,7 @@ import pytest
 from rord.cli import build_parser, main
 from rord.cli.common import HelpFormatter
 
-PYPROJECT = Path(__file__).resolve().parents[1] / "pyproject.toml"
+PYPROJECT = Path(__file__).resolve().parents[2] / "pyproject.toml"
 VERSION = tomllib.loads(PYPROJECT.read_text())["project"]["version"]
 OWNED_ELSEWHERE = {"train", "export"}  # their help is helper T's (issue 14 item 9)
 

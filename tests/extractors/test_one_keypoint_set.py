@@ -18,8 +18,7 @@ from rord.io.images import read_image
 from rord.matching import match_heads
 from rord.presets import DEFAULT_MODEL, load_model, matcher_conf
 from rord.types import Features, PointSet, point_matches
-
-from .conftest import FREIBURG
+from tests.conftest import FREIBURG
 
 FRAMES = sorted(FREIBURG.glob("*.png"))
 

@@ -33,10 +33,9 @@ from rord.extractors import registry
 from rord.io.images import read_image
 from rord.nets.compact import CompactNet
 from rord.nets.weights import save_model
-
-from .conftest import FREIBURG, REPO
-from .test_ortho import rgbd_files
-from .test_weights import write_original
+from tests.conftest import FREIBURG, REPO
+from tests.nets.test_weights import write_original
+from tests.ortho.test_ortho import rgbd_files
 
 SRC = REPO / "src"
 
@@ -693,7 +692,7 @@ def test_good_weights_still_load(F):
 
 # the one allowed exception: `rord convert-megadepth`, the explicit one-time conversion of D2-Net's
 # pickled scene-info files, which unpickles through a restricted Unpickler that accepts only the
-# numpy array constructors (tests/test_megadepth.py: a crafted file runs no code)
+# numpy array constructors (tests/train/test_megadepth.py: a crafted file runs no code)
 UNPICKLING_ALLOWED = {"rord/train/scene_info.py"}
 
 

@@ -11,8 +11,7 @@ from rord.extractors.scale_views import ScaleViews
 from rord.extractors.views import RotatedViews
 from rord.geometry.homography import corner_error
 from rord.presets import DEFAULT_MODEL, PRESETS, bundled_file, list_presets, load_model
-
-from .test_cli import rotated_pair
+from tests.cli.test_cli import rotated_pair
 
 
 def test_default_model_is_the_trained_network():

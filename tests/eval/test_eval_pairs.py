@@ -16,7 +16,7 @@ from rord.eval import real_pairs as B
 from rord.geometry.homography import warp_points
 from rord.types import Features, Matches
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+SHARED = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 HAS_POSELIB = importlib.util.find_spec("poselib") is not None
 BACKENDS = [
     "opencv",

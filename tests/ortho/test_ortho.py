@@ -32,11 +32,10 @@ from rord.ortho import (
 from rord.pipelines.pair import match_ortho
 from rord.testing.scenes import TexturedPlane, noise_texture, render_planes
 from rord.viz import title_bar_height
-
-from .conftest import SHARED
+from tests.conftest import SHARED
 
 DATA = SHARED / "diverseview_demo"
-REGIONS = Path(__file__).resolve().parent / "data" / "diverseview_regions.json"
+REGIONS = Path(__file__).resolve().parents[1] / "data" / "diverseview_regions.json"
 needs_data = pytest.mark.shared_data("diverseview_demo")
 K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
 

@@ -16,8 +16,7 @@ from rord.extractors.scale_views import ScaleViews
 from rord.io.h5store import read_matches
 from rord.pipelines.matchers.specs import load_pair_matcher
 from rord.presets import load_model, matcher_conf
-
-from .conftest import FREIBURG
+from tests.conftest import FREIBURG
 
 PRESET = "rord-ce-union"
 FRAMES = sorted(FREIBURG.glob("*.png"))

@@ -22,8 +22,7 @@ from rord.eval.sources import FeatureSource
 from rord.geometry.pose import rotation_error_deg
 from rord.io import poses as poses_io
 from rord.io.images import read_image, write_image
-
-from .conftest import FREIBURG, SHARED
+from tests.conftest import FREIBURG, SHARED
 
 torch.set_num_threads(1)
 

@@ -28,11 +28,10 @@ from rord.pipelines.stores.extract import extract_to_store, extractor_meta, iter
 from rord.pipelines.stores.match import match_to_store
 from rord.presets import load_model
 from rord.types import PointSet, point_matches
-
-from .conftest import FREIBURG, SHARED
+from tests.conftest import FREIBURG, SHARED
 
 torch.set_num_threads(1)
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def sift(n: int = 512):

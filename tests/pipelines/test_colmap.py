@@ -23,8 +23,7 @@ from rord.pipelines.colmap import (  # noqa: E402
     parse_camera,
     reconstruct,
 )
-
-from .conftest import FREIBURG, SHARED  # noqa: E402
+from tests.conftest import FREIBURG, SHARED  # noqa: E402
 
 torch.set_num_threads(1)
 
