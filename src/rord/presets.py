@@ -356,7 +356,9 @@ def cached_model(
     small LRU cache (``MODEL_CACHE_SIZE``); the same object comes back for the same key."""
     if isinstance(weights, str | Path):
         weights = [str(weights)]
-    key = (name, _weights_key(weights), _freeze(conf or {}))
+    # no --weights: the bundled file is part of the key too (a replaced or deleted file reloads)
+    files = weights or ([str(f)] if is_preset(name) and (f := bundled_file(name)) else [])
+    key = (name, tuple(weights or ()), _weights_key(files), _freeze(conf or {}))
     with _lock:
         if key in _cache:
             _cache.move_to_end(key)
@@ -393,7 +395,10 @@ def build_from_spec(spec: dict) -> Any:
         multiscale=spec.get("multiscale"),
         extra=extra,
     )
-    return load_model(name, spec.get("weights"), conf, extra=extra)
+    if extra:
+        return load_model(name, spec.get("weights"), conf, extra=extra)
+    # one load per process for the same options: a command, or the tests' many in-process calls
+    return cached_model(name, spec.get("weights"), conf)
 
 
 def bundled_file(name: str | None, extra: dict | None = None) -> Path | None:
