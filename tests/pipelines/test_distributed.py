@@ -61,6 +61,9 @@ def test_dask_gives_the_single_process_stores(client, tmp_path):
     assert res["shards"] == 3 and res["new"] == 6 and res["workers"] == 2
     assert (tmp_path / "f1.h5").read_bytes() == (tmp_path / "f2.h5").read_bytes()
     pairs = exhaustive(names)
+    # the workers run 1 torch thread; so must this process (other tests' CLI runs set the threads
+    # by the machine's load, and a product summed in another order differs in its last bit)
+    torch.set_num_threads(1)
     match_to_store(
         tmp_path / "f1.h5",
         pairs,
