@@ -682,10 +682,10 @@ def test_shapes_are_checked_before_the_net_is_built(tmp_path):
 
 
 def test_good_weights_still_load(F):
-    ex = registry.load_model("rord-ce", [F["small.safetensors"]], {"device": "cpu"})
+    ex = presets.load_model("rord-ce", [F["small.safetensors"]], {"device": "cpu"})
     feats = ex.extract(read_image(F["good.png"]))
     assert {"vanilla", "rord"} <= set(feats) and len(feats["vanilla"].keypoints) > 100
-    ex = registry.load_model("d2net-vgg16", [F["d2.pth"]], {"device": "cpu", "max_edge": 128})
+    ex = presets.load_model("d2net-vgg16", [F["d2.pth"]], {"device": "cpu", "max_edge": 128})
     feats = ex.extract(read_image(F["good.png"]))["vanilla"]
     assert feats.descriptors.shape[1] == 512 and np.isfinite(feats.descriptors).all()
 

@@ -464,8 +464,8 @@ def test_every_train_flag_says_what_it_does_and_its_default():
                 assert "default" in a.help, a.dest
 
 
-def test_readme_train_command_parses_and_names_its_init_model():
-    text = (REPO / "README.md").read_text()
+def test_docs_train_command_parses_and_names_its_init_model():
+    text = (REPO / "docs" / "cli.md").read_text()
     start = text.index("rord train --data")
     line = text[start : text.index("```", start)].replace("\\\n", " ").split("\n")[0]
     cmd = line.split("#")[0].split()

@@ -90,6 +90,16 @@ def network_input(rgb: np.ndarray, preprocessing: str, pad_to: int = 0) -> np.nd
     return x
 
 
+def cpu_has_fast_bf16() -> bool:
+    """Whether this CPU runs bf16 convolutions natively (oneDNN's check: AVX-512 BF16 or AMX)."""
+    try:
+        return bool(
+            torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
+        )
+    except (AttributeError, RuntimeError):
+        return False
+
+
 class DenseExtractor:
     """D2-Net-style extraction with any ``DenseNet`` (single- or multi-scale)."""
 
@@ -105,7 +115,10 @@ class DenseExtractor:
         # max_keypoints // point_sets; the DoG detector finds max_keypoints points for all heads
         "max_keypoints": None,
         "device": "auto",
-        "precision": "auto",  # 'fp32' | 'bf16' | 'fp16' | 'auto' (bf16 on CPU, fp16 on GPU)
+        # 'fp32' | 'bf16' | 'fp16' | 'auto': fp16 on GPU; on CPU bf16 where the CPU has native
+        # bf16 kernels (AVX-512 BF16 / AMX), else fp32 — emulated bf16 is ~18× slower than fp32
+        # (default model at 640×480 on an AVX2-only CPU: 10.6 s vs 0.59 s)
+        "precision": "auto",
         "preprocessing": None,  # default: the network's own
         # 'd2': maxima of the feature map (D2-Net); 'dog': OpenCV's DoG detector, every head
         # describing the same points (sharper localisation, and lets the heads vote on matches)
@@ -123,7 +136,9 @@ class DenseExtractor:
         self.heads = self.conf["heads"] or list(net.head_names)
         prec = self.conf["precision"]
         if prec == "auto":
-            prec = "bf16" if self.device.type == "cpu" else "fp16"
+            prec = (
+                ("bf16" if cpu_has_fast_bf16() else "fp32") if self.device.type == "cpu" else "fp16"
+            )
         self.precision = prec
         # CPU bf16: the whole net in bf16 (no autocast casts between layers), channels-last
         self.cast = torch.bfloat16 if self.device.type == "cpu" and prec == "bf16" else None
