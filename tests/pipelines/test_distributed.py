@@ -46,6 +46,29 @@ def client():
     cluster.close()
 
 
+def same_datasets(a, b) -> None:
+    """Two HDF5 stores hold the same groups and datasets: integers equal, floats to 1e-6."""
+    import h5py
+    import numpy as np
+
+    def items(path):
+        out = {}
+        with h5py.File(path, "r") as f:
+            f.visititems(
+                lambda k, v: out.__setitem__(k, v[()]) if isinstance(v, h5py.Dataset) else None
+            )
+        return out
+
+    da, db = items(a), items(b)
+    assert sorted(da) == sorted(db)
+    for k in da:
+        x, y = np.asarray(da[k]), np.asarray(db[k])
+        if x.dtype.kind == "f":
+            assert x.shape == y.shape and np.allclose(x, y, rtol=1e-6, atol=1e-7), k
+        else:
+            assert np.array_equal(x, y), k
+
+
 def single_process(root, names, out):
     ex = load_model("sift", conf={"device": "cpu", "max_keypoints": 512})
     extract_to_store(
@@ -81,7 +104,9 @@ def test_dask_gives_the_single_process_stores(client, tmp_path):
     )
     assert res["shards"] == 4 and res["new"] == 15
     assert res["loads"] <= 4 * 6  # each shard reads each of its images once
-    assert (tmp_path / "m1.h5").read_bytes() == (tmp_path / "m2.h5").read_bytes()
+    # the same matches; scores to float precision (numpy's BLAS runs one thread in a Dask
+    # worker, and a product summed in another order differs in its last bit)
+    same_datasets(tmp_path / "m1.h5", tmp_path / "m2.h5")
     # a rerun finds everything done
     again = extract_distributed(root, names, tmp_path / "f2.h5", SPEC, client=client)
     assert again["new"] == 0 and again["skipped"] == 6
