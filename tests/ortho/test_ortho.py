@@ -545,6 +545,7 @@ def test_cli_bad_input(tmp_path, capsys):
     )
 
 
+@pytest.mark.slow
 def test_ensemble_options_reach_orthographic_and_rgbd_matching(tmp_path, capsys):
     """--ensemble-rule and --keep-fraction apply with --ortho-a/-b and with --ortho auto (RGB-D):
     the paper's rule keeps ceil(fraction × pooled matches), the default model's own rule others."""

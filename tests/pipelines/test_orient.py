@@ -322,6 +322,7 @@ def graffiti_orientation():
     return orient_collection(imgs, conf=conf, progress=False), truth
 
 
+@pytest.mark.slow
 def test_turned_real_frames_are_oriented_within_5_degrees(graffiti_orientation):
     o, truth = graffiti_orientation
     names = ["1.ppm", "2.jpg", "3.jpg", "4.jpg"]

@@ -194,6 +194,7 @@ def test_lightglue_on_an_oriented_store(tmp_path):
 
 
 # -- rord reconstruct ----------------------------------------------------------------------------
+@pytest.mark.slow
 @needs_pycolmap
 def test_reconstruct_turned_copies_registers_and_orients(tmp_path):
     from rord.pipelines.reconstruct import reconstruct

@@ -274,6 +274,7 @@ def test_cli_register_bad_input(tmp_path, capsys, rgbd_pair):
     assert "no valid pixels" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_register_uses_the_ensemble_options(rgbd_pair, tmp_path, capsys):
     """`rord register` and ``register_rgbd`` pass the ensemble's rule and keep fraction on."""
     from rord.cli import main
