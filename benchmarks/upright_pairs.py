@@ -77,14 +77,16 @@ def view(img: np.ndarray, K: np.ndarray, max_edge: int) -> tuple[np.ndarray, np.
     return cv2.resize(img, (nw, nh), interpolation=cv2.INTER_AREA), S @ K
 
 
-def build_methods(names: list[str], kinds: list[str], estimator: RotationEstimator) -> dict:
+def build_methods(
+    names: list[str], kinds: list[str], estimator: RotationEstimator, frontend: dict | None = None
+) -> dict:
     out = {}
     for name in names:
         m = load_upright_matcher(name, {"max_keypoints": 2048, "max_edge": 2048, "device": "cpu"})
         if "plain" in kinds:
             out[name] = m
         if "upright" in kinds:
-            out[f"upright:{name}"] = UprightFrontEnd(m, estimator=estimator)
+            out[f"upright:{name}"] = UprightFrontEnd(m, frontend, estimator=estimator)
         if "quarter-turns" in kinds:
             out[f"quarter-turns:{name}"] = QuarterTurns(m)
     return out
@@ -99,7 +101,8 @@ def run_strecha(methods: dict, args, score_pose) -> list[dict]:
         img1, K1 = view(read_image(STRECHA / "images" / p["name1"]), p["K1"], args.max_edge)
         uniform = float(rng.uniform(0, 360))
         for set_name in args.sets:
-            turn = {"upright": 0.0, "180": 180.0, "uniform": uniform}[set_name]
+            turn = {"upright": 0.0, "uniform": uniform}.get(set_name)
+            turn = float(set_name) if turn is None else turn
             shown, Ht = turn_image(img1, turn)
             back = np.linalg.inv(Ht)
             for label, m in methods.items():
@@ -120,6 +123,8 @@ def run_strecha(methods: dict, args, score_pose) -> list[dict]:
                     "seconds": dt,
                     "path": res.info.get("path"),
                     "rotation_deg": res.info.get("rotation_deg"),
+                    "estimate_deg": res.info.get("estimate_deg"),
+                    "confidence": res.info.get("confidence"),
                     "estimate_seconds": res.info.get("timings", {}).get("estimate"),
                 }
                 rows.append(rec)
@@ -165,20 +170,34 @@ def main() -> None:
     ap.add_argument(
         "--methods", nargs="+", default=["plain", "upright", "quarter-turns"], metavar="KIND"
     )
-    ap.add_argument("--sets", nargs="+", default=["upright", "180", "uniform"])
+    ap.add_argument(
+        "--sets",
+        nargs="+",
+        default=["upright", "180", "uniform"],
+        help="upright, uniform (a seeded angle per pair) or a fixed angle in degrees (e.g. 180, 20)",
+    )
     ap.add_argument("--plain-sets", nargs="+", default=["upright", "180", "uniform"])
     ap.add_argument("--quarter-sets", nargs="+", default=["180"])
     ap.add_argument("--pairs", type=int, default=40, help="strecha pairs (first N; 0: none)")
     ap.add_argument("--mma-pairs", type=int, default=0)
     ap.add_argument("--max-edge", type=int, default=1024)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--keep-deg", type=float, default=None, help="front-end keep_deg")
+    ap.add_argument(
+        "--check-confidence", type=float, default=None, help="front-end check_confidence"
+    )
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--scoring", default=None, help="path of rord/eval/pairs.py (helper A's)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     estimator = RotationEstimator()
-    methods = build_methods(args.matchers, args.methods, estimator)
+    frontend = {
+        k: v
+        for k, v in (("keep_deg", args.keep_deg), ("check_confidence", args.check_confidence))
+        if v is not None
+    }
+    methods = build_methods(args.matchers, args.methods, estimator, frontend)
     result: dict = {"args": vars(args)}
     if args.pairs:
         score_pose, summarize_pose = load_scoring(args.scoring)
@@ -186,10 +205,10 @@ def main() -> None:
         result["strecha"] = rows
         print(f"\nstrecha_mvs, {args.pairs} pairs, views ≤ {args.max_edge} px, seed {args.seed}\n")
         print(
-            "| method | set | AUC@5 / @10 / @20 | failed | path estimate / quarter-turns "
-            "| median s/pair | × matcher |"
+            "| method | set | AUC@5 / @10 / @20 | failed | path estimate / checked-unturned / "
+            "quarter-turns | mean inliers | median s/pair | × matcher |"
         )
-        print("|---|---|---|---|---|---|---|")
+        print("|---|---|---|---|---|---|---|---|")
         for set_name in args.sets:
             base = {
                 r["pair"]: r["seconds"]
@@ -206,7 +225,9 @@ def main() -> None:
                 print(
                     f"| {label} | {set_name} | {s['auc@5']:.3f} / {s['auc@10']:.3f} / "
                     f"{s['auc@20']:.3f} | {s['failed']} | "
-                    f"{paths.count('estimate')} / {paths.count('quarter-turns')} | "
+                    f"{paths.count('estimate')} / {paths.count('checked-unturned')} / "
+                    f"{paths.count('quarter-turns')} | "
+                    f"{np.mean([r['inliers'] for r in rr]):.0f} | "
                     f"{np.median([r['seconds'] for r in rr]):.2f} | "
                     + (f"{np.median(ratio):.2f}" if ratio else "–")
                     + " |"

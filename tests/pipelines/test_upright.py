@@ -115,7 +115,7 @@ def test_turn_image_keeps_everything_and_quarter_turns_are_exact(photo):
     assert c.min() > -0.51 and np.all(c.max(0) < np.array(turned.shape[1::-1]) - 0.49)
 
 
-@pytest.mark.parametrize("angle", [30.0, 100.0])
+@pytest.mark.parametrize("angle", [30.0, 130.0])  # 130: 40° from a quarter turn, turned as is
 def test_mapped_keypoints_reproject_under_the_known_rotation(photo, angle):
     img1, H = turned_pair(photo, angle)
     fe = UprightFrontEnd(UprightSIFT())
@@ -149,7 +149,7 @@ def test_mapping_back_is_exact_pixel_for_pixel(photo):
     for angle in (90.0, 270.0):
         img1, _ = turn_image(photo, angle)
         probe = Probe()
-        m = UprightFrontEnd(probe, conf={"snap_deg": 1.0}).match(photo, img1)
+        m = UprightFrontEnd(probe, conf={"keep_deg": 1.0}).match(photo, img1)
         assert abs(m.info["estimate_deg"] - wrap_deg(angle)) < 0.1
         assert m.info["rotation_deg"] == wrap_deg(angle)  # snapped to the exact quarter turn
         q = np.rint(m.pts1).astype(int)
@@ -270,18 +270,18 @@ def test_store_mode_records_rotation_and_path(tmp_path, photo, capsys):
 
     imgs = tmp_path / "imgs"
     (imgs / "sub").mkdir(parents=True)
-    b100, H100 = turned_pair(photo, 100.0)
+    b130, H130 = turned_pair(photo, 130.0)
     b180, H180 = turned_pair(photo, 180.0)
-    for name, img in (("a.png", photo), ("sub/b100.png", b100), ("b180.png", b180)):
+    for name, img in (("a.png", photo), ("sub/b130.png", b130), ("b180.png", b180)):
         cv2.imwrite(str(imgs / name), img[:, :, ::-1])
     pairs = tmp_path / "pairs.txt"
-    pairs.write_text("a.png sub/b100.png\na.png b180.png\nsub/b100.png a.png\n")
+    pairs.write_text("a.png sub/b130.png\na.png b180.png\nsub/b130.png a.png\n")
     out = tmp_path / "matches.h5"
     argv = ["match-store", "--pairs", str(pairs), "--images", str(imgs), "--out", str(out)]
     argv += ["--upright-matcher", "sift", "--geometry", "homography"]
     assert main(argv) == 0
     assert "2 pair(s) matched" in capsys.readouterr().out  # the reversed repeat is dropped
-    for name, H, angle in (("sub/b100.png", H100, 100.0), ("b180.png", H180, 180.0)):
+    for name, H, angle in (("sub/b130.png", H130, 130.0), ("b180.png", H180, 180.0)):
         r = read_upright_match(out, "a.png", name)
         assert r["path"] == "estimate" and r["geometry"] == "homography"
         assert abs(wrap_deg(r["rotation_deg"] - angle)) < 3 and r["confidence"] > 0.5
@@ -367,3 +367,57 @@ def test_benchmark_specs_for_the_front_end(photo):
     qt = load_matcher("quarter-turns:sift")
     assert qt.name == "quarter-turns:sift" and qt.match(photo, img1).info["path"] == "quarter-turns"
     assert load_matcher("sift").name == "sift"
+
+
+class FixedEstimate:
+    """An estimator that always answers the same (angle, confidence): the front-end's decisions
+    after the estimate, tested apart from the estimate itself."""
+
+    def __init__(self, angle: float, confidence: float) -> None:
+        self.angle, self.confidence = angle, confidence
+
+    def estimate(self, img0, img1, keys=None):
+        return self.angle, self.confidence, {"confident": True, "inliers": 40}
+
+
+def test_small_rotations_leave_image_b_as_shot_and_others_snap_to_quarter_turns(photo):
+    """Never worse than the matcher alone: an angle it tolerates is not resampled (B is matched
+    as shot), and one near a quarter turn is done as that lossless quarter turn."""
+    img1, H = turned_pair(photo, 12.0)
+    mt = UprightSIFT()
+    m = UprightFrontEnd(mt).match(photo, img1)
+    assert abs(m.info["estimate_deg"] - 12.0) < 3 and m.info["rotation_deg"] == 0.0
+    assert np.array_equal(mt.seen[-1], img1)
+    assert correct_fraction(m, H) > 0.7
+    mt.seen.clear()
+    UprightFrontEnd(mt, conf={"keep_deg": 0.0}).match(photo, img1)
+    assert mt.seen[-1].shape != img1.shape  # turned by the estimate: an enlarged canvas
+    img1, H = turned_pair(photo, 100.0)
+    mt.seen.clear()
+    m = UprightFrontEnd(mt).match(photo, img1)
+    assert m.info["rotation_deg"] == 90.0
+    assert np.array_equal(mt.seen[-1], turn_image(img1, -90.0)[0])
+    assert correct_fraction(m, H) > 0.7 and len(m) > 150
+
+
+def test_a_weak_wrong_estimate_loses_to_no_turn(photo):
+    img1, H = turned_pair(photo, 0.0)
+    fe = UprightFrontEnd(UprightSIFT(), estimator=FixedEstimate(90.0, 0.6))
+    m = fe.match(photo, img1)
+    assert m.info["path"] == "checked-unturned" and m.info["rotation_deg"] == 0.0
+    checked = m.info["checked_inliers"]
+    assert checked["unturned"] > 5 * max(checked["turned"], 1)
+    assert correct_fraction(m, H) > 0.7 and len(m) > 150
+    # a confident estimate is trusted without the check (one matcher run)
+    sure = UprightFrontEnd(UprightSIFT(), estimator=FixedEstimate(90.0, 0.95)).match(photo, img1)
+    assert sure.info["path"] == "estimate" and "checked_inliers" not in sure.info
+    assert correct_fraction(sure, H) < 0.2
+
+
+def test_a_weak_right_estimate_keeps_its_turn(photo):
+    img1, H = turned_pair(photo, 150.0)
+    m = UprightFrontEnd(UprightSIFT(), estimator=FixedEstimate(150.0, 0.6)).match(photo, img1)
+    assert m.info["path"] == "estimate" and m.info["rotation_deg"] == pytest.approx(150.0)
+    checked = m.info["checked_inliers"]
+    assert checked["turned"] > 5 * max(checked["unturned"], 1)
+    assert correct_fraction(m, H) > 0.7

@@ -184,7 +184,7 @@ def upright_report(args: argparse.Namespace, img0: np.ndarray, img1: np.ndarray)
     seconds = time.perf_counter() - t0
     info = m.info
     how = info["path"]
-    if how == "estimate":
+    if how in ("estimate", "checked-unturned"):
         how += f", confidence {info['confidence']:.2f}"
     line = f"rotation {info['rotation_deg']:.1f}° ({how}): {match_summary(m)}"
     data = {
@@ -194,6 +194,7 @@ def upright_report(args: argparse.Namespace, img0: np.ndarray, img1: np.ndarray)
         "estimate_deg": info.get("estimate_deg"),
         "confidence": info.get("confidence"),
         "quarter_turn_inliers": info.get("quarter_turn_inliers"),
+        "checked_inliers": info.get("checked_inliers"),
         "image0": {"size": [img0.shape[1], img0.shape[0]]},
         "image1": {"size": [img1.shape[1], img1.shape[0]]},
         "points0": m.pts0.round(2).tolist(),

@@ -143,7 +143,8 @@ def match_store_upright(args: argparse.Namespace) -> int:
         f"{out}: {res['new']} pair(s) matched"
         + (f" ({rate:.2f} pairs/s)" if rate else "")
         + f"; rotation from the estimate {res['estimate']}, from quarter turns "
-        f"{res['quarter-turns']}; {res['skipped']} already there"
+        f"{res['quarter-turns']}, a weak estimate's turn checked and left out "
+        f"{res['checked-unturned']}; {res['skipped']} already there"
     )
     return report_failures(
         res["failed"], res["new"] + res["skipped"] + res["failed_now"], "pair(s)", out

@@ -284,7 +284,7 @@ def run_matcher(
         score_s += time.perf_counter() - t1
         match_s += t1 - t0
         rec |= {"set": t.set, "kind": t.kind, "pair": t.pair, "group": t.group}
-        for k in ("rotation_deg", "path"):
+        for k in ("rotation_deg", "path", "estimate_deg", "confidence", "checked_inliers"):
             if k in m.info:
                 rec[k] = m.info[k]
         recs.append(rec)

@@ -15,9 +15,13 @@ foreshortening of a 3-D scene); the confidence is the vote margin against the be
 rotation found in the remaining matches. Not confident at 480 px, it tries again at 960 px.
 
 ``UprightFrontEnd(matcher)`` turns image B upright by the estimate on an enlarged canvas (nothing
-cropped), runs the upright matcher, and maps its keypoints back to B's pixels. When the estimate is
-not confident it tries the 4 quarter turns and keeps the one whose matches have most inliers under a
-quick verification. ``QuarterTurns(matcher)`` always does that (the brute-force reference).
+cropped), runs the upright matcher, and maps its keypoints back to B's pixels. Never worse than the
+matcher alone: a turn within ``keep_deg`` of a quarter turn is done as that quarter turn (B is left
+as shot for small angles: resampling and borders cost matches, and the matcher tolerates the
+residual), and a weak estimate that asks for a turn is checked against no turn with the matcher
+itself. When the estimate is not confident it tries the 4 quarter turns and keeps the one whose
+matches have most inliers under a quick verification. ``QuarterTurns(matcher)`` always does that
+(the brute-force reference).
 
 Angles are in degrees, counter-clockwise on screen (the convention of
 ``rord.geometry.homography.rotation_homography``): ``angle`` means image 1 shows image 0's content
@@ -48,6 +52,7 @@ from rord.matching import verify
 from rord.pipelines.matchers.lighterglue import LighterGlueMatcher
 from rord.pipelines.matchers.specs import LIGHTGLUE_NAMES, load_pair_matcher
 from rord.pipelines.rotation.estimate import ESTIMATE_CONF, RotationEstimator, wrap_deg
+from rord.pipelines.rotation.sync import SYNC_CONF, turn_for
 from rord.presets import extraction_conf, is_preset, names
 from rord.types import Matches
 
@@ -101,7 +106,13 @@ def trim_black(image: np.ndarray, H: np.ndarray) -> tuple[np.ndarray, np.ndarray
 
 # -- the front-end -----------------------------------------------------------------------------
 FRONTEND_CONF: dict[str, Any] = {
-    "snap_deg": 5.0,  # estimates within this of a quarter turn use the (lossless) quarter turn
+    # never worse than the matcher alone: a turn whose nearest quarter turn leaves at most this
+    # is done as that quarter turn (0 for small angles: B stays as shot; quarter turns are
+    # lossless), the residual left to the matcher (sync.turn_for 'auto', as for collections)
+    "keep_deg": SYNC_CONF["keep_deg"],
+    # an estimate below this confidence that asks for a turn is checked against no turn with the
+    # matcher itself: the one with more quick-verification inliers wins (no turn on a tie)
+    "check_confidence": 0.8,
     "border": 2.0,  # matches mapped within this of image B's edge (or outside) are dropped
     "trim_black": True,  # drop all-black margins of the turned canvas (see trim_black)
     # the quick verification that ranks the quarter turns (inliers of a fundamental matrix)
@@ -134,8 +145,9 @@ class UprightFrontEnd:
 
     ``match(img0, img1)`` returns the upright matcher's correspondences with ``pts1`` in image 1's
     own pixels and ``info`` = {"rotation_deg": the rotation of image 1 w.r.t. image 0 that was undone (image 1 was
-    turned by its negative), "estimate_deg", "confidence", "path": "estimate" | "quarter-turns",
-    "quarter_turn_inliers" (quarter-turns path: rotation → quick-verification inliers), ...}.
+    turned by its negative), "estimate_deg", "confidence", "path": "estimate" | "checked-unturned" (a weak estimate's turn lost to no turn)
+    | "quarter-turns", "checked_inliers" (a weak estimate: quick-verification inliers turned and
+    unturned), "quarter_turn_inliers" (quarter-turns path: rotation → inliers), ...}.
     """
 
     def __init__(
@@ -226,14 +238,18 @@ class UprightFrontEnd:
                 "estimate_inliers": est["inliers"],
             }
         t1 = time.perf_counter()
+        tried = None
         if confident:
-            turn = -angle
-            q = round(turn / 90.0) * 90.0
-            if abs(turn - q) <= c["snap_deg"]:
-                turn = q
+            turn = turn_for(-angle, "auto", c["keep_deg"])
             res = self._run(img0, img1, turn, cache)
             path = "estimate"
-            tried = None
+            if turn != 0.0 and conf < c["check_confidence"]:
+                plain = self._run(img0, img1, 0.0, cache)
+                q = c["verify_threshold"], c["verify_iters"]
+                n_turn, n_plain = _quick_inliers(res.m, *q), _quick_inliers(plain.m, *q)
+                info["checked_inliers"] = {"turned": n_turn, "unturned": n_plain}
+                if n_plain >= n_turn:
+                    res, path = plain, "checked-unturned"
         else:
             tried = {}
             best = None

@@ -43,7 +43,7 @@ SYNC_CONF: dict[str, Any] = {
     "offset_tol_deg": 20.0,  # the offset puts the most images within this of 0
     "keep_deg": 25.0,  # never worse: |angle| ≤ this is left unturned (turn_for)
 }
-TURN_MODES = ("quarter", "continuous")
+TURN_MODES = ("quarter", "continuous", "auto")
 
 
 # -- synchronisation ---------------------------------------------------------
@@ -336,8 +336,10 @@ def turn_for(
 ) -> float:
     """The turn to apply to an image oriented by ``angle`` (degrees, counter-clockwise), never
     worse than leaving it: 'quarter' the nearest multiple of 90 (lossless), 'continuous' the
-    angle itself; an angle within ``keep_deg`` of 0 (what upright matchers tolerate) or no angle
-    at all gives 0."""
+    angle itself, 'auto' the nearest quarter turn when it leaves at most ``keep_deg`` (what the
+    matcher tolerates), else the angle itself — lossless where that is enough, upright where it
+    is not. An angle within ``keep_deg`` of 0 (what upright matchers tolerate) or no angle at
+    all gives 0."""
     if mode not in TURN_MODES:
         raise RordError(f"unknown turn mode '{mode}' (known: {', '.join(TURN_MODES)})")
     if angle is None or not math.isfinite(angle):
@@ -347,4 +349,7 @@ def turn_for(
         return 0.0
     if mode == "continuous":
         return a
-    return float(wrap_deg(90.0 * round(a / 90.0)))
+    q = float(wrap_deg(90.0 * round(a / 90.0)))
+    if mode == "auto" and abs(wrap_deg(a - q)) > keep_deg:
+        return a
+    return q

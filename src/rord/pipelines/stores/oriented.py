@@ -39,7 +39,7 @@ from rord.types import Features
 TURN_ATTR = "turn_deg"
 ANGLE_ATTR = "orientation_deg"
 KEEP_DEG = default_conf["keep_deg"]
-MODES = (*TURN_MODES, "auto")
+MODES = TURN_MODES
 
 
 def image_turns(
@@ -53,9 +53,7 @@ def image_turns(
     names an image not among them is an error (one line), images it does not name stay unturned
     with a nan angle (as images that could not be oriented).
 
-    ``mode``: 'quarter' (nearest quarter turn, lossless), 'continuous' (the angle itself), or
-    'auto': the nearest quarter turn when it leaves at most ``keep_deg`` (what the matcher
-    tolerates), else the angle itself — lossless where that is enough, upright where it is not."""
+    ``mode``, ``keep_deg``: the rule of ``rord.pipelines.rotation.sync.turn_for``."""
     if mode not in MODES:
         raise RordError(f"unknown turn mode '{mode}' (known: {', '.join(MODES)})")
     known = set(names)
@@ -66,10 +64,7 @@ def image_turns(
     out = {}
     for n in names:
         a = float(angles.get(n, math.nan))
-        t = turn_for(a, "quarter" if mode == "auto" else mode, keep_deg)
-        if mode == "auto" and math.isfinite(a) and abs(wrap_deg(a - t)) > keep_deg:
-            t = float(wrap_deg(a))
-        out[n] = (t, a)
+        out[n] = (turn_for(a, mode, keep_deg), a)
     return out
 
 

@@ -13,8 +13,8 @@ group therefore holds the matched points themselves, as hloc's dense matchers wr
     matching_scores   M   float32  1 − the matcher's distance, clipped to [0, 1]
     model             3×3 float64  the verification's model, when one was estimated
 attributes ``num_matches`` (before verification), ``num_inliers``, ``geometry``, ``rotation_deg``
-(image 1's rotation w.r.t. image 0, counter-clockwise, that was undone), ``path`` ("estimate" or
-"quarter-turns"), ``estimate_deg`` and ``confidence`` (NaN for the brute-force reference) and
+(image 1's rotation w.r.t. image 0, counter-clockwise, that was undone), ``path`` ("estimate",
+"checked-unturned" or "quarter-turns"), ``estimate_deg`` and ``confidence`` (NaN for the brute-force reference) and
 ``upright_matcher``. With verification only the inliers are kept, as in rord's other match stores.
 The file's kind is ``upright-matches``. Parts, resume after a kill and the final merge are the
 feature/match stores' (``rord.io.h5store``).
@@ -159,7 +159,7 @@ def match_upright_to_store(
     if geometry not in ("homography", "fundamental", "none"):
         raise RordError(f"unknown geometry '{geometry}' (homography, fundamental or none)")
     meta = upright_meta(frontend, geometry, threshold)
-    stats = {"estimate": 0, "quarter-turns": 0}
+    stats = {"estimate": 0, "checked-unturned": 0, "quarter-turns": 0}
     with store_lock(out):
         plan = plan_upright_pairs(pairs, root)
         done, failed_before = scan(out, meta)
