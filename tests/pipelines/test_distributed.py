@@ -112,6 +112,38 @@ def test_dask_gives_the_single_process_stores(client, tmp_path):
     assert again["new"] == 0 and again["skipped"] == 6
 
 
+def test_dask_extracts_upright_by_an_orientation_as_one_process_does(client, tmp_path):
+    """Each image turned by its orientation on the workers: the same store as one process
+    (keypoints in the original pixels, each image's turn), and a resume with other turns refuses."""
+    from rord.pipelines.stores.oriented import image_turns, orientation_meta, read_turn
+
+    root, names = list_images(image_folder(tmp_path / "images", 4))
+    names = names[:4]
+    angles = {names[0]: 90.0, names[1]: -170.0, names[2]: 40.0}  # names[3]: not oriented
+    turns = image_turns(angles, names, "auto")
+    assert [turns[n][0] for n in names[:3]] == [90.0, 180.0, 40.0]
+    meta_o = orientation_meta(turns, "auto", 25.0)
+    ex = load_model("sift", conf={"device": "cpu", "max_keypoints": 512})
+    meta = extractor_meta(ex, "sift", None, False) | {"orientation": meta_o}
+    extract_to_store(ex, root, names, tmp_path / "f1.h5", meta, show_progress=False, turns=turns)
+    res = extract_distributed(
+        root, names, tmp_path / "f2.h5", SPEC, client=client, shard=2, turns=turns,
+        orientation=meta_o,
+    )  # fmt: skip
+    assert res["new"] == 4 and res["shards"] == 2
+    same_datasets(tmp_path / "f1.h5", tmp_path / "f2.h5")
+    import h5py
+
+    with h5py.File(tmp_path / "f2.h5", "r") as f:
+        assert read_turn(f[names[0]]) == (90.0, 90.0) and read_turn(f[names[3]])[0] == 0.0
+    other = image_turns({names[0]: 180.0}, names, "auto")
+    with pytest.raises(RordError, match="turns_sha256"):
+        extract_distributed(
+            root, names, tmp_path / "f2.h5", SPEC, client=client, turns=other,
+            orientation=orientation_meta(other, "auto", 25.0),
+        )  # fmt: skip
+
+
 def test_killed_worker_shard_is_redone(client, tmp_path):
     root, names = list_images(image_folder(tmp_path / "images", 8))
     names = names[:8]

@@ -220,6 +220,37 @@ def test_reconstruct_turned_copies_registers_and_orients(tmp_path):
         reconstruct(folder, out, conf | {"turn": "continuous"}, progress=False)
 
 
+@pytest.mark.slow
+@needs_pycolmap
+@pytest.mark.skipif(
+    importlib.util.find_spec("distributed") is None, reason="Dask is in rord's 'scale' extra"
+)
+def test_reconstruct_extracts_on_dask_workers_as_in_one_process(tmp_path, capsys):
+    """--workers: the extract stage on a local Dask cluster gives the one-process store (turned
+    upright by the orientation file); how the work is spread is not a setting, so a rerun in one
+    process resumes; a bad worker count is one line before anything is written."""
+    from tests.pipelines.test_distributed import same_datasets
+
+    folder = turned_copies(tmp_path / "img")
+    ori = tmp_path / "orientation.txt"
+    ori.write_text("".join(f"{p.name} {-a} 1\n" for p, a in zip(FRAMES, TURNS)))
+    base = ["reconstruct", str(folder), "--matcher", "sift", "--orientation", str(ori), "--quiet"]
+    assert main([*base, "--out", str(tmp_path / "one")]) == 0
+    assert main([*base, "--out", str(tmp_path / "dask"), "--workers", "2"]) == 0
+    capsys.readouterr()
+    same_datasets(tmp_path / "one" / "features.h5", tmp_path / "dask" / "features.h5")
+    one = json.loads((tmp_path / "one" / "summary.json").read_text())
+    dask = json.loads((tmp_path / "dask" / "summary.json").read_text())
+    assert dask["registered"] == one["registered"] >= 3
+    assert main([*base, "--out", str(tmp_path / "dask")]) == 0  # resumes: every stage done
+    again = json.loads((tmp_path / "dask" / "summary.json").read_text())
+    assert again["registered"] == one["registered"] and again["timings"]["total_this_run"] < 10.0
+    assert main([*base, "--out", str(tmp_path / "bad"), "--workers", "0"]) == 2
+    err = capsys.readouterr().err
+    assert "--workers must be at least 1" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "bad" / "reconstruct.json").exists()
+
+
 @needs_pycolmap
 def test_reconstruct_cli_names_an_unreadable_file_and_goes_on(tmp_path, capsys):
     folder = tmp_path / "img"

@@ -97,20 +97,19 @@ def extract_store(args: argparse.Namespace) -> int:
     out = check_h5(args.out, "--out")
     root, names = list_images(args.images, args.inputs)
     turns = read_turns(args.orientation, names, args.turn, KEEP_DEG) if args.orientation else None
-    if turns and (args.scheduler is not None or args.workers is not None):
-        raise RordError("--orientation works in one process; leave out --scheduler/--workers")
+    orientation = orientation_meta(turns, args.turn, KEEP_DEG) if turns else None
     t0 = time.perf_counter()
     if args.scheduler is not None or args.workers is not None:
         res = extract_distributed(
             root, names, out, extractor_spec(args), args.fp16, args.scheduler, args.workers,
-            retry_failed=args.retry_failed,
+            retry_failed=args.retry_failed, turns=turns, orientation=orientation,
         )  # fmt: skip
     else:
         set_threads()
         ex = get_extractor(args)
         meta = extractor_meta(ex, args.model, args.weights, args.fp16)
         if turns:
-            meta["orientation"] = orientation_meta(turns, args.turn, KEEP_DEG)
+            meta["orientation"] = orientation
         res = extract_to_store(
             ex, root, names, out, meta, retry_failed=args.retry_failed, turns=turns
         )

@@ -31,6 +31,8 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
         "pairs": args.pairs or args.pairs_mode,
         "window": args.window,
         "camera": args.camera,
+        "scheduler": args.scheduler,
+        "workers": args.workers,
     }
     set_threads()
     reconstruct(args.images, args.out, conf, progress=not args.quiet)
@@ -89,5 +91,16 @@ def register_cli(sub: argparse._SubParsersAction) -> None:
         "--max-keypoints", type=int, default=None, help="extraction: keypoint cap per image"
     )
     r.add_argument("--device", default=None, help="cpu | cuda")
+    r.add_argument(
+        "--scheduler",
+        default=None,
+        help="the extract stage on Dask: a scheduler address (tcp://host:8786) or 'local'",
+    )
+    r.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="the extract stage on a local Dask cluster of N workers (the scale extra)",
+    )
     r.add_argument("--quiet", action="store_true", help="no progress lines")
     set_command(r, cmd_reconstruct)

@@ -7,7 +7,8 @@ Stages, each writing its output atomically into ``out`` and recorded in ``out/re
 1. ``orient``  → ``orientation.txt`` (``rord.pipelines.rotation.orient``; skipped with
    ``orient=False``, the plain upright pipeline);
 2. ``extract`` → ``features.h5``, each image turned upright by its orientation, keypoints in the
-   original pixels (``rord.pipelines.stores.oriented``; resumes by parts);
+   original pixels (``rord.pipelines.stores.oriented``; resumes by parts; on Dask workers with
+   ``scheduler`` / ``workers``);
 3. ``pairs``   → ``pairs.txt``: exhaustive up to ``exhaustive_max`` images, else sequential;
 4. ``match``   → ``matches.h5``: LightGlue / LighterGlue on the store, or rord's own store matcher
    at the rotation the orientation implies (``rord.pipelines.stores.glue``);
@@ -39,6 +40,7 @@ from rord.pipelines import colmap
 from rord.pipelines.pairs import exhaustive, sequential
 from rord.pipelines.rotation.orient import default_conf as ORIENT_CONF
 from rord.pipelines.rotation.orient import orient_collection
+from rord.pipelines.stores.distributed import check_scheduler, extract_distributed
 from rord.pipelines.stores.extract import extract_to_store, extractor_meta
 from rord.pipelines.stores.glue import GLUE_FEATURES, glue_missing, match_store
 from rord.pipelines.stores.oriented import MODES, orientation_meta, read_turns
@@ -73,7 +75,12 @@ default_conf: dict[str, Any] = {
     "single_camera": "auto",  # 'auto': one camera per image size (COLMAP's AUTO); True / False
     "min_matches": 15,
     "mapper": None,  # pycolmap.IncrementalPipelineOptions fields
+    # the extract stage on Dask workers (rord.pipelines.stores.distributed): a scheduler address
+    # or 'local', and/or a local cluster's worker count; how the work is spread is not a setting
+    "scheduler": None,
+    "workers": None,
 }
+NOT_SETTINGS = ("scheduler", "workers")
 
 
 def default_matcher() -> str:
@@ -95,6 +102,8 @@ def pipeline(name: str) -> dict[str, Any]:
 def settings(conf: dict, names: list[str], images_root: Path) -> dict:
     """What decides the result: the options (the matcher resolved) and the image set."""
     s = json.loads(json.dumps(conf, default=str))
+    for k in NOT_SETTINGS:
+        s.pop(k, None)
     s["matcher"] = pipeline(conf["matcher"])["name"]
     for k in ("orientation", "camera", "pairs"):  # files: by content
         v = conf[k]
@@ -165,6 +174,9 @@ def reconstruct(
     if c["turn"] not in MODES:
         raise RordError(f"unknown turn '{c['turn']}' ({', '.join(MODES)})")
     pipe = pipeline(c["matcher"])
+    dask = c["scheduler"] is not None or c["workers"] is not None
+    if dask:
+        check_scheduler(c["scheduler"], c["workers"])
     root, names = list_images(images)
     given = (
         read_turns(c["orientation"], names, c["turn"], c["keep_deg"]) if c["orientation"] else None
@@ -205,14 +217,29 @@ def reconstruct(
     if not state.done("extract", features):
         t0 = time.perf_counter()
         model = pipe["extractor"]
-        ex_conf = extraction_conf(model, c["device"], c["max_keypoints"], c["max_edge"])
-        ex = load_model(model, None, ex_conf)
-        meta = extractor_meta(ex, model, None, False)
-        if turns:
-            meta["orientation"] = orientation_meta(turns, c["turn"], c["keep_deg"])
-        res = extract_to_store(
-            ex, root, names, features, meta, show_progress=progress, turns=turns or None
-        )
+        ori = orientation_meta(turns, c["turn"], c["keep_deg"]) if turns else None
+        if dask:
+            spec = {
+                "model": model,
+                "weights": None,
+                "device": c["device"],
+                "max_keypoints": c["max_keypoints"],
+                "multiscale": None,
+                "max_edge": c["max_edge"],
+            }
+            res = extract_distributed(
+                root, names, features, spec, False, c["scheduler"], c["workers"],
+                turns=turns or None, orientation=ori,
+            )  # fmt: skip
+        else:
+            ex_conf = extraction_conf(model, c["device"], c["max_keypoints"], c["max_edge"])
+            ex = load_model(model, None, ex_conf)
+            meta = extractor_meta(ex, model, None, False)
+            if turns:
+                meta["orientation"] = ori
+            res = extract_to_store(
+                ex, root, names, features, meta, show_progress=progress, turns=turns or None
+            )
         state.finish(
             "extract",
             {

@@ -149,10 +149,19 @@ def extract_task(task: dict) -> dict:
     torch.set_num_threads(_worker_threads())
     ex = _extractor(task["spec"])
     meta = meta_task(task["spec"], task["meta"]["fp16"])
-    if json.dumps(meta, sort_keys=True) != json.dumps(task["meta"], sort_keys=True):
+    given = {k: v for k, v in task["meta"].items() if k != "orientation"}
+    if json.dumps(meta, sort_keys=True) != json.dumps(given, sort_keys=True):
         raise RordError("a worker builds a different extractor than the first one (device?)")
+    turns = {n: tuple(t) for n, t in task.get("turns", {}).items()}
     n, failed = extract_names(
-        ex, Path(task["root"]), task["names"], out, task["meta"], num_workers=0, part=task["part"]
+        ex,
+        Path(task["root"]),
+        task["names"],
+        out,
+        task["meta"],
+        num_workers=0,
+        part=task["part"],
+        turns=turns or None,
     )
     return {"part": task["part"], "n": n, "failed": failed, "seconds": time.perf_counter() - t0}
 
@@ -218,11 +227,15 @@ def extract_distributed(
     shard: int | None = None,
     on_done: Callable[[dict, Any], None] | None = None,
     retry_failed: bool = False,
+    turns: dict[str, tuple[float, float]] | None = None,
+    orientation: dict | None = None,
 ) -> dict:
     """Extraction sharded over Dask workers into ``out`` (resumes like the single-process path).
 
     ``spec`` holds the command-line model options (``rord.presets.SPEC_KEYS``); ``on_done(result,
-    client)`` is called as each shard finishes (progress, tests).
+    client)`` is called as each shard finishes (progress, tests). ``turns`` (name → (turn,
+    angle)) and ``orientation`` (its ``rord.pipelines.stores.oriented.orientation_meta``): each
+    image extracted upright, as ``extract_to_store`` does with them.
     """
     out = Path(out).absolute()
     if client is None:
@@ -231,6 +244,8 @@ def extract_distributed(
         if client is None:
             client = stack.enter_context(get_client(scheduler, workers))
         meta = client.submit(meta_task, spec, fp16, pure=False).result()
+        if turns:
+            meta = meta | {"orientation": orientation}
         done, failed_before = scan(out, meta)
         wanted = set(names)
         old = {} if retry_failed else {n: r for n, r in failed_before.items() if n in wanted}
@@ -249,6 +264,7 @@ def extract_distributed(
                     "part": part_name("features", chunk[0][0], items),
                     "meta": meta,
                     "spec": spec,
+                    "turns": {n: list(turns[n]) for n in items if turns and n in turns},
                 }
             )
         t0 = time.perf_counter()
