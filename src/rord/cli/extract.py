@@ -76,6 +76,20 @@ def npz_targets(inputs: list[str], out: Path) -> list[tuple[str, Path]]:
     return targets
 
 
+def store_summary(res: dict, out: Path, noun: str, verb: str, unit: str, wall: float) -> str:
+    """The one summary line of a store run (extract, match): new items and their rate, those
+    already there, those that failed in an earlier run, and the wall time."""
+    rate = res["new"] / res["seconds"] if res["seconds"] > 0 and res["new"] else 0.0
+    earlier = len(res["failed"]) - res["failed_now"]
+    return (
+        f"{out}: {res['new']} {noun} {verb}"
+        + (f" ({rate:.2f} {unit}/s)" if res["new"] else "")
+        + f", {res['skipped'] - earlier} already there, "
+        + (f"{earlier} failed earlier, " if earlier else "")
+        + f"{wall:.1f} s"
+    )
+
+
 def report_failures(failed: dict[str, str], total: int, what: str, store: Path) -> int:
     """The one-line summary of a batch run that completed with failures (exit 1), or 0."""
     if not failed:
@@ -118,16 +132,7 @@ def extract_store(args: argparse.Namespace) -> int:
 
 def print_extract_result(res: dict, out: Path, n_images: int, wall: float) -> int:
     """The summary line of a store extraction (also ``rord match-folder``'s); the exit status."""
-    rate = res["new"] / res["seconds"] if res["seconds"] > 0 and res["new"] else 0.0
-    earlier = len(res["failed"]) - res["failed_now"]
-    print(
-        f"{out}: {res['new']} image(s) extracted"
-        + (f" ({rate:.2f} img/s)" if res["new"] else "")
-        + ", "
-        f"{res['skipped'] - earlier} already there, "
-        + (f"{earlier} failed earlier, " if earlier else "")
-        + f"{wall:.1f} s"
-    )
+    print(store_summary(res, out, "image(s)", "extracted", "img", wall))
     failures = {n: f"{n}: {r}" if not r.startswith(n) else r for n, r in res["failed"].items()}
     return report_failures(failures, n_images, "image(s)", out)
 

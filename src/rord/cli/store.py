@@ -15,7 +15,7 @@ from rord.cli.common import (
     refuse,
     set_command,
 )
-from rord.cli.extract import check_h5, report_failures
+from rord.cli.extract import check_h5, report_failures, store_summary
 from rord.cli.match import add_upright_args, add_verify_args, upright_frontend
 from rord.errors import RordError
 from rord.io.h5store import FeatureStore
@@ -106,16 +106,7 @@ def _oriented(features: Path) -> bool:
 
 def print_match_result(res: dict, out: Path, seconds: float) -> int:
     """The summary line of a match-store run (also ``rord match-folder``'s); the exit status."""
-    rate = res["new"] / res["seconds"] if res["seconds"] > 0 and res["new"] else 0.0
-    earlier = len(res["failed"]) - res["failed_now"]
-    print(
-        f"{out}: {res['new']} pair(s) matched"
-        + (f" ({rate:.1f} pairs/s)" if res["new"] else "")
-        + ", "
-        f"{res['skipped'] - earlier} already there, "
-        + (f"{earlier} failed earlier, " if earlier else "")
-        + f"{seconds:.1f} s"
-    )
+    print(store_summary(res, out, "pair(s)", "matched", "pairs", seconds))
     return report_failures(
         res["failed"], res["new"] + res["skipped"] + res["failed_now"], "pair(s)", out
     )
