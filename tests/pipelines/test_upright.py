@@ -162,7 +162,8 @@ def test_mapping_back_is_exact_pixel_for_pixel(photo):
 
 def test_fallback_to_quarter_turns_when_the_estimate_is_forced_to_fail(photo):
     img1, H = turned_pair(photo, 180.0)
-    fe = UprightFrontEnd(UprightSIFT(), conf={"estimate": {"min_confidence": 1.01}})
+    never = {"min_confidence": 1.01}
+    fe = UprightFrontEnd(UprightSIFT(), conf={"estimate": never, "accept_inliers": None})
     m = fe.match(photo, img1)
     assert m.info["path"] == "quarter-turns"
     assert m.info["rotation_deg"] == pytest.approx(180.0)
@@ -170,6 +171,14 @@ def test_fallback_to_quarter_turns_when_the_estimate_is_forced_to_fail(photo):
     assert set(tried) == {0, 90, 180, 270}
     assert tried[180] > 5 * max(tried[0], tried[90], tried[270])
     assert correct_fraction(m, H) > 0.7
+    # by default the search stops at the clear winner: 270 is not tried
+    m = UprightFrontEnd(UprightSIFT(), conf={"estimate": never}).match(photo, img1)
+    assert list(m.info["quarter_turn_inliers"]) == [0, 90, 180]
+    assert m.info["rotation_deg"] == pytest.approx(180.0) and correct_fraction(m, H) > 0.7
+    # an upright pair costs one matcher run
+    up, H0 = turned_pair(photo, 0.0)
+    m = UprightFrontEnd(UprightSIFT(), conf={"estimate": never}).match(photo, up)
+    assert list(m.info["quarter_turn_inliers"]) == [0] and correct_fraction(m, H0) > 0.7
 
 
 def test_user_matcher_becomes_rotation_robust(photo):

@@ -19,9 +19,9 @@ cropped), runs the upright matcher, and maps its keypoints back to B's pixels. N
 matcher alone: a turn within ``keep_deg`` of a quarter turn is done as that quarter turn (B is left
 as shot for small angles: resampling and borders cost matches, and the matcher tolerates the
 residual), and a weak estimate that asks for a turn is checked against no turn with the matcher
-itself. When the estimate is not confident it tries the 4 quarter turns and keeps the one whose
-matches have most inliers under a quick verification. ``QuarterTurns(matcher)`` always does that
-(the brute-force reference).
+itself. When the estimate is not confident it tries the quarter turns, B as shot first, and keeps
+the one whose matches have most inliers under a quick verification, stopping early at a clear
+winner. ``QuarterTurns(matcher)`` always tries all 4 (the brute-force reference).
 
 Angles are in degrees, counter-clockwise on screen (the convention of
 ``rord.geometry.homography.rotation_homography``): ``angle`` means image 1 shows image 0's content
@@ -115,6 +115,11 @@ FRONTEND_CONF: dict[str, Any] = {
     "check_confidence": 0.8,
     "border": 2.0,  # matches mapped within this of image B's edge (or outside) are dropped
     "trim_black": True,  # drop all-black margins of the turned canvas (see trim_black)
+    # the quarter-turn search (estimate not confident) tries B as shot first and stops at the first
+    # turn whose quick verification keeps at least this many inliers and this share of its
+    # matches (an upright pair then costs one matcher run, not four); None: always all 4
+    "accept_inliers": 100,
+    "accept_ratio": 0.5,
     # the quick verification that ranks the quarter turns (inliers of a fundamental matrix)
     "verify_threshold": 2.0,
     "verify_iters": 2000,
@@ -253,12 +258,15 @@ class UprightFrontEnd:
         else:
             tried = {}
             best = None
+            accept = None if self.always_quarter_turns else c["accept_inliers"]
             for k in range(4):
                 r = self._run(img0, img1, -90.0 * k, cache)
                 n = _quick_inliers(r.m, c["verify_threshold"], c["verify_iters"])
                 tried[90 * k] = n
                 if best is None or n > best[0]:
                     best = (n, r)
+                if accept is not None and n >= accept and n >= c["accept_ratio"] * len(r.m):
+                    break
             res = best[1]
             path = "quarter-turns"
         t2 = time.perf_counter()
