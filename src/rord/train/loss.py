@@ -9,6 +9,7 @@ full pairwise position tensors are what made a naïve version slow.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -62,12 +63,22 @@ def correspondences(
     return src, dst
 
 
+@functools.cache
+def _search_dtype() -> torch.dtype:
+    """bf16 for the no-grad hardest-negative search where the CPU has native bf16 kernels; fp32
+    elsewhere (emulated bf16 made this search ~5 s of a 6 s step on an AVX2-only CPU)."""
+    from rord.extractors.dense import cpu_has_fast_bf16
+
+    return torch.bfloat16 if cpu_has_fast_bf16() else torch.float32
+
+
 def _hardest_negative(
     d: torch.Tensor, others: torch.Tensor, pos_cells: torch.Tensor, w: int, radius: int
 ) -> torch.Tensor:
     """Index of the most similar descriptor in ``others`` (M×C) outside the safe radius."""
     with torch.no_grad():
-        sim = d.to(torch.bfloat16) @ others.to(torch.bfloat16).t()
+        dt = _search_dtype()
+        sim = d.to(dt) @ others.to(dt).t()
         m = others.shape[0]
         ci = torch.div(torch.arange(m, device=d.device), w, rounding_mode="floor")
         cj = torch.arange(m, device=d.device) % w
@@ -106,7 +117,8 @@ def _hardest_negative_at(
     """Like ``_hardest_negative`` for float positions ``pos`` (N×2 cells): the most similar cell
     of ``others`` (M×C, the map's cells in row order) farther than ``radius`` cells (Chebyshev)."""
     with torch.no_grad():
-        sim = d.to(torch.bfloat16) @ others.to(torch.bfloat16).t()
+        dt = _search_dtype()
+        sim = d.to(dt) @ others.to(dt).t()
         m = others.shape[0]
         ci = torch.div(torch.arange(m, device=d.device), w, rounding_mode="floor")
         cj = torch.arange(m, device=d.device) % w

@@ -100,6 +100,7 @@ class Pair:
     a: np.ndarray  # S×S uint8
     b: np.ndarray  # S×S uint8
     H: np.ndarray  # 3×3, pixel of a → pixel of b
+    rot90: int = 0  # quarter turns the pair was turned by as a whole (a = np.rot90(upright a, k))
 
 
 def photometric(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -146,7 +147,10 @@ def rotate_pair90(pair: Pair, k: int) -> Pair:
         R = np.array([[0, 1, 0], [-1, 0, s - 1], [0, 0, 1.0]]) @ R
     H = R @ pair.H @ np.linalg.inv(R)
     return Pair(
-        np.ascontiguousarray(np.rot90(pair.a, k)), np.ascontiguousarray(np.rot90(pair.b, k)), H
+        np.ascontiguousarray(np.rot90(pair.a, k)),
+        np.ascontiguousarray(np.rot90(pair.b, k)),
+        H,
+        (pair.rot90 + k) % 4,
     )
 
 

@@ -35,6 +35,7 @@ from rord.nets.weights import load_model_file, save_model
 from rord.presets import bundled_file, is_preset
 from rord.presets import kind as preset_kind
 from rord.presets import names as preset_names
+from rord.train.distill import DISTILL_CONF, Teacher, check_distill_conf, distill_loss
 from rord.train.loss import d2_loss, sample_map
 from rord.train.megadepth import MegaDepthPairs, pair_target
 from rord.train.pairs import MODES, batch_pairs, list_images, load_gray_images, make_pair
@@ -92,6 +93,8 @@ TRAIN_CONF = {
     "bf16": True,
     "plot_every": 0,
 }
+# --distill: a teacher's relational KL on the vanilla head (rord.train.distill)
+TRAIN_CONF |= DISTILL_CONF
 
 
 def lr_at(step: int, conf: dict) -> float:
@@ -340,6 +343,9 @@ def check_conf(conf: dict) -> None:
         raise bad("copy_head_from", "cannot be used with --train-head both")
     if conf["megadepth"] and conf["train_head"] == "both":
         raise bad("megadepth", "not with --train-head both (use one head per run)")
+    if conf["distill"] and "vanilla" not in trained_heads(conf):
+        raise bad("distill", "distils into the vanilla head: use --train-head vanilla or both")
+    check_distill_conf(conf)
 
 
 def train(user_conf: dict, progress: bool = True, stop_at: int | None = None) -> Path | None:
@@ -406,6 +412,7 @@ def _train(
     val_images = images[::n] if n else []
     train_images = [im for i, im in enumerate(images) if not n or i % n] or images
 
+    teacher = Teacher(conf["distill"]) if conf["distill"] else None
     torch.manual_seed(conf["seed"])
     net = build_net(conf | {"init": None, "copy_head_from": None} if resume else conf, src)
     params = trainable_parameters(net, conf)
@@ -495,8 +502,16 @@ def _train(
                 conf["max_corr"],
                 conf["point_weights"],
             )
-            losses.append(loss_h)
             stats_of[head] = stats_h | {"loss": float(loss_h.detach())}
+            if teacher is not None and head == "vanilla":
+                rng_t = np.random.default_rng([conf["seed"], step, 2])
+                kl = distill_loss(
+                    teacher, fa, fb, per_head[hi], net.stride, net.offset, rng_t, conf
+                )
+                if kl is not None:
+                    loss_h = loss_h + conf["distill_weight"] * kl
+                    stats_of[head]["distill"] = float(kl.detach())
+            losses.append(loss_h)
             k0 = k1
         loss = torch.stack(losses).mean()
         opt.zero_grad(set_to_none=True)
@@ -517,6 +532,8 @@ def _train(
             sfx = f"_{h}" if len(heads) > 1 else ""
             if len(heads) > 1:
                 rec[f"loss{sfx}"], rec[f"acc{sfx}"] = st["loss"], st["acc"]
+            if "distill" in st:
+                rec["distill"] = st["distill"]
             if "acc_points" in st:  # the SfM pairs on their own
                 rec[f"loss_sfm{sfx}"], rec[f"acc_sfm{sfx}"] = st["loss_points"], st["acc_points"]
         if conf["val_every"] and step % conf["val_every"] == 0:
