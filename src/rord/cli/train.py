@@ -231,7 +231,8 @@ def register_cli(sub: argparse._SubParsersAction) -> None:
     t.add_argument(
         "--fp32",
         action="store_true",
-        help="train in fp32 (CPUs without native bf16: emulated bf16 is much slower) "
+        help="train in fp32, the hardest-negative search too (CPUs without native bf16: "
+        "emulated bf16 is much slower) "
         "(default: bf16 autocast)",
     )
     for name, typ, what in [

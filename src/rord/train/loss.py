@@ -9,7 +9,6 @@ full pairwise position tensors are what made a naïve version slow.
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -63,21 +62,16 @@ def correspondences(
     return src, dst
 
 
-@functools.cache
-def _search_dtype() -> torch.dtype:
-    """bf16 for the no-grad hardest-negative search where the CPU has native bf16 kernels; fp32
-    elsewhere (emulated bf16 made this search ~5 s of a 6 s step on an AVX2-only CPU)."""
-    from rord.extractors.dense import cpu_has_fast_bf16
-
-    return torch.bfloat16 if cpu_has_fast_bf16() else torch.float32
-
-
 def _hardest_negative(
-    d: torch.Tensor, others: torch.Tensor, pos_cells: torch.Tensor, w: int, radius: int
+    d: torch.Tensor,
+    others: torch.Tensor,
+    pos_cells: torch.Tensor,
+    w: int,
+    radius: int,
+    dt: torch.dtype = torch.bfloat16,
 ) -> torch.Tensor:
     """Index of the most similar descriptor in ``others`` (M×C) outside the safe radius."""
     with torch.no_grad():
-        dt = _search_dtype()
         sim = d.to(dt) @ others.to(dt).t()
         m = others.shape[0]
         ci = torch.div(torch.arange(m, device=d.device), w, rounding_mode="floor")
@@ -112,12 +106,16 @@ def sample_map(fmap: torch.Tensor, ij: torch.Tensor) -> torch.Tensor:
 
 
 def _hardest_negative_at(
-    d: torch.Tensor, others: torch.Tensor, pos: torch.Tensor, w: int, radius: float
+    d: torch.Tensor,
+    others: torch.Tensor,
+    pos: torch.Tensor,
+    w: int,
+    radius: float,
+    dt: torch.dtype = torch.bfloat16,
 ) -> torch.Tensor:
     """Like ``_hardest_negative`` for float positions ``pos`` (N×2 cells): the most similar cell
     of ``others`` (M×C, the map's cells in row order) farther than ``radius`` cells (Chebyshev)."""
     with torch.no_grad():
-        dt = _search_dtype()
         sim = d.to(dt) @ others.to(dt).t()
         m = others.shape[0]
         ci = torch.div(torch.arange(m, device=d.device), w, rounding_mode="floor")
@@ -138,6 +136,7 @@ def point_loss(
     safe_radius: int = 4,
     max_corr: int = 1024,
     weights: str = "uniform",
+    search_dtype: torch.dtype = torch.bfloat16,
 ) -> tuple[torch.Tensor, torch.Tensor] | None:
     """D2-Net's margin loss on sparse matches (C×h×w maps of one pair): the descriptors of A and B
     sampled at the matched points; the hardest negative is the closest cell of the other map
@@ -160,8 +159,8 @@ def point_loss(
     da = F.normalize(sample_map(fa.float(), pa), dim=1)
     db = F.normalize(sample_map(fb.float(), pb), dim=1)
     pos = 2 - 2 * (da * db).sum(1)
-    nb = _hardest_negative_at(da, all_b, pb, wb, safe_radius)
-    na = _hardest_negative_at(db, all_a, pa, wa, safe_radius)
+    nb = _hardest_negative_at(da, all_b, pb, wb, safe_radius, search_dtype)
+    na = _hardest_negative_at(db, all_a, pa, wa, safe_radius, search_dtype)
     neg = torch.minimum(2 - 2 * (da * all_b[nb]).sum(1), 2 - 2 * (db * all_a[na]).sum(1))
     hinge = F.relu(margin + pos - neg)
     if weights == "scores":
@@ -185,12 +184,14 @@ def d2_loss(
     safe_radius: int = 4,
     max_corr: int = 1024,
     point_weights: str = "uniform",
+    search_dtype: torch.dtype = torch.bfloat16,
 ) -> tuple[torch.Tensor, dict]:
     """Mean over the batch of D2-Net's score-weighted margin loss. fa, fb: B×C×h×w.
 
     Each entry of ``Hs`` is a 3×3 homography a→b, for depth/pose pairs (pts_a, pts_b) (dense
     pixel matches, taken cell by cell), or ``PointMatches`` (sparse matches: ``point_loss``,
-    weighted by ``point_weights``).
+    weighted by ``point_weights``). ``search_dtype``: the no-grad hardest-negative search's
+    matmul (bf16; fp32 where bf16 is emulated: it was 5 s of a 6 s step on an AVX2-only CPU).
     """
     sa, sb = soft_detection_scores(fa), soft_detection_scores(fb)
     losses, accs, sparse = [], [], []
@@ -199,7 +200,17 @@ def d2_loss(
         hb, wb = fb.shape[2:]
         if isinstance(H, PointMatches):
             res = point_loss(
-                fa[k], fb[k], H, stride, offset, rng, margin, safe_radius, max_corr, point_weights
+                fa[k],
+                fb[k],
+                H,
+                stride,
+                offset,
+                rng,
+                margin,
+                safe_radius,
+                max_corr,
+                point_weights,
+                search_dtype,
             )
             if res is not None:
                 sparse.append(len(losses))
@@ -221,8 +232,8 @@ def d2_loss(
         all_b = F.normalize(fb[k].float().reshape(fb.shape[1], -1).t(), dim=1)
         da, db = all_a[src_t], all_b[dst_t]
         pos = 2 - 2 * (da * db).sum(1)
-        nb = _hardest_negative(da, all_b, dst_t, wb, safe_radius)
-        na = _hardest_negative(db, all_a, src_t, wa, safe_radius)
+        nb = _hardest_negative(da, all_b, dst_t, wb, safe_radius, search_dtype)
+        na = _hardest_negative(db, all_a, src_t, wa, safe_radius, search_dtype)
         neg_b = 2 - 2 * (da * all_b[nb]).sum(1)
         neg_a = 2 - 2 * (db * all_a[na]).sum(1)
         neg = torch.minimum(neg_a, neg_b)

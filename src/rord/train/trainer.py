@@ -501,6 +501,7 @@ def _train(
                 conf["safe_radius"],
                 conf["max_corr"],
                 conf["point_weights"],
+                torch.bfloat16 if conf["bf16"] else torch.float32,  # --fp32: the search too
             )
             stats_of[head] = stats_h | {"loss": float(loss_h.detach())}
             if teacher is not None and head == "vanilla":
