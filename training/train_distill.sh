@@ -10,7 +10,7 @@ set -euo pipefail
 POOL=${POOL:-../shared/data/train_pool}
 RUNS=${RUNS:-training/runs}
 THREADS=${THREADS:-1}
-STEPS=${STEPS:-1000}
+STEPS=${STEPS:-600}
 DATA=()
 for d in urban100 sunhays80 ngp_fox opensfm_lund opensfm_berlin alicevision_monstree \
     alicevision_buddha openmvg_sceaux openmvg_drone openmvg_360 hloc_sacre_coeur; do

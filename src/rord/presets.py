@@ -37,6 +37,7 @@ from rord.conf import merge_conf
 from rord.errors import RordError
 from rord.extractors.registry import (
     COMMON_OPTIONS,
+    NETWORKS,
     PEER_REQUIRES,
     SCHEMAS,
     build_extractor,
@@ -203,7 +204,14 @@ def load_presets(path: str | Path) -> dict[str, dict]:
         raise RordError(f"{path}: not a JSON preset table ({e})") from None
     if not isinstance(table, dict):
         raise RordError(f"{path}: a preset table is a JSON object {{name: preset}}")
-    return {n: check_preset(n, p) for n, p in table.items() if not n.startswith("_")}
+    out = {n: check_preset(n, p) for n, p in table.items() if not n.startswith("_")}
+    for p in out.values():  # a network given as a relative file: relative to the table's folder
+        ex = p["extractor"]
+        net = ex.get("network")
+        if ex["kind"] == "bundled" and isinstance(net, str) and net not in NETWORKS:
+            if not Path(net).is_absolute():
+                ex["network"] = str((path.parent / net).resolve())
+    return out
 
 
 ENV = "RORD_PRESETS"

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from rord.errors import RordError
+from rord.presets import load_presets
 from rord.train import distill
 from rord.train.distill import (
     Teacher,
@@ -19,7 +20,7 @@ from rord.train.distill import (
 )
 from rord.train.pairs import batch_pairs, list_images, load_gray_images
 from rord.train.trainer import _to_tensor, new_net, train
-from tests.conftest import image_folder
+from tests.conftest import REPO, image_folder
 from tests.train.test_train_runs import same_weights, tiny_conf, weights
 
 torch.set_num_threads(1)
@@ -150,3 +151,24 @@ def test_rot90_matrix_is_np_rot90s_pixel_map(k):
     for x, y in [(0, 0), (6, 1), (3, 5)]:
         u, v, _ = R @ [x, y, 1]
         assert turned[int(round(v)), int(round(u))] == img[y, x]
+
+
+def test_a_preset_tables_relative_network_file_is_relative_to_the_table(tmp_path):
+    (tmp_path / "tables").mkdir()
+    table = tmp_path / "tables" / "p.json"
+    ex = {"kind": "bundled", "heads": ["vanilla"]}
+    table.write_text(
+        json.dumps(
+            {
+                "mine": {"extractor": ex | {"network": "../w/net.safetensors"}},
+                "shipped": {"extractor": ex | {"network": "sfm"}},
+            }
+        )
+    )
+    got = load_presets(table)
+    assert got["mine"]["extractor"]["network"] == str(tmp_path / "w" / "net.safetensors")
+    assert got["shipped"]["extractor"]["network"] == "sfm"
+    bench = load_presets(REPO / "benchmarks" / "presets.json")["rord-ce-union-distill"]
+    assert bench["extractor"]["network"] == str(
+        REPO / "src" / "rord" / "weights" / "rord_distill.safetensors"
+    )
