@@ -205,12 +205,10 @@ def load_presets(path: str | Path) -> dict[str, dict]:
     if not isinstance(table, dict):
         raise RordError(f"{path}: a preset table is a JSON object {{name: preset}}")
     out = {n: check_preset(n, p) for n, p in table.items() if not n.startswith("_")}
-    for p in out.values():  # a network given as a relative file: relative to the table's folder
-        ex = p["extractor"]
+    for ex in (p["extractor"] for p in out.values()):  # a relative network file: to the table
         net = ex.get("network")
         if ex["kind"] == "bundled" and isinstance(net, str) and net not in NETWORKS:
-            if not Path(net).is_absolute():
-                ex["network"] = str((path.parent / net).resolve())
+            ex["network"] = str((path.parent / net).resolve())  # (an absolute path stays)
     return out
 
 
