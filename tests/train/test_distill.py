@@ -110,12 +110,12 @@ def test_relational_kl_is_zero_at_the_teacher_and_its_gradient_leads_there():
     sb = torch.randn(64, 32, generator=g).requires_grad_(True)
     opt = torch.optim.Adam([sa, sb], lr=0.05)
     norm = torch.nn.functional.normalize
-    first = float(relational_kl(norm(sa, dim=1), norm(sb, dim=1), t, 0.1))
+    first = relational_kl(norm(sa, dim=1), norm(sb, dim=1), t, 0.1).item()
     for _ in range(100):
         opt.zero_grad()
         relational_kl(norm(sa, dim=1), norm(sb, dim=1), t, 0.1).backward()
         opt.step()
-    assert float(relational_kl(norm(sa, dim=1), norm(sb, dim=1), t, 0.1)) < 0.2 * first
+    assert relational_kl(norm(sa, dim=1), norm(sb, dim=1), t, 0.1).item() < 0.2 * first
 
 
 def test_missing_teacher_package_is_one_line(monkeypatch):
