@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import socket
 import sys
 
 import cv2
@@ -186,17 +185,6 @@ def _real_pair(angle: float):
     persp = np.array([[1, 0, 0], [0, 1, 0], [2e-4, -1e-4, 1.0]])
     warped, H = rotated_pair(img, angle, centred(persp, w, h), fit=True)
     return img, warped, H
-
-
-@pytest.fixture
-def offline(monkeypatch):
-    """Any attempt to open a network connection fails the test."""
-
-    def refuse(*args, **kwargs):
-        raise AssertionError(f"network access attempted: {args[:2]}")
-
-    monkeypatch.setattr(socket.socket, "connect", refuse)
-    monkeypatch.setattr(socket, "create_connection", refuse)
 
 
 # DISK is trained upright: at 30° it keeps only a few dozen inliers, so it gets 15°.

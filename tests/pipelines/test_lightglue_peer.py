@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import socket
-
 import cv2
 import numpy as np
 import pytest
@@ -34,15 +32,6 @@ def _pair(angle: float):
     wc = warp_points(H, corners)
     size = (int(np.ceil(wc[:, 0].max())), int(np.ceil(wc[:, 1].max())))
     return img, cv2.warpPerspective(img, H, size, flags=cv2.INTER_LINEAR), H
-
-
-@pytest.fixture
-def offline(monkeypatch):
-    def refuse(*args, **kwargs):
-        raise AssertionError(f"network access attempted: {args[:2]}")
-
-    monkeypatch.setattr(socket.socket, "connect", refuse)
-    monkeypatch.setattr(socket, "create_connection", refuse)
 
 
 @pytest.mark.parametrize("name", ["aliked+lightglue", "disk+lightglue"])

@@ -8,6 +8,7 @@ from rord.geometry.homography import warp_points
 from rord.train.loss import correspondences, d2_loss, soft_detection_scores
 from rord.train.pairs import make_pair
 from rord.train.trainer import build_net, export, train, trainable_parameters
+from tests.train.test_train_runs import tiny_conf
 
 
 def test_soft_scores_sum_to_one():
@@ -90,24 +91,6 @@ def tiny_data(tmp_path, real_photo):
         crop = real_photo[k * 40 : k * 40 + 300, k * 60 : k * 60 + 400]
         cv2.imwrite(str(d / f"{k}.jpg"), crop[:, :, ::-1])
     return d
-
-
-def tiny_conf(data, out, steps):
-    return {
-        "data": [str(data)],
-        "out": str(out),
-        "width": [8, 8, 16, 16],
-        "descriptor_dim": 16,
-        "steps": steps,
-        "batch": 2,
-        "crop": 64,
-        "ckpt_every": 2,
-        "val_every": 0,
-        "holdout_every": 0,
-        "warmup": 2,
-        "seed": 7,
-        "bf16": False,
-    }
 
 
 def test_killed_run_resumes_to_the_same_weights(tiny_data, tmp_path):
