@@ -10,7 +10,9 @@ Each scene's images are resized to ``--max-edge`` and written as JPEG (quality 9
 * ``aliked-lg``: ALIKED + LightGlue without orientation (what hloc does);
 * ``orient-aliked-lg``: orientation, then ALIKED + LightGlue on the upright store;
 * ``orient-rord``: orientation, then rord's own features and store matcher at the implied rotation;
-* ``rord``: rord's own features without orientation.
+* ``rord``: rord's own features without orientation;
+* ``orient-rord-lg`` / ``rord-lg``: rord's own upright features (``rord-upright-sfm``) and its
+  learned matcher ``rord+lightglue``, with / without orientation.
 
 Reported per scene, setting and method: images registered (all models), the orientation error per
 image (median / max after the one common offset, "wrong q" = errors over 45°; truth = the camera's
@@ -52,6 +54,8 @@ METHODS = {
     "orient-aliked-lg": {"matcher": "aliked+lightglue", "orient": True},
     "orient-rord": {"matcher": "rord", "orient": True},
     "rord": {"matcher": "rord", "orient": False},
+    "orient-rord-lg": {"matcher": "rord+lightglue", "orient": True},
+    "rord-lg": {"matcher": "rord+lightglue", "orient": False},
 }
 THRESHOLDS = (5.0, 10.0, 20.0)
 

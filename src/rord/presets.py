@@ -1,26 +1,23 @@
 """The one preset table: a name → what extracts the features and how they are matched.
 
 As hloc's ``confs``: each preset is plain data, ``{"description", "extractor", "matcher"}``.
-``extractor`` is an extractor conf (``kind`` — 'bundled' (a network shipped with rord, named in
-``rord.extractors.registry.NETWORKS``), 'vgg16' (the original D2-Net/RoRD checkpoints, given as
-``--weights``), 'opencv' or 'peer' — and that kind's options, see
-``rord.extractors.registry.SCHEMAS``); ``matcher`` holds the correspondence ensemble's options
-(``rord.matching.ENSEMBLE_CONF``: the rule and its options). The matching rule belongs to the
-preset, not to the extractor.
+``extractor`` is an extractor conf (``kind`` — 'bundled' (a network shipped with rord,
+``rord.extractors.registry.NETWORKS``), 'vgg16' (original D2-Net/RoRD checkpoints, ``--weights``),
+'opencv' or 'peer' — and its options, ``rord.extractors.registry.SCHEMAS``); ``matcher`` holds
+the ensemble's options (``rord.matching.ENSEMBLE_CONF``): the rule belongs to the preset.
 
 ``resolve(name, extractor=…, matcher=…)`` is the one place a name becomes (extractor conf,
-matcher conf): the preset's options with the user's merged over them strictly
-(``rord.conf.merge_conf``). An ensemble rule 'auto' means one thing everywhere: pick by the data
-(consensus when the heads describe the same keypoints, else the paper's pooled distance rule); a
-rule left out is the preset's own.
+matcher conf): the user's options merged strictly over the preset's (``rord.conf.merge_conf``).
+Rule 'auto' means one thing everywhere: consensus when the heads describe the same keypoints,
+else the paper's pooled distance rule; a rule left out is the preset's own.
 
 ``PRESETS`` holds the names users see (``rord models``). Ablations and superseded defaults live
-outside it, in ``benchmarks/presets.json``; a table like it becomes nameable wherever a preset
-name is taken (every command, Dask workers too) with the environment variable ``RORD_PRESETS``
-(JSON files, separated by ``os.pathsep``): ``RORD_PRESETS=benchmarks/presets.json rord eval
-hpatches --methods rord-ce …``. In Python, ``register(load_presets(path))`` does the same for
-the process, and ``resolve(…, extra=table)`` takes a table for one call. ``INTERNAL`` holds
-presets rord itself builds on (the rotation estimator's network), resolvable but not listed.
+in ``benchmarks/presets.json``; such a table becomes nameable wherever a preset name is taken
+(every command, Dask workers too) with ``RORD_PRESETS`` (JSON files separated by ``os.pathsep``):
+``RORD_PRESETS=benchmarks/presets.json rord eval hpatches --methods rord-ce …``. In Python,
+``register(load_presets(path))`` does the same for the process, and ``resolve(…, extra=table)``
+for one call. ``INTERNAL`` holds presets rord builds on (the rotation estimator's network),
+resolvable but not listed.
 """
 
 from __future__ import annotations
@@ -46,18 +43,15 @@ from rord.extractors.registry import (
 from rord.matching.ensemble import ensemble_conf
 
 DEFAULT_MODEL = "rord-ce-union-sfm"
+UPRIGHT_FEATURES = "rord-upright-sfm"  # the learned matcher rord+lightglue's features
 
-# the default's extraction: DoG keypoints described by both heads, upright and (the
-# 90°-equivariant net) turned by 45° on a canvas cropped to 80 %, also at half resolution,
-# upright and turned (a zoom of about 2× between the images becomes a pair the net sees at one
-# scale)
+# the default's extraction: DoG keypoints described by both heads, upright, turned by 45° (canvas
+# cropped to 80 %) and at half resolution, upright and turned (a 2× zoom becomes one scale)
 _DOG = {"max_keypoints": 2048, "detector": "dog", "view_crop": 0.8}
 _DOG_SCALES = _DOG | {"scale_views": [2], "scale_views_turned": True}
 # the default's matching: union rule, per-head pooling, the locality vote cast by the rord head
-# for both (one view pairing and 90° shift per pair: 4.5× less matching time than a vote per
-# head, for strecha AUC@10 0.946 vs 0.947 upright and 0.942 vs 0.951 turned 180°,
-# benchmarks/real_pairs.py). Not vote_enough: 3× faster matching and the same real-pairs results,
-# but rotated MMA@3 0.86 → 0.78
+# for both (4.5× less matching time than a vote per head, strecha AUC@10 0.946 vs 0.947 upright,
+# 0.942 vs 0.951 at 180°); not vote_enough: 3× faster, but rotated MMA@3 0.86 → 0.78
 UNION_HEADS = {"rule": "union", "union": {"mode": "heads", "vote": "locality", "vote_head": "rord"}}
 # heads describing the same keypoints: consensus ('auto' picks it); separately detected: distance
 BY_DATA = {"rule": "auto"}
@@ -85,6 +79,12 @@ PRESETS: dict[str, dict] = {
         "description": "consensus rule (both heads, upright and 45° views) on the SfM-fine-tuned "
         "network: the most precise raw matches on rotated pairs",
         "extractor": _bundled("sfm", BOTH, **_DOG),
+        "matcher": BY_DATA,
+    },
+    UPRIGHT_FEATURES: {
+        "description": "the features rord+lightglue matches: the SfM-fine-tuned net's vanilla "
+        "head on DoG keypoints, upright only (alone: mutual nearest neighbours)",
+        "extractor": _bundled("sfm", ["vanilla"], max_keypoints=2048, detector="dog", views=[]),
         "matcher": BY_DATA,
     },
     "vanilla-compact": {

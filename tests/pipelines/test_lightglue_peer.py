@@ -34,7 +34,7 @@ def _pair(angle: float):
     return img, cv2.warpPerspective(img, H, size, flags=cv2.INTER_LINEAR), H
 
 
-@pytest.mark.parametrize("name", ["aliked+lightglue", "disk+lightglue"])
+@pytest.mark.parametrize("name", ["aliked+lightglue", "disk+lightglue", "rord+lightglue"])
 def test_lightglue_matches_are_correct(name, offline):
     why = lg.missing_requirement()
     if why:

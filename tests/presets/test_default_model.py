@@ -105,7 +105,8 @@ def test_public_presets_are_no_ablations():
     public = [r["name"] for r in list_presets()]
     assert public == list(PRESETS) and public[0] == DEFAULT_MODEL
     assert set(public) == {
-        "rord-ce-union-sfm", "rord-ce-sfm", "vanilla-compact", "rord-compact", "rord-ce-compact",
+        "rord-ce-union-sfm", "rord-ce-sfm", "rord-upright-sfm", "vanilla-compact", "rord-compact",
+        "rord-ce-compact",
         "d2net-vgg16", "rord-vgg16", "rord-ce-vgg16", "sift", "orb",
         "aliked-n16", "aliked-n16rot", "disk", "xfeat", "superpoint",
     }  # fmt: skip

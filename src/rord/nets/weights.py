@@ -323,6 +323,27 @@ def _metadata_json(md: dict, key: str, p: Path, default: Any) -> Any:
 def load_model_file(path: str | Path) -> tuple[DenseNet, dict]:
     """A rord network from a safetensors file, checked before and after reading its tensors."""
     p = Path(path)
+    md, header = _header(p)
+    cfg = _metadata_json(md, "config", p, None)
+    if cfg is None:
+        raise RordError(f"{p} has no model config in its metadata (not a rord model file)")
+    cfg = check_config(cfg, f"{p}: model config")
+    meta = _metadata_json(md, "meta", p, {})
+    if not isinstance(meta, dict):
+        raise RordError(f"{p}: the 'meta' metadata must be a JSON object")
+    converted = _checked_tensors(p, header, expected_tensors(cfg))
+    net = build_from_config(cfg)
+    net.load_state_dict(converted)
+    return net, meta
+
+
+def _first_line(e: BaseException) -> str:
+    text = str(e).strip()
+    return text.splitlines()[0] if text else type(e).__name__
+
+
+def _header(p: Path) -> tuple[dict, dict]:
+    """A safetensors file's metadata and {name: (dtype, shape)}, without reading its tensors."""
     if not p.is_file():
         raise RordError(f"weights file not found: {p}")
     kind = sniff_weights(p)
@@ -341,14 +362,14 @@ def load_model_file(path: str | Path) -> tuple[DenseNet, dict]:
             }
     except (SafetensorError, OSError, ValueError, RuntimeError) as e:
         raise RordError(f"{p} is not a readable safetensors file: {_first_line(e)}") from None
-    cfg = _metadata_json(md, "config", p, None)
-    if cfg is None:
-        raise RordError(f"{p} has no model config in its metadata (not a rord model file)")
-    cfg = check_config(cfg, f"{p}: model config")
-    meta = _metadata_json(md, "meta", p, {})
-    if not isinstance(meta, dict):
-        raise RordError(f"{p}: the 'meta' metadata must be a JSON object")
-    expected = expected_tensors(cfg)
+    return md, header
+
+
+def _checked_tensors(
+    p: Path, header: dict, expected: dict[str, tuple[tuple[int, ...], torch.dtype]]
+) -> dict[str, torch.Tensor]:
+    """The file's tensors when they are exactly the expected names and shapes (any float width),
+    converted to the expected dtypes and checked finite; otherwise a one-line error."""
     missing = [k for k in expected if k not in header]
     unexpected = [k for k in header if k not in expected]
     if missing or unexpected:
@@ -369,11 +390,30 @@ def load_model_file(path: str | Path) -> tuple[DenseNet, dict]:
     for k, (_, dtype) in expected.items():
         converted[k] = sd[k].to(dtype)  # fp16 → fp32 (a float64 beyond fp32's range → inf)
         check_tensor(converted[k], k, p, floating=dtype.is_floating_point)
-    net = build_from_config(cfg)
-    net.load_state_dict(converted)
-    return net, meta
+    return converted
 
 
-def _first_line(e: BaseException) -> str:
-    text = str(e).strip()
-    return text.splitlines()[0] if text else type(e).__name__
+def save_state_file(sd: dict[str, torch.Tensor], path: str | Path, config: dict) -> None:
+    """Any module's state dict as fp16 safetensors, with the config that rebuilds the module
+    (the learned matcher's: ``rord.pipelines.matchers.glue``)."""
+    sd = {k: (v.half() if v.is_floating_point() else v).contiguous() for k, v in sd.items()}
+    atomic_write_bytes(Path(path), save(sd, metadata={"config": json.dumps(config)}))
+
+
+def read_state_config(path: str | Path) -> dict:
+    """The config saved by ``save_state_file`` (a one-line error when there is none)."""
+    p = Path(path)
+    md, _ = _header(p)
+    cfg = _metadata_json(md, "config", p, None)
+    if not isinstance(cfg, dict):
+        raise RordError(f"{p} has no config in its metadata (not a rord weights file)")
+    return cfg
+
+
+def load_state_file(
+    path: str | Path, expected: dict[str, tuple[tuple[int, ...], torch.dtype]]
+) -> dict[str, torch.Tensor]:
+    """A state dict saved by ``save_state_file``, checked against the module's own shapes."""
+    p = Path(path)
+    _, header = _header(p)
+    return _checked_tensors(p, header, expected)

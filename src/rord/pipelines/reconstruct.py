@@ -44,12 +44,19 @@ from rord.pipelines.stores.distributed import check_scheduler, extract_distribut
 from rord.pipelines.stores.extract import extract_to_store, extractor_meta
 from rord.pipelines.stores.glue import GLUE_FEATURES, glue_missing, match_store
 from rord.pipelines.stores.oriented import MODES, orientation_meta, read_turns
-from rord.presets import DEFAULT_MODEL, extraction_conf, is_preset, load_model
+from rord.presets import (
+    DEFAULT_MODEL,
+    UPRIGHT_FEATURES,
+    extraction_conf,
+    is_preset,
+    load_model,
+)
 
 # --matcher: the pipelines (a registry model name also works: its features, rord's matcher)
 PIPELINES: dict[str, dict[str, Any]] = {
     "aliked+lightglue": {"extractor": "aliked-n16", "matcher": "aliked+lightglue"},
     "disk+lightglue": {"extractor": "disk", "matcher": "disk+lightglue"},
+    "rord+lightglue": {"extractor": UPRIGHT_FEATURES, "matcher": "rord+lightglue"},
     "xfeat+lighterglue": {"extractor": "xfeat", "matcher": "xfeat+lighterglue"},
     "rord": {"extractor": DEFAULT_MODEL, "matcher": None},
     "sift": {"extractor": "sift", "matcher": None},

@@ -292,7 +292,14 @@ def QuarterTurns(matcher: Any, conf: dict | None = None) -> UprightFrontEnd:
     return UprightFrontEnd(matcher, conf, always_quarter_turns=True)
 
 
-UPRIGHT_MATCHERS = ("aliked+lightglue", "disk+lightglue", "xfeat+lighterglue", "sift", "xfeat")
+UPRIGHT_MATCHERS = (
+    "aliked+lightglue",
+    "disk+lightglue",
+    "rord+lightglue",
+    "xfeat+lighterglue",
+    "sift",
+    "xfeat",
+)
 
 
 def load_upright_matcher(spec: str, conf: dict | None = None) -> Any:
