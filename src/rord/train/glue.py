@@ -21,7 +21,6 @@ last checkpoint (``rord.train.run``: one writer per folder, the settings cannot 
 
 from __future__ import annotations
 
-import io
 import json
 import time
 from pathlib import Path
@@ -31,7 +30,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from rord.conf import atomic_write_bytes, atomic_write_json, merge_conf
+from rord.conf import atomic_write_json, merge_conf
 from rord.errors import RordError
 from rord.geometry.homography import warp_points
 from rord.pipelines.matchers.glue import export_glue, feature_conf, glue_net
@@ -41,7 +40,9 @@ from rord.train.run import (
     clean_temporary,
     load_checkpoint,
     note,
+    restore_checkpoint,
     resume_settings,
+    save_checkpoint,
     trim_log,
 )
 
@@ -246,21 +247,6 @@ def check_conf(conf: dict) -> None:
         raise RordError(f"--init {conf['init']}: no such matcher file")
 
 
-def save_checkpoint(path: Path, net, opt, step: int, conf: dict) -> None:
-    buf = io.BytesIO()
-    torch.save(
-        {
-            "model": net.state_dict(),
-            "optim": opt.state_dict(),
-            "step": step,
-            "torch_rng": torch.get_rng_state(),
-            "config": json.dumps(conf),
-        },
-        buf,
-    )
-    atomic_write_bytes(path, buf.getvalue())
-
-
 def lr_at(step: int, conf: dict) -> float:
     """Linear warm-up, then cosine decay to a tenth."""
     if step < conf["warmup"]:
@@ -297,13 +283,7 @@ def train_matcher(user_conf: dict, progress: bool = True, stop_at: int | None = 
         net = glue_net(conf["layers"], conf["init"])
         opt = torch.optim.Adam(net.parameters(), lr=conf["lr"])
         if ck:
-            try:
-                net.load_state_dict(ck["model"])
-                opt.load_state_dict(ck["optim"])
-                torch.set_rng_state(ck["torch_rng"])
-            except (RuntimeError, ValueError, KeyError, TypeError) as e:
-                first = (str(e).strip().splitlines() or [type(e).__name__])[0]
-                raise RordError(f"cannot resume from {out / 'checkpoint.pt'}: {first}") from None
+            restore_checkpoint(ck, net, opt, out / "checkpoint.pt")
         if not lock.held:
             lock.acquire(out)
             if (out / "checkpoint.pt").is_file():

@@ -10,6 +10,7 @@ is its readable copy, restored from it when missing or unreadable.
 from __future__ import annotations
 
 import contextlib
+import io
 import json
 import sys
 from pathlib import Path
@@ -88,6 +89,35 @@ def load_checkpoint(path: Path) -> dict:
     if not isinstance(ck["model"], dict) or not isinstance(ck["optim"], dict):
         raise RordError(f"cannot resume from {path}: not a rord training checkpoint")
     return ck
+
+
+def save_checkpoint(path: Path, net: torch.nn.Module, opt, step: int, conf: dict) -> None:
+    """checkpoint.pt, written atomically: weights, optimiser, step, RNG and the settings (JSON)."""
+    buf = io.BytesIO()
+    torch.save(
+        {
+            "model": net.state_dict(),
+            "optim": opt.state_dict(),
+            "step": step,
+            "torch_rng": torch.get_rng_state(),
+            "config": json.dumps(conf),
+        },
+        buf,
+    )
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def restore_checkpoint(ck: dict, net: torch.nn.Module, opt, path: Path) -> None:
+    """Weights, optimiser and RNG from a checkpoint; a one-line error when it does not fit."""
+    try:
+        net.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optim"])
+        torch.set_rng_state(ck["torch_rng"])
+    except (RuntimeError, ValueError, KeyError, TypeError) as e:
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+        raise RordError(
+            f"cannot resume from {path}: it does not fit the run's settings ({first})"
+        ) from None
 
 
 def checkpoint_settings(ck: dict) -> dict | None:

@@ -10,7 +10,6 @@ export share one run state (config, network, optimiser, step, RNG) that exact re
 
 from __future__ import annotations
 
-import io
 import json
 import math
 import time
@@ -22,7 +21,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from rord.conf import atomic_write_bytes, atomic_write_json, merge_conf
+from rord.conf import atomic_write_json, merge_conf
 from rord.errors import RordError
 from rord.extractors.dense import DenseExtractor
 from rord.extractors.registry import NETWORKS
@@ -47,7 +46,9 @@ from rord.train.run import (
     load_checkpoint,
     note,
     read_config_json,
+    restore_checkpoint,
     resume_settings,
+    save_checkpoint,
     trim_log,
 )
 from rord.train.sfm import SfmPairs
@@ -232,21 +233,6 @@ def _to_tensor(imgs: list[np.ndarray]) -> torch.Tensor:
     return t.contiguous(memory_format=torch.channels_last)
 
 
-def save_checkpoint(path: Path, net, opt, step: int, conf: dict) -> None:
-    buf = io.BytesIO()
-    torch.save(
-        {
-            "model": net.state_dict(),
-            "optim": opt.state_dict(),
-            "step": step,
-            "torch_rng": torch.get_rng_state(),
-            "config": json.dumps(conf),
-        },
-        buf,
-    )
-    atomic_write_bytes(path, buf.getvalue())
-
-
 def validation_mma(
     net: CompactNet, head: str, images: list[np.ndarray], conf: dict, mode: str
 ) -> float:
@@ -418,16 +404,7 @@ def _train(
     params = trainable_parameters(net, conf)
     opt = torch.optim.Adam(params, lr=conf["lr"])
     if resume:
-        try:
-            net.load_state_dict(ck["model"])
-            opt.load_state_dict(ck["optim"])
-            torch.set_rng_state(ck["torch_rng"])
-        except (RuntimeError, ValueError, KeyError, TypeError) as e:
-            first = (str(e).strip().splitlines() or [type(e).__name__])[0]
-            raise RordError(
-                f"cannot resume from {out / 'checkpoint.pt'}: it does not fit the run's "
-                f"settings ({first})"
-            ) from None
+        restore_checkpoint(ck, net, opt, out / "checkpoint.pt")
 
     # everything checked: from here on the run folder is written
     if not lock.held:
