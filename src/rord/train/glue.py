@@ -33,12 +33,15 @@ from tqdm import tqdm
 from rord.conf import atomic_write_json, merge_conf
 from rord.errors import RordError
 from rord.geometry.homography import warp_points
+from rord.matching import mutual_nn
 from rord.pipelines.matchers.glue import export_glue, feature_conf, glue_net
 from rord.train.pairs import batch_pairs, list_images, load_gray_images
 from rord.train.run import (
     RunLock,
+    claim,
     clean_temporary,
     load_checkpoint,
+    lr_at,
     note,
     restore_checkpoint,
     resume_settings,
@@ -204,11 +207,8 @@ def evaluate(net: torch.nn.Module, items: list[dict], threshold: float = 0.1) ->
         s = layer_scores(net, it["f0"], it["f1"])[-1][None]
         m0 = filter_matches(s, threshold)[0][0].numpy()
         got = {(i, j) for i, j in enumerate(m0.tolist()) if j >= 0}
-        d0 = torch.from_numpy(it["f0"]["descriptors"])
-        d1 = torch.from_numpy(it["f1"]["descriptors"])
-        sim = d0 @ d1.t()
-        a, b = sim.argmax(1), sim.argmax(0)
-        nn = {(i, int(a[i])) for i in range(len(a)) if int(b[a[i]]) == i}
+        i0, i1, _ = mutual_nn(it["f0"]["descriptors"], it["f1"]["descriptors"])
+        nn = set(zip(i0.tolist(), i1.tolist(), strict=True))
         tp += len(got & truth)
         fp += len(got - truth)
         tp_nn += len(nn & truth)
@@ -247,14 +247,6 @@ def check_conf(conf: dict) -> None:
         raise RordError(f"--init {conf['init']}: no such matcher file")
 
 
-def lr_at(step: int, conf: dict) -> float:
-    """Linear warm-up, then cosine decay to a tenth."""
-    if step < conf["warmup"]:
-        return conf["lr"] * (step + 1) / conf["warmup"]
-    t = (step - conf["warmup"]) / max(1, conf["steps"] - conf["warmup"])
-    return float(conf["lr"] * (0.1 + 0.45 * (1 + np.cos(np.pi * min(1.0, t)))))
-
-
 def train_matcher(user_conf: dict, progress: bool = True, stop_at: int | None = None) -> Path:
     """Run (or resume) a matcher training run; returns the exported weights' path."""
     user_conf = dict(user_conf)
@@ -284,10 +276,7 @@ def train_matcher(user_conf: dict, progress: bool = True, stop_at: int | None = 
         opt = torch.optim.Adam(net.parameters(), lr=conf["lr"])
         if ck:
             restore_checkpoint(ck, net, opt, out / "checkpoint.pt")
-        if not lock.held:
-            lock.acquire(out)
-            if (out / "checkpoint.pt").is_file():
-                raise RordError(f"another run started in {out} meanwhile; run again to resume it")
+        claim(lock, out)
         step = int(ck["step"]) if ck else 0
         clean_temporary(out)
         trim_log(out / "log.jsonl", step)
@@ -308,7 +297,7 @@ def train_matcher(user_conf: dict, progress: bool = True, stop_at: int | None = 
             items = next(data)
             net.train()
             for g in opt.param_groups:
-                g["lr"] = lr_at(step, conf)
+                g["lr"] = lr_at(step, conf | {"min_lr": 0.1 * conf["lr"]})
             opt.zero_grad(set_to_none=True)
             total, lasts, gts = 0.0, [], []
             for it in items:
@@ -325,7 +314,7 @@ def train_matcher(user_conf: dict, progress: bool = True, stop_at: int | None = 
                 "loss": total,
                 "loss_last_layer": float(np.mean(lasts)),
                 "gt_matches": float(np.mean(gts)),
-                "lr": lr_at(step - 1, conf),
+                "lr": lr_at(step - 1, conf | {"min_lr": 0.1 * conf["lr"]}),
                 "s_per_step": (time.time() - t0),
             }
             t0 = time.time()

@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import math
 import sys
 from pathlib import Path
 from typing import IO, Any
@@ -89,6 +90,25 @@ def load_checkpoint(path: Path) -> dict:
     if not isinstance(ck["model"], dict) or not isinstance(ck["optim"], dict):
         raise RordError(f"cannot resume from {path}: not a rord training checkpoint")
     return ck
+
+
+def lr_at(step: int, conf: dict) -> float:
+    """Linear warm-up over ``warmup`` steps, then cosine decay from ``lr`` to ``min_lr``."""
+    if step < conf["warmup"]:
+        return conf["lr"] * (step + 1) / conf["warmup"]
+    t = (step - conf["warmup"]) / max(1, conf["steps"] - conf["warmup"])
+    return conf["min_lr"] + 0.5 * (conf["lr"] - conf["min_lr"]) * (
+        1 + math.cos(math.pi * min(t, 1.0))
+    )
+
+
+def claim(lock: RunLock, out: Path) -> None:
+    """Own a new run folder once everything is checked (an existing one was owned before it was
+    read); refuse when another run wrote a checkpoint there meanwhile."""
+    if not lock.held:
+        lock.acquire(out)
+        if (out / "checkpoint.pt").is_file():
+            raise RordError(f"another run started in {out} meanwhile; run again to resume it")
 
 
 def save_checkpoint(path: Path, net: torch.nn.Module, opt, step: int, conf: dict) -> None:

@@ -41,9 +41,11 @@ from rord.train.pairs import MODES, batch_pairs, list_images, load_gray_images, 
 from rord.train.run import (
     RunLock,
     checkpoint_settings,
+    claim,
     clean_temporary,
     flag,
     load_checkpoint,
+    lr_at,
     note,
     read_config_json,
     restore_checkpoint,
@@ -96,15 +98,6 @@ TRAIN_CONF = {
 }
 # --distill: a teacher's relational KL on the vanilla head (rord.train.distill)
 TRAIN_CONF |= DISTILL_CONF
-
-
-def lr_at(step: int, conf: dict) -> float:
-    if step < conf["warmup"]:
-        return conf["lr"] * (step + 1) / conf["warmup"]
-    t = (step - conf["warmup"]) / max(1, conf["steps"] - conf["warmup"])
-    return conf["min_lr"] + 0.5 * (conf["lr"] - conf["min_lr"]) * (
-        1 + math.cos(math.pi * min(t, 1.0))
-    )
 
 
 def new_net(conf: dict) -> CompactNet | EquivariantNet:
@@ -407,10 +400,7 @@ def _train(
         restore_checkpoint(ck, net, opt, out / "checkpoint.pt")
 
     # everything checked: from here on the run folder is written
-    if not lock.held:
-        lock.acquire(out)
-        if (out / "checkpoint.pt").is_file():
-            raise RordError(f"another run started in {out} meanwhile; run again to resume it")
+    claim(lock, out)
     step = int(ck["step"]) if resume else 0
     clean_temporary(out)
     dropped = trim_log(out / "log.jsonl", step)
