@@ -1,7 +1,7 @@
 """Reconstruct the multi-view folders of the train pool once with COLMAP (pycolmap), offline.
 
-Each folder gets <out>/<folder>/database.db and <out>/<folder>/sparse/<k>/ (cameras, images,
-points3D .bin): COLMAP's own SIFT, exhaustive matching, incremental mapping, one thread, fixed
+Each folder gets <out>/<folder>/database.db, <out>/<folder>/sparse/<k>/ (cameras, images,
+points3D .bin) and <out>/<folder>/images, a link to the photos: COLMAP's own SIFT, exhaustive matching, incremental mapping, one thread, fixed
 seed. `rord train --sfm <out>` then reads the sparse models for real multi-view correspondences.
 
 strecha_epfl is never reconstructed: its scenes are the strecha_mvs benchmark's. openmvg_360
@@ -45,6 +45,10 @@ def reconstruct(images: Path, out: Path, threads: int, seed: int, relaxed: bool 
     if sparse.exists():
         shutil.rmtree(sparse)
     sparse.mkdir()
+    link = out / "images"  # COLMAP's layout, so `rord train --sfm` finds the photos
+    if link.is_symlink() or link.exists():
+        link.unlink()
+    link.symlink_to(images.resolve(), target_is_directory=True)
     t0 = time.time()
     ex = pycolmap.FeatureExtractionOptions()
     ex.num_threads = threads
@@ -100,6 +104,8 @@ def main() -> None:
     if log.is_file():
         report = json.loads(log.read_text())
     for f in args.folders:
+        if f in report and (args.out / f / "sparse" / "0").is_dir():
+            continue  # done in an earlier run (delete its folder to redo it)
         s = reconstruct(args.pool / f, args.out / f, args.threads, args.seed, f in RELAXED)
         report[f] = s
         print(f, json.dumps(s), flush=True)

@@ -11,7 +11,14 @@ import torch
 from rord.cli import main
 from rord.errors import RordError
 from rord.geometry.homography import warp_points
-from rord.train.glue import assignment_nll, assignment_targets, train_matcher
+from rord.train.glue import (
+    MATCHER_TRAIN_CONF,
+    PairFeatures,
+    assignment_nll,
+    assignment_targets,
+    correspondence_targets,
+    train_matcher,
+)
 from tests.conftest import image_folder
 from tests.train.test_train_runs import assert_one_line_error
 
@@ -35,11 +42,61 @@ def test_targets_match_mapped_points_and_mark_the_rest_unmatched():
     extra = np.array([[1, 1], [318, 2], [2, 318], [318, 318], [160, 1]], float)
     far = np.linalg.norm(extra[:, None] - mapped[None], axis=2).min(1) > 8
     xy1 = np.concatenate([xy1, extra[far]])
-    matches, un0, un1 = assignment_targets(xy0, xy1, H, (320, 320), 3.0, 6.0)
+    matches, un0, un1 = assignment_targets(xy0, xy1, H, (320, 320), (320, 320), 3.0, 6.0)
     src = np.nonzero(keep)[0][perm]
     assert sorted(map(tuple, matches.tolist())) == sorted((int(i), j) for j, i in enumerate(src))
     assert un1.tolist() == [False] * len(perm) + [True] * int(far.sum())
     assert (un0 == ~keep).all()  # exactly the points that fall outside B
+
+
+def test_keypoints_whose_place_is_unknown_are_neither_matched_nor_unmatched():
+    xy0 = np.array([[10.0, 10], [50, 50], [90, 90], [20, 80]])
+    xy1 = np.array([[11.0, 10], [50, 51], [70, 20]])
+    nan = np.nan
+    p0 = np.array([[11.0, 10], [nan, nan], [90, 90], [20, 80]])  # A's 2nd: unknown
+    p1 = np.array([[10.0, 10], [50, 50], [nan, nan]])  # B's 3rd: unknown
+    matches, un0, un1 = correspondence_targets(xy0, xy1, p0, p1, (100, 100), (100, 100), 3, 6)
+    # (1, 1) would match by position, but A's 1 has no known place: a match needs both ends
+    assert matches.tolist() == [[0, 0]]
+    assert un0.tolist() == [False, False, True, True]
+    # B's 1 lands on A's 1: a keypoint is there, so it is not unmatched either (ignored)
+    assert un1.tolist() == [False, False, False]
+    p1[1] = [70, 70]  # now nothing of A is near where it lands
+    assert correspondence_targets(xy0, xy1, p0, p1, (100, 100), (100, 100), 3, 6)[2][1]
+
+
+def test_sfm_targets_follow_the_scene_geometry(tmp_path):
+    """SfM crop pairs of a posed plane: every target match is where the plane's homography puts
+    it, every unmatched keypoint with a known place has no keypoint near it, and the DoG
+    keypoints (place unknown) are neither."""
+    from rord.train.glue import crop_observations
+    from rord.train.sfm import SfmPairs
+    from tests.train.test_sfm import plane_scene
+
+    proj, H = plane_scene(tmp_path)
+    sfm = SfmPairs(proj, crop=192, min_shared=16, min_matches=8)
+    conf = MATCHER_TRAIN_CONF | {"crop": 192, "max_keypoints": 160}
+    ds = PairFeatures([], conf, 0, 0, 0, sfm, sfm_only=True)
+    rng = np.random.default_rng(0)
+    total = 0
+    for _ in range(4):
+        q = sfm.make(sfm.pairs[0], rng, "standard", False, jitter=False)
+        it = ds.sfm_item(q)
+        matches, un0, un1 = it["targets"]
+        xy0, xy1 = it["f0"]["keypoints"], it["f1"]["keypoints"]
+        G = H if sfm.models[0].views[q.views[1]].name == "a.png" else np.linalg.inv(H)
+        C = q.to_b @ G @ np.linalg.inv(q.to_a)  # crop a → crop b, exactly
+        err = np.linalg.norm(warp_points(C, xy0[matches[:, 0]]) - xy1[matches[:, 1]], axis=1)
+        assert len(matches) >= 8 and err.max() < 3.0
+        lands = warp_points(C, xy0[un0])
+        near = np.linalg.norm(lands[:, None] - xy1[None], axis=2).min(1)
+        inside = (lands >= 0).all(1) & (lands <= 191).all(1)
+        assert np.all((near > 6.0) | ~inside)
+        obs_a = crop_observations(q, sfm)[0][0]
+        dog = np.linalg.norm(xy0[:, None] - obs_a[None], axis=2).min(1) > 1e-3
+        assert dog.sum() > 10 and not (dog[matches[:, 0]].any() or (dog & un0).any())
+        total += len(matches)
+    assert total > 60
 
 
 def test_nll_is_zero_for_a_certain_right_assignment_and_log_n_for_a_uniform_one():
@@ -99,6 +156,28 @@ def test_a_killed_run_resumes_exactly_and_exports_a_loadable_matcher(tmp_path):
 
 
 @needs_glue
+@pytest.mark.slow
+def test_a_killed_run_with_sfm_pairs_resumes_exactly(tmp_path):
+    import json
+
+    from safetensors.torch import load_file
+
+    from tests.train.test_sfm import plane_scene
+
+    proj, _ = plane_scene(tmp_path)
+    conf = {"sfm": str(proj), "sfm_min_shared": 16, "batch": 2, "val_every": 2}
+    whole = train_matcher(tiny(proj / "images", tmp_path / "a", 3) | conf, progress=False)
+    train_matcher(tiny(proj / "images", tmp_path / "b", 3) | conf, progress=False, stop_at=1)
+    resumed = train_matcher(tiny(proj / "images", tmp_path / "b", 3) | conf, progress=False)
+    a, b = load_file(str(whole)), load_file(str(resumed))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    log = [json.loads(x) for x in (tmp_path / "b" / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log] == [1, 2, 3]
+    assert all("loss_sfm" in r and "loss_homography" in r for r in log)
+    assert 0 < log[-1]["val_sfm"]["recall"] <= 1  # the held-out SfM pairs are validated
+
+
+@needs_glue
 def test_a_network_file_is_no_matcher_and_bad_flags_are_one_line(tmp_path, capsys):
     from rord.pipelines.matchers.glue import RordGlueMatcher
     from rord.presets import bundled_file
@@ -111,6 +190,11 @@ def test_a_network_file_is_no_matcher_and_bad_flags_are_one_line(tmp_path, capsy
         (["--crop", "64"], "--crop 64"),
         (["--lr", "0"], "--lr 0"),
         (["--init", str(tmp_path / "none.safetensors")], "--init"),
+        (["--sfm-share", "0.3"], "--sfm-share applies only with --sfm"),
+        (["--sfm", str(tmp_path / "nowhere")], "--sfm"),
+        (["--sfm", str(data)], "no COLMAP sparse model"),
+        (["--sfm", str(data), "--sfm-share", "2"], "--sfm-share 2"),
+        (["--sfm", str(data), "--assoc-px", "0"], "--assoc-px 0"),
     ]:
         rc = main(["train-matcher", "--data", str(data), "--out", str(tmp_path / "o"), *args])
         _, err = capsys.readouterr()

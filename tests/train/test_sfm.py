@@ -103,6 +103,69 @@ def test_synthetic_binary_model_matches_projections(tmp_path):
     assert checked == 6
 
 
+def plane_scene(tmp_path: Path, seed: int = 0) -> tuple[Path, np.ndarray]:
+    """Two posed pinhole views (400×300, f = 400) of a textured plane z = 5 in a's camera
+    frame, in COLMAP's layout: b is turned 8° about y and moved 0.6 sideways, so b's image is a's
+    warped by the plane's homography H (returned, a's pixels → b's). Tracks on a jittered grid;
+    a third of a's points are in no track of b (seen by a and a phantom view c)."""
+    rng = np.random.default_rng(seed)
+    K = np.array([[400.0, 0, 200], [0, 400, 150], [0, 0, 1]])
+    th = np.deg2rad(8.0)
+    R = np.array([[np.cos(th), 0, np.sin(th)], [0, 1, 0], [-np.sin(th), 0, np.cos(th)]])
+    t = np.array([-0.6, 0.05, 0.2])
+    # in COLMAP's pixels (top-left pixel's centre at 0.5), then in rord's
+    half = np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1.0]])
+    H = np.linalg.inv(half) @ K @ (R + np.outer(t, [0, 0, 1.0]) / 5.0) @ np.linalg.inv(K) @ half
+    base = cv2.GaussianBlur(rng.uniform(0, 255, (300, 400)).astype(np.float32), (0, 0), 2.0)
+    base = cv2.normalize(base, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    img = tmp_path / "proj" / "images"
+    img.mkdir(parents=True)
+    cv2.imwrite(str(img / "a.png"), base)
+    cv2.imwrite(str(img / "b.png"), cv2.warpPerspective(base, H, (400, 300)))
+    cv2.imwrite(str(img / "c.png"), base)
+    gy, gx = np.mgrid[10:290:7, 10:390:7]
+    pa = np.c_[gx.ravel(), gy.ravel()] + rng.uniform(-2, 2, (gx.size, 2))
+    q = np.c_[pa, np.ones(len(pa))] @ H.T
+    pb = q[:, :2] / q[:, 2:]
+    inb = np.all((pb > 2) & (pb < [397, 297]), axis=1) & (rng.random(len(pa)) < 2 / 3)
+    xyz = 5.0 * (np.c_[pa + 0.5, np.ones(len(pa))] @ np.linalg.inv(K).T)  # on z = 5
+    qw, qy = np.cos(th / 2), np.sin(th / 2)  # R as a quaternion (about y)
+    rows = {1: [], 2: [], 3: []}
+    tracks = []
+    for k in range(len(pa)):
+        seen = [(1, pa[k]), (2, pb[k])] if inb[k] else [(1, pa[k]), (3, pa[k])]
+        el = []
+        for im, xy in seen:
+            el += [im, len(rows[im]) // 3]
+            rows[im] += [f"{xy[0] + 0.5:.6f}", f"{xy[1] + 0.5:.6f}", str(k + 1)]
+        tracks.append(f"{k + 1} {xyz[k, 0]:.9f} {xyz[k, 1]:.9f} {xyz[k, 2]:.9f} 128 128 128 0.5 "
+                      + " ".join(map(str, el)))  # fmt: skip
+    sparse = tmp_path / "proj" / "sparse" / "0"
+    sparse.mkdir(parents=True)
+    (sparse / "cameras.txt").write_text("1 PINHOLE 400 300 400 400 200 150\n")
+    poses = {1: "1 0 0 0 0 0 0", 2: f"{qw} 0 {qy} 0 {t[0]} {t[1]} {t[2]}", 3: "1 0 0 0 0 0 0"}
+    (sparse / "images.txt").write_text(
+        "".join(f"{i} {poses[i]} 1 {'abc'[i - 1]}.png\n{' '.join(rows[i])}\n" for i in (1, 2, 3))
+    )
+    (sparse / "points3D.txt").write_text("\n".join(tracks) + "\n")
+    return tmp_path / "proj", H
+
+
+def test_points_project_into_the_other_camera_whether_it_saw_them_or_not(tmp_path):
+    proj, H = plane_scene(tmp_path)
+    model = read_sfm_model(proj / "sparse" / "0")
+    by_name = {v.name: k for k, v in model.views.items()}
+    a, b = by_name["a.png"], by_name["b.png"]
+    xy_a, in_b = model.projected(a, b)
+    seen_by_b = np.isin(model.views[a].point_ids, model.views[b].point_ids)
+    assert 0.2 < 1 - seen_by_b.mean() < 0.5  # some of a's points are in no track of b
+    q = np.c_[xy_a, np.ones(len(xy_a))] @ H.T
+    np.testing.assert_allclose(in_b, q[:, :2] / q[:, 2:], atol=1e-4)  # the plane's homography
+    xy_b, in_a = model.projected(b, a)
+    q = np.c_[xy_b, np.ones(len(xy_b))] @ np.linalg.inv(H).T
+    np.testing.assert_allclose(in_a, q[:, :2] / q[:, 2:], atol=1e-4)
+
+
 def test_bad_model_folders_are_one_line_errors(tmp_path):
     with pytest.raises(RordError, match="no COLMAP sparse model"):
         find_models(tmp_path)

@@ -50,6 +50,15 @@ class SfmView:
     size: tuple[int, int]  # (width, height) of its camera
     point_ids: np.ndarray  # K int64, sorted, unique
     xy: np.ndarray  # K×2 float64, rord's pixel convention, in the camera's pixels
+    xyz: np.ndarray | None = None  # K×3 world coordinates of those points
+    camera: Any = None  # pycolmap.Camera (intrinsics and distortion)
+    cam_from_world: tuple[np.ndarray, np.ndarray] | None = None  # (R 3×3, t 3)
+
+    def project(self, xyz: np.ndarray) -> np.ndarray:
+        """World points N×3 → this image's pixels N×2 (rord's convention); NaN behind it."""
+        R, t = self.cam_from_world
+        uv = self.camera.img_from_cam(np.ascontiguousarray(xyz @ R.T + t, np.float64))
+        return np.asarray(uv, np.float64).reshape(-1, 2) - 0.5
 
 
 @dataclass
@@ -65,6 +74,12 @@ class SfmModel:
             a.point_ids, b.point_ids, assume_unique=True, return_indices=True
         )
         return a.xy[ia], b.xy[ib]
+
+    def projected(self, i: int, j: int) -> tuple[np.ndarray, np.ndarray]:
+        """Every kept observation of image i and where its 3D point falls in image j (NaN
+        behind j's camera), whether or not j saw it: (xy_i, xy_in_j)."""
+        a = self.views[i]
+        return a.xy, self.views[j].project(a.xyz)
 
 
 def _pycolmap() -> Any:
@@ -159,7 +174,12 @@ def read_sfm_model(
         xy_a = np.asarray(xy, np.float64).reshape(-1, 2) - 0.5
         # a track observes a point once per image; should one repeat, keep its first sighting
         u, first = np.unique(ids_a, return_index=True)
-        model.views[int(iid)] = SfmView(im.name, (cam.width, cam.height), u, xy_a[first])
+        pose = im.cam_from_world()
+        model.views[int(iid)] = SfmView(
+            im.name, (cam.width, cam.height), u, xy_a[first],
+            np.array([rec.points3D[int(k)].xyz for k in u], np.float64).reshape(-1, 3),
+            cam, (np.asarray(pose.rotation.matrix()), np.asarray(pose.translation)),
+        )  # fmt: skip
     return model
 
 
@@ -184,7 +204,8 @@ class PointPair:
     pts_a: np.ndarray  # N×2 float32
     pts_b: np.ndarray  # N×2 float32
     info: str = ""
-    # full-image pixel → crop pixel (3×3), for checks and pictures
+    views: tuple[int, int, int] = (-1, -1, -1)  # (model, image of a, image of b)
+    # full-image pixel → crop pixel (3×3), for checks, pictures and projected points
     to_a: np.ndarray = field(default_factory=lambda: np.eye(3))
     to_b: np.ndarray = field(default_factory=lambda: np.eye(3))
 
@@ -376,6 +397,7 @@ class SfmPairs:
             qa[inside].astype(np.float32),
             qb[inside].astype(np.float32),
             f"{self.models[m].path}:{self.models[m].views[i].name}-{self.models[m].views[j].name}",
+            (m, i, j),
             to_a,
             to_b,
         )
