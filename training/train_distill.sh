@@ -7,15 +7,10 @@
 # bf16 on this CPU). Resumes where it stopped when run again. CONTROL=1: the same run without the
 # teacher (the lever's control), in $RUNS/distill_control.
 set -euo pipefail
-POOL=${POOL:-../shared/data/train_pool}
+source "$(dirname "$0")/pool.sh"  # POOL and DATA
 RUNS=${RUNS:-training/runs}
 THREADS=${THREADS:-1}
 STEPS=${STEPS:-600}
-DATA=()
-for d in urban100 sunhays80 ngp_fox opensfm_lund opensfm_berlin alicevision_monstree \
-    alicevision_buddha openmvg_sceaux openmvg_drone openmvg_360 hloc_sacre_coeur; do
-  DATA+=(--data "$POOL/$d")
-done
 if [[ "${CONTROL:-0}" == 1 ]]; then
   TEACHER=()
   OUT="$RUNS/distill_control"

@@ -5,13 +5,8 @@
 # keypoints and vanilla descriptors of homography pairs of the pool's folders without strecha_epfl
 # (the strecha_mvs benchmark's scenes); rord.train.glue. Resumes where it stopped when run again.
 set -euo pipefail
-POOL=${POOL:-../shared/data/train_pool}
+source "$(dirname "$0")/pool.sh"  # POOL and DATA
 RUNS=${RUNS:-training/runs}
 STEPS=${STEPS:-3000}
-DATA=()
-for d in urban100 sunhays80 ngp_fox opensfm_lund opensfm_berlin alicevision_monstree \
-    alicevision_buddha openmvg_sceaux openmvg_drone openmvg_360 hloc_sacre_coeur; do
-  DATA+=(--data "$POOL/$d")
-done
 rord train-matcher "${DATA[@]}" --network sfm --layers 5 --steps "$STEPS" --batch 2 --crop 384 \
   --max-keypoints 512 --lr 1e-4 --val-every 200 --threads 1 --out "$RUNS/matcher"

@@ -6,16 +6,11 @@
 #    each step's pairs from the SfM tracks, half homography pairs of the pool without strecha_epfl.
 # Resumes where it stopped when run again.
 set -euo pipefail
-POOL=${POOL:-../shared/data/train_pool}
+source "$(dirname "$0")/pool.sh"  # POOL and DATA
 SFM=${SFM:-training/runs/sfm_cache}
 RUNS=${RUNS:-training/runs}
 THREADS=${THREADS:-1}
 python training/sfm_reconstruct.py --pool "$POOL" --out "$SFM"
-DATA=()
-for d in urban100 sunhays80 ngp_fox opensfm_lund opensfm_berlin alicevision_monstree \
-    alicevision_buddha openmvg_sceaux openmvg_drone openmvg_360 hloc_sacre_coeur; do
-  DATA+=(--data "$POOL/$d")
-done
 rord train "${DATA[@]}" --sfm "$SFM" --init default --train-head both --mode rot45 \
   --train-blocks 1 --steps 1200 --batch 4 --crop 192 --lr 3e-4 --threads "$THREADS" \
   --val-every 200 --out "$RUNS/sfm_ft"
