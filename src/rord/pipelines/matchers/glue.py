@@ -131,7 +131,9 @@ RORD_GLUE_CONF = {
     "device": "cpu",
     "max_keypoints": 2048,
     "max_edge": 1024,
-    "filter_threshold": 0.1,
+    # lower than LightGlue's 0.1: its scores on rord's features run lower on hard real pairs
+    # (PhotoTourism inliers 13–60 → 26–111, strecha AUC@10 0.936 → 0.942; docs/results.md)
+    "filter_threshold": 0.02,
     "weights": None,  # a matcher file of `rord train-matcher` (default: the shipped one)
 }
 

@@ -25,9 +25,14 @@ import numpy as np
 
 from rord.errors import RordError
 from rord.io.h5store import FeatureStore
-from rord.pipelines.matchers.glue import LightGlueMatcher, RordGlueMatcher
+from rord.pipelines.matchers.glue import (
+    LIGHTGLUE_CONF,
+    RORD_GLUE_CONF,
+    LightGlueMatcher,
+    RordGlueMatcher,
+)
 from rord.pipelines.matchers.glue import missing_requirement as lightglue_missing
-from rord.pipelines.matchers.lighterglue import LighterGlueMatcher
+from rord.pipelines.matchers.lighterglue import LIGHTERGLUE_CONF, LighterGlueMatcher
 from rord.pipelines.matchers.lighterglue import missing_requirement as lighterglue_missing
 from rord.pipelines.stores.match import match_pair, match_to_store
 from rord.pipelines.stores.oriented import residual_rotation, store_turns, to_turned_frame
@@ -41,7 +46,16 @@ GLUE_FEATURES = {
     "rord+lightglue": UPRIGHT_FEATURES,
     "xfeat+lighterglue": "xfeat",
 }
-GLUE_CONF = {"filter_threshold": 0.1, "device": "cpu"}
+GLUE_CONF = {"device": "cpu"}
+
+
+def glue_conf_of(name: str, conf: dict | None = None) -> dict:
+    """The store matcher ``name``'s settings: its own default match threshold (each matcher's
+    conf, one place), the CPU, then ``conf``."""
+    own = {"rord+lightglue": RORD_GLUE_CONF, "xfeat+lighterglue": LIGHTERGLUE_CONF}.get(
+        name, LIGHTGLUE_CONF
+    )
+    return {"filter_threshold": own["filter_threshold"]} | GLUE_CONF | dict(conf or {})
 
 
 def glue_missing(name: str) -> str | None:
@@ -51,12 +65,12 @@ def glue_missing(name: str) -> str | None:
 
 def build_glue(name: str, conf: dict | None = None) -> Any:
     """The LightGlue / LighterGlue matcher ``name`` (its network is what matches the stores)."""
-    c = GLUE_CONF | dict(conf or {})
     if name not in GLUE_FEATURES:
         raise RordError(f"unknown learned matcher '{name}' (known: {', '.join(GLUE_FEATURES)})")
     why = glue_missing(name)
     if why:
         raise RordError(f"'{name}' needs `pip install rord[peers]`: {why}")
+    c = glue_conf_of(name, conf)
     if name == "xfeat+lighterglue":
         return LighterGlueMatcher(c)
     if name == "rord+lightglue":
@@ -171,7 +185,7 @@ def match_store(
             f"'{matcher}' matches stores of '{want}' features; {features} holds '{model}'"
         )
     glue = build_glue(matcher, glue_conf)
-    extra = {"matcher": matcher, "glue": GLUE_CONF | dict(glue_conf or {}), "frame": "turned"}
+    extra = {"matcher": matcher, "glue": glue_conf_of(matcher, glue_conf), "frame": "turned"}
     return match_to_store(
         features,
         pairs,
