@@ -11,14 +11,8 @@ import torch
 from rord.cli import main
 from rord.errors import RordError
 from rord.geometry.homography import warp_points
-from rord.train.glue import (
-    MATCHER_TRAIN_CONF,
-    PairFeatures,
-    assignment_nll,
-    assignment_targets,
-    correspondence_targets,
-    train_matcher,
-)
+from rord.train.assignment import assignment_nll, assignment_targets, correspondence_targets
+from rord.train.glue import MATCHER_TRAIN_CONF, PairFeatures, train_matcher
 from tests.conftest import image_folder
 from tests.train.test_train_runs import assert_one_line_error
 
@@ -69,7 +63,7 @@ def test_sfm_targets_follow_the_scene_geometry(tmp_path):
     """SfM crop pairs of a posed plane: every target match is where the plane's homography puts
     it, every unmatched keypoint with a known place has no keypoint near it, and the DoG
     keypoints (place unknown) are neither."""
-    from rord.train.glue import crop_observations
+    from rord.train.assignment import crop_observations
     from rord.train.sfm import SfmPairs
     from tests.train.test_sfm import plane_scene
 
