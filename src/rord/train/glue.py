@@ -54,6 +54,7 @@ from rord.train.run import (
     note,
     restore_checkpoint,
     resume_settings,
+    run_folder,
     save_checkpoint,
     trim_log,
 )
@@ -319,12 +320,7 @@ def check_conf(conf: dict) -> None:
 
 def train_matcher(user_conf: dict, progress: bool = True, stop_at: int | None = None) -> Path:
     """Run (or resume) a matcher training run; returns the exported weights' path."""
-    user_conf = dict(user_conf)
-    if isinstance(user_conf.get("data"), str | Path):
-        user_conf["data"] = [user_conf["data"]]
-    out = Path(user_conf.get("out", MATCHER_TRAIN_CONF["out"]))
-    if out.exists() and not out.is_dir():
-        raise RordError(f"--out {out} is a file, not a run folder")
+    user_conf, out = run_folder(user_conf, MATCHER_TRAIN_CONF["out"])
     lock = RunLock()
     try:
         if out.is_dir():

@@ -273,3 +273,14 @@ def trim_log(path: Path, step: int) -> int:
     if body != path.read_bytes():
         atomic_write_bytes(path, body)
     return len(lines) - len(kept)
+
+
+def run_folder(user_conf: dict, default_out: str) -> tuple[dict, Path]:
+    """A run's user settings (``data`` as a list) and its folder, refused if it is a file."""
+    user_conf = dict(user_conf)
+    if isinstance(user_conf.get("data"), str | Path):
+        user_conf["data"] = [user_conf["data"]]
+    out = Path(user_conf.get("out", default_out))
+    if out.exists() and not out.is_dir():
+        raise RordError(f"--out {out} is a file, not a run folder")
+    return user_conf, out

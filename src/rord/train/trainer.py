@@ -50,6 +50,7 @@ from rord.train.run import (
     read_config_json,
     restore_checkpoint,
     resume_settings,
+    run_folder,
     save_checkpoint,
     trim_log,
 )
@@ -334,12 +335,7 @@ def train(user_conf: dict, progress: bool = True, stop_at: int | None = None) ->
     model) is checked before the run folder is written; one process at a time owns a folder.
     ``stop_at`` ends the process early after that step, as a kill would (used by tests).
     """
-    user_conf = dict(user_conf)
-    if isinstance(user_conf.get("data"), str | Path):
-        user_conf["data"] = [user_conf["data"]]
-    out = Path(user_conf.get("out", TRAIN_CONF["out"]))
-    if out.exists() and not out.is_dir():
-        raise RordError(f"--out {out} is a file, not a run folder")
+    user_conf, out = run_folder(user_conf, TRAIN_CONF["out"])
     lock = RunLock()
     try:
         if out.is_dir():  # an existing run: own it before reading it

@@ -25,14 +25,9 @@ import numpy as np
 
 from rord.errors import RordError
 from rord.io.h5store import FeatureStore
-from rord.pipelines.matchers.glue import (
-    LIGHTGLUE_CONF,
-    RORD_GLUE_CONF,
-    LightGlueMatcher,
-    RordGlueMatcher,
-)
+from rord.pipelines.matchers.glue import LightGlueMatcher, RordGlueMatcher
 from rord.pipelines.matchers.glue import missing_requirement as lightglue_missing
-from rord.pipelines.matchers.lighterglue import LIGHTERGLUE_CONF, LighterGlueMatcher
+from rord.pipelines.matchers.lighterglue import LighterGlueMatcher
 from rord.pipelines.matchers.lighterglue import missing_requirement as lighterglue_missing
 from rord.pipelines.stores.match import match_pair, match_to_store
 from rord.pipelines.stores.oriented import residual_rotation, store_turns, to_turned_frame
@@ -49,15 +44,6 @@ GLUE_FEATURES = {
 GLUE_CONF = {"device": "cpu"}
 
 
-def glue_conf_of(name: str, conf: dict | None = None) -> dict:
-    """The store matcher ``name``'s settings: its own default match threshold (each matcher's
-    conf, one place), the CPU, then ``conf``."""
-    own = {"rord+lightglue": RORD_GLUE_CONF, "xfeat+lighterglue": LIGHTERGLUE_CONF}.get(
-        name, LIGHTGLUE_CONF
-    )
-    return {"filter_threshold": own["filter_threshold"]} | GLUE_CONF | dict(conf or {})
-
-
 def glue_missing(name: str) -> str | None:
     """Why the learned store matcher ``name`` cannot be built here, or None."""
     return lighterglue_missing() if name == "xfeat+lighterglue" else lightglue_missing()
@@ -70,7 +56,7 @@ def build_glue(name: str, conf: dict | None = None) -> Any:
     why = glue_missing(name)
     if why:
         raise RordError(f"'{name}' needs `pip install rord[peers]`: {why}")
-    c = glue_conf_of(name, conf)
+    c = GLUE_CONF | dict(conf or {})  # each matcher's own conf fills in the rest
     if name == "xfeat+lighterglue":
         return LighterGlueMatcher(c)
     if name == "rord+lightglue":
@@ -185,7 +171,10 @@ def match_store(
             f"'{matcher}' matches stores of '{want}' features; {features} holds '{model}'"
         )
     glue = build_glue(matcher, glue_conf)
-    extra = {"matcher": matcher, "glue": glue_conf_of(matcher, glue_conf), "frame": "turned"}
+    settings = (
+        {"filter_threshold": glue.conf["filter_threshold"]} | GLUE_CONF | dict(glue_conf or {})
+    )
+    extra = {"matcher": matcher, "glue": settings, "frame": "turned"}
     return match_to_store(
         features,
         pairs,
