@@ -15,7 +15,6 @@ tables.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -25,10 +24,12 @@ import cv2
 import numpy as np
 import torch
 
+from rord.conf import atomic_write_json
 from rord.geometry.homography import warp_points
 from rord.io.images import read_image
 from rord.matching import match_heads
 from rord.pipelines.matchers.specs import load_pair_matcher
+from rord.pipelines.rotation.frontend import load_matcher
 from rord.presets import is_preset, kind
 from rord.testing.pairs import centred, rotated_pair
 
@@ -108,21 +109,26 @@ def build_pairs(n: int, seed: int, rotate: bool):
 
 
 def evaluate(extractor, pairs, ensemble: dict | None = None) -> dict:
-    """``extractor``: a pair matcher (``extract`` + ``match_features``) or a model's extractor
-    (matched by ``match_heads`` with ``ensemble``)."""
+    """``extractor``: a pair matcher (``extract`` + ``match_features``), a model's extractor
+    (matched by ``match_heads`` with ``ensemble``) or a front-end (``match`` only: no
+    extraction time)."""
     prec = np.zeros((len(pairs), len(THRESHOLDS)))
     n_matches, n_feats, times, angles = [], [], [], []
     for k, (a, b, H, angle) in enumerate(pairs):
-        t0 = time.perf_counter()
-        fa = extractor.extract(a)
-        t1 = time.perf_counter()
-        fb = extractor.extract(b)
-        times += [t1 - t0, time.perf_counter() - t1]
-        if hasattr(extractor, "match_features"):  # a pair matcher
-            m = extractor.match_features(fa, fb)
+        if not hasattr(extractor, "extract"):  # the rotation front-end: upright:NAME
+            m = extractor.match(a, b)
+            n_feats.append(np.nan)
         else:
-            m = match_heads(fa, fb, ensemble)
-        n_feats.append(sum(len(f) for f in fa.values()))
+            t0 = time.perf_counter()
+            fa = extractor.extract(a)
+            t1 = time.perf_counter()
+            fb = extractor.extract(b)
+            times += [t1 - t0, time.perf_counter() - t1]
+            if hasattr(extractor, "match_features"):  # a pair matcher
+                m = extractor.match_features(fa, fb)
+            else:
+                m = match_heads(fa, fb, ensemble)
+            n_feats.append(sum(len(f) for f in fa.values()))
         n_matches.append(len(m))
         angles.append(angle)
         if len(m):
@@ -138,7 +144,7 @@ def evaluate(extractor, pairs, ensemble: dict | None = None) -> dict:
         "mma": prec.mean(0).tolist(),
         "matches": float(np.mean(n_matches)),
         "features": float(np.mean(n_feats)),
-        "ms_per_image": 1000 * float(np.median(times)),
+        "ms_per_image": 1000 * float(np.median(times)) if times else float("nan"),
         "mma3_by_angle": by_bin,
     }
 
@@ -148,6 +154,7 @@ def time_640x480(extractors: dict, rounds: int = 15) -> dict[str, float]:
     (one image per model per round) so that load from other processes hits every model alike."""
     img = read_image(sorted((SHARED / "freiburg_samples").glob("*.png"))[0])
     assert img.shape[:2] == (480, 640)
+    extractors = {k: v for k, v in extractors.items() if hasattr(v, "extract")}
     times: dict[str, list[float]] = {k: [] for k in extractors}
     for r in range(rounds + 2):  # two warm-up rounds: oneDNN builds its kernels first
         for name, ex in extractors.items():
@@ -156,6 +163,10 @@ def time_640x480(extractors: dict, rounds: int = 15) -> dict[str, float]:
             if r >= 2:
                 times[name].append(time.perf_counter() - t0)
     return {k: 1000 * float(np.median(v)) for k, v in times.items()}
+
+
+def _ms(t: float) -> str:
+    return f"{t:.0f}" if np.isfinite(t) else "–"  # front-ends: no extraction of their own
 
 
 def main() -> None:
@@ -184,7 +195,7 @@ def main() -> None:
     }
     results: dict = {}
     extractors: dict = {}
-    for label in args.models:
+    for label in args.models:  # every matcher first: a typo in the last fails before the work
         name = label.split(",")[0].partition(":")[0]
         weights = (
             args.weights
@@ -196,16 +207,23 @@ def main() -> None:
             )
         )
         # any pair-matcher spec (rord.pipelines.matchers): 'rord-ce:union,mode=max',
-        # 'rord-ce-union', 'aliked+lightglue' …
-        ex = load_pair_matcher(label, {"device": "cpu"}, weights)
+        # 'rord-ce-union', 'aliked+lightglue' …; and the front-end's 'upright:NAME'
+        if weights is None:
+            ex = load_matcher(label, {"device": "cpu"})
+        else:
+            ex = load_pair_matcher(label, {"device": "cpu"}, weights)
         if hasattr(ex, "match_conf"):
             ex.match_conf.setdefault("keep_fraction", args.keep_fraction)
-        results[label] = {s: evaluate(ex, p) for s, p in sets.items()}
         extractors[label] = ex
+    for label, ex in extractors.items():
+        results[label] = {s: evaluate(ex, p) for s, p in sets.items()}
         print(f"done {label}", file=sys.stderr)
+        if args.json:  # after each model, so a cut-off run keeps what it finished
+            atomic_write_json(args.json, results)
     print("timing at 640×480", file=sys.stderr)
-    for label, ms in time_640x480(extractors).items():
-        results[label]["ms_640x480"] = ms
+    timed = time_640x480(extractors)
+    for label in results:
+        results[label]["ms_640x480"] = timed.get(label, float("nan"))
     print(f"\n{args.pairs} pairs per set, seed {args.seed}; MMA at 1/3/6/10 px\n")
     print(
         "| method | standard @1/@3/@6/@10 | rotated @1/@3/@6/@10 | average @6/@8/@10 "
@@ -220,7 +238,7 @@ def main() -> None:
             f"{t[0]:.3f} / {t[2]:.3f} / {t[5]:.3f} / {t[9]:.3f} | "
             f"{av[0]:.3f} / {av[1]:.3f} / {av[2]:.3f} | "
             f"{r['standard']['matches']:.0f} / {r['rotated']['matches']:.0f} | "
-            f"{r['standard']['ms_per_image']:.0f} | {r['ms_640x480']:.0f} |"
+            f"{_ms(r['standard']['ms_per_image'])} | {_ms(r['ms_640x480'])} |"
         )
     print("\nRotated set, MMA@3 by rotation angle\n")
     print(
@@ -233,14 +251,14 @@ def main() -> None:
     for name, r in results.items():
         b = r["rotated"]["mma3_by_angle"]
         t = r["ms_640x480"]
-        ratio = f" ({t / ref:.2f}×)" if ref else ""
+        ratio = f" ({t / ref:.2f}×)" if ref and np.isfinite(t) else ""
         print(
             f"| {name} | "
             + " | ".join(f"{b[f'{lo}-{hi}']:.3f}" for lo, hi in BINS)
-            + f" | {r['standard']['mma'][2]:.3f} | {t:.0f}{ratio} |"
+            + f" | {r['standard']['mma'][2]:.3f} | {_ms(t)}{ratio} |"
         )
     if args.json:
-        Path(args.json).write_text(json.dumps(results, indent=2))
+        atomic_write_json(args.json, results)
 
 
 if __name__ == "__main__":

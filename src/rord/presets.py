@@ -83,8 +83,11 @@ PRESETS: dict[str, dict] = {
     },
     UPRIGHT_FEATURES: {
         "description": "the features rord+lightglue matches: the SfM-fine-tuned net's vanilla "
-        "head on DoG keypoints, upright only (alone: mutual nearest neighbours)",
-        "extractor": _bundled("sfm", ["vanilla"], max_keypoints=2048, detector="dog", views=[]),
+        "head on DoG keypoints, upright only, and half as many more found and described at half "
+        "size (alone: mutual nearest neighbours)",
+        "extractor": _bundled(
+            "sfm", ["vanilla"], max_keypoints=2048, coarse_share=0.5, detector="dog", views=[]
+        ),
         "matcher": BY_DATA,
     },
     "vanilla-compact": {

@@ -79,6 +79,15 @@ def resize_bounded(
     return rgb, f
 
 
+def rescale_points(
+    xy: np.ndarray, from_size: tuple[int, int], to_size: tuple[int, int]
+) -> np.ndarray:
+    """N×2 pixel positions of an image of ``from_size`` (w, h) in the same image resized to
+    ``to_size``, pixel-centre convention ((x + 0.5) scales with the image)."""
+    s = np.array([to_size[0] / from_size[0], to_size[1] / from_size[1]], np.float32)
+    return ((np.asarray(xy, np.float32).reshape(-1, 2) + 0.5) * s - 0.5).astype(np.float32)
+
+
 def network_input(rgb: np.ndarray, preprocessing: str, pad_to: int = 0) -> np.ndarray:
     """C×H×W float32 input of a uint8 RGB image; with ``pad_to``, sides padded to 1 mod pad_to
     (strided sampling then commutes with 90° rotations, for the equivariant nets)."""
@@ -123,10 +132,16 @@ class DenseExtractor:
         # 'd2': maxima of the feature map (D2-Net); 'dog': OpenCV's DoG detector, every head
         # describing the same points (sharper localisation, and lets the heads vote on matches)
         "detector": "d2",
+        # with 'dog': also max_keypoints × coarse_share DoG keypoints found and described on the
+        # image at half size, in the same sets (their descriptors see twice the context, so a
+        # 2–4× zoom between two photos meets descriptors of one scale; rord+lightglue's features)
+        "coarse_share": 0.0,
     }
 
     def __init__(self, net: torch.nn.Module, conf: dict | None = None) -> None:
         self.conf = merge_conf(self.default_conf, conf)
+        if self.conf["coarse_share"] and self.conf["detector"] != "dog":
+            raise RordError("coarse_share needs the DoG detector (detector: dog)")
         self.device = resolve_device(self.conf["device"])
         self.group = getattr(net, "group", 1)
         self.pad_to = getattr(net, "pad_to", 0)
@@ -231,7 +246,7 @@ class DenseExtractor:
         h0, w0 = full.shape[:2]
         rgb, f = self.working_image(full)
         if self.conf["detector"] == "dog":
-            out = self._extract_dog(rgb, f, (w0, h0))
+            out = self._extract_dog(rgb, (w0, h0))
         elif self.conf["detector"] == "d2":
             out = self._extract_d2(rgb, f, (w0, h0))
         else:
@@ -239,15 +254,29 @@ class DenseExtractor:
         self.timings["extract"] = time.perf_counter() - t0
         return out
 
-    def _extract_dog(self, rgb: np.ndarray, f: float, size: tuple[int, int]) -> dict:
+    def _extract_dog(self, rgb: np.ndarray, size: tuple[int, int]) -> dict:
         """DoG keypoints (sub-pixel, scale-space) described by every head at the same points."""
         if self.conf["multiscale"]:
             raise RordError("multiscale extraction needs detector 'd2' (the DoG is multi-scale)")
-        gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-        xy, kp_size, response = dog_keypoints(gray, self.conf["max_keypoints"])
-        desc = self.describe(rgb, xy)
-        kp = np.concatenate([xy / f, kp_size[:, None] / f], 1)
+        h, w = rgb.shape[:2]
+        n, share = self.conf["max_keypoints"], self.conf["coarse_share"]
+        kp, response, desc = self._dog_points(rgb, n, size)
+        if share:
+            hw = (max(16, w // 2), max(16, h // 2))
+            half = cv2.resize(rgb, hw, interpolation=cv2.INTER_AREA)
+            k2, r2, d2 = self._dog_points(half, max(1, round(n * share)) if n else None, size)
+            kp, response = np.concatenate([kp, k2]), np.concatenate([response, r2])
+            desc = {name: np.concatenate([desc[name], d2[name]]) for name in self.heads}
         return {name: Features(kp, response, desc[name], size, self.group) for name in self.heads}
+
+    def _dog_points(self, rgb: np.ndarray, n: int | None, size: tuple[int, int]) -> tuple:
+        """DoG keypoints of ``rgb`` described there: keypoints N×3 in the pixels of the
+        original image (``size``: its (w, h)), responses, descriptors per head."""
+        xy, kp_size, response = dog_keypoints(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), n)
+        desc = self.describe(rgb, xy)
+        shown = (rgb.shape[1], rgb.shape[0])
+        kp = np.c_[rescale_points(xy, shown, size), kp_size * size[0] / shown[0]]
+        return kp.astype(np.float32), response, desc
 
     def _extract_d2(self, rgb: np.ndarray, f: float, size: tuple[int, int]) -> dict:
         scales = sorted(self.conf["scales"]) if self.conf["multiscale"] else [1.0]
@@ -299,8 +328,8 @@ class DenseExtractor:
         pos, ij = pos[keep], ij[keep]
         desc = sample_descriptors(fmap, pos)
         score = fmap[ij[:, 0], ij[:, 1]].float().max(dim=1).values / (level + 1)
-        x = px[keep] * (size[0] / shape[1])
-        y = py[keep] * (size[1] / shape[0])
+        x = (px[keep] + 0.5) * (size[0] / shape[1]) - 0.5  # pixel-centre convention
+        y = (py[keep] + 0.5) * (size[1] / shape[0]) - 0.5
         kp = torch.stack([x, y, torch.full_like(x, kp_scale)], dim=1)
         return kp.cpu(), score.cpu(), desc.cpu()
 

@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 
 from rord.errors import RordError
+from rord.extractors.dense import rescale_points
 from rord.geometry.homography import warp_points
 from rord.io.images import to_rgb_uint8
 from rord.types import Features
@@ -52,14 +53,13 @@ class ScaleViews:
         rgb = to_rgb_uint8(image)
         h0, w0 = rgb.shape[:2]
         out = dict(self.inner.extract(rgb))
-        work, f = self.base.working_image(rgb)
+        work, _ = self.base.working_image(rgb)
         wh, ww = work.shape[:2]
         up = out[self.base.heads[0]]
         for k in self.factors:
             sw, sh = max(16, round(ww / k)), max(16, round(wh / k))
             small = cv2.resize(work, (sw, sh), interpolation=cv2.INTER_AREA)
-            sx, sy = sw / ww, sh / wh
-            xy_s = (up.xy * f + 0.5) * np.array([sx, sy], np.float32) - 0.5
+            xy_s = rescale_points(up.xy, (w0, h0), (sw, sh))
             for a in [0, *self.turns]:
                 if a:
                     H, (nw, nh) = self.inner._view(a, sw, sh)

@@ -7,6 +7,7 @@ import time
 import cv2
 import numpy as np
 
+from rord.extractors.dense import rescale_points
 from rord.geometry.homography import rotation_homography, warp_points
 from rord.io.images import to_rgb_uint8
 from rord.types import Features
@@ -51,13 +52,13 @@ class RotatedViews:
         h, w = rgb.shape[:2]
         out = dict(self.base.extract(rgb))
         if self.shared:
-            work, f = self.base.working_image(rgb)
+            work, _ = self.base.working_image(rgb)
             wh, ww = work.shape[:2]
             up = out[self.base.heads[0]]
             for a in self.angles:
                 H, (nw, nh) = self._view(a, ww, wh)
                 turned = cv2.warpPerspective(work, H, (nw, nh), flags=cv2.INTER_LINEAR)
-                xy = warp_points(H, up.xy * f)
+                xy = warp_points(H, rescale_points(up.xy, (w, h), (ww, wh)))
                 b = self.border
                 ok = (xy[:, 0] >= b) & (xy[:, 0] <= nw - 1 - b)
                 ok &= (xy[:, 1] >= b) & (xy[:, 1] <= nh - 1 - b)

@@ -132,7 +132,10 @@ class PairFeatures(torch.utils.data.Dataset):
         if self.extractor is None:  # built in the worker process, on first use
             torch.set_num_threads(1)
             c = self.conf
-            self.extractor = build_extractor(feature_conf(c["network"], c["max_keypoints"]))
+            # one scale: coarse keypoints (added at inference) duplicate fine ones at about the
+            # same place, so nearest-keypoint targets between them would be arbitrary
+            ex = feature_conf(c["network"], c["max_keypoints"], coarse_share=0.0)
+            self.extractor = build_extractor(ex)
         return self.extractor
 
     def features(self, img: np.ndarray) -> dict:

@@ -134,15 +134,24 @@ RORD_GLUE_CONF = {
     # lower than LightGlue's 0.1: its scores on rord's features run lower on hard real pairs
     # (PhotoTourism inliers 13–60 → 26–111, strecha AUC@10 0.936 → 0.942; docs/results.md)
     "filter_threshold": 0.02,
+    # max_keypoints × this many more DoG keypoints, found and described at half size (None: the
+    # features' preset's, 0.5: strecha AUC@10 0.942 → 0.946, H@5 0.725 → 0.750, PhotoTourism
+    # inliers up on all 6 pairs, 2.4× the matching time; docs/results.md)
+    "coarse_share": None,
     "weights": None,  # a matcher file of `rord train-matcher` (default: the shipped one)
 }
 
 
-def feature_conf(network: str, max_keypoints: int) -> dict:
+def feature_conf(network: str, max_keypoints: int, coarse_share: float | None = None) -> dict:
     """The extractor whose features the matcher is trained on and used with: preset
-    ``rord-upright-sfm`` (the vanilla head on DoG keypoints, upright only) on ``network``."""
-    ex = dict(get_preset(UPRIGHT_FEATURES)["extractor"])
-    return ex | {"network": network, "max_keypoints": max_keypoints}
+    ``rord-upright-sfm`` (the vanilla head on DoG keypoints, upright only, plus coarse
+    keypoints found at half size; ``coarse_share``: how many per keypoint, None: the
+    preset's) on ``network``."""
+    ex = dict(get_preset(UPRIGHT_FEATURES)["extractor"]) | {"network": network}
+    ex["max_keypoints"] = max_keypoints
+    if coarse_share is not None:
+        ex["coarse_share"] = coarse_share
+    return ex
 
 
 def glue_net(layers: int, weights: str | Path | None = None) -> torch.nn.Module:
@@ -197,7 +206,8 @@ class RordGlueMatcher(GlueMatcher):
         if saved.get("matcher") != "lightglue" or not isinstance(saved.get("layers"), int):
             raise RordError(f"{path}: not a matcher file of `rord train-matcher`")
         self.name = "rord+lightglue"
-        ex_conf = feature_conf(saved["network"], self.conf["max_keypoints"])
+        c = self.conf
+        ex_conf = feature_conf(saved["network"], c["max_keypoints"], c["coarse_share"])
         ex_conf |= {"device": self.conf["device"], "max_edge": self.conf["max_edge"]}
         self.extractor = build_extractor(ex_conf, label="rord")
         self.net = glue_net(saved["layers"], path).eval()
