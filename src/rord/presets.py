@@ -49,6 +49,7 @@ UPRIGHT_FEATURES = "rord-upright-sfm"  # the learned matcher rord+lightglue's fe
 # cropped to 80 %) and at half resolution, upright and turned (a 2× zoom becomes one scale)
 _DOG = {"max_keypoints": 2048, "detector": "dog", "view_crop": 0.8}
 _DOG_SCALES = _DOG | {"scale_views": [2], "scale_views_turned": True}
+_COARSE = {"max_keypoints": 2048, "coarse_share": 0.5}  # rord+lightglue's: 1024 at half size
 # the default's matching: union rule, per-head pooling, the locality vote cast by the rord head
 # for both (4.5× less matching time than a vote per head, strecha AUC@10 0.946 vs 0.947 upright,
 # 0.942 vs 0.951 at 180°); not vote_enough: 3× faster, but rotated MMA@3 0.86 → 0.78
@@ -82,12 +83,9 @@ PRESETS: dict[str, dict] = {
         "matcher": BY_DATA,
     },
     UPRIGHT_FEATURES: {
-        "description": "the features rord+lightglue matches: the SfM-fine-tuned net's vanilla "
-        "head on DoG keypoints, upright only, and half as many more found and described at half "
-        "size (alone: mutual nearest neighbours)",
-        "extractor": _bundled(
-            "sfm", ["vanilla"], max_keypoints=2048, coarse_share=0.5, detector="dog", views=[]
-        ),
+        "description": "the features rord+lightglue matches: the SfM net's vanilla head on DoG "
+        "keypoints, upright, and half as many found at half size (alone: mutual NN)",
+        "extractor": _bundled("sfm", ["vanilla"], detector="dog", views=[], **_COARSE),
         "matcher": BY_DATA,
     },
     "vanilla-compact": {
@@ -158,9 +156,8 @@ PRESETS: dict[str, dict] = {
     },
 }
 
-# presets rord builds on that users do not pick: the rotation estimator's network (the shipped
-# network's two heads on DoG keypoints, upright and 45° views; the estimator sets its own
-# keypoint cap, longer edge and views)
+# presets rord builds on that users do not pick: the rotation estimator's network (both heads on
+# DoG keypoints, upright and 45° views; the estimator sets its own cap, longer edge and views)
 INTERNAL: dict[str, dict] = {
     "rotation-estimate": {
         "description": "the rotation estimator's features (rord.pipelines.rotation.estimate)",

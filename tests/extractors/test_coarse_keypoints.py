@@ -42,6 +42,31 @@ def test_coarse_keypoints_land_where_the_half_image_has_them(real_photo):
     assert np.median(cos) > 0.9
 
 
+def test_coarse_keypoints_let_rord_lightglue_match_a_zoom(real_photo, offline):
+    """A photo against itself shrunk 2.5×: with coarse keypoints (the shipped default) nearly
+    every match is right; on one scale a third are wrong (measured: 194 of 196 against 110 of
+    164 within 3 px)."""
+    from rord.pipelines.matchers import glue as lg
+    from rord.pipelines.matchers.specs import load_pair_matcher
+
+    why = lg.missing_requirement()
+    if why:
+        pytest.skip(f"LightGlue not available: {why}")
+    h, w = real_photo.shape[:2]
+    sw, sh = round(w / 2.5), round(h / 2.5)
+    small = cv2.resize(real_photo, (sw, sh), interpolation=cv2.INTER_AREA)
+    out = {}
+    for share in (None, 0.0):
+        m = load_pair_matcher("rord+lightglue", {"max_keypoints": 1024, "coarse_share": share})
+        r = m.match(real_photo, small)
+        truth = (r.pts0 + 0.5) * np.array([sw / w, sh / h]) - 0.5
+        ok = np.linalg.norm(truth - r.pts1, axis=1) <= 3
+        out[share] = (int(ok.sum()), float(ok.mean()))
+    coarse, one_scale = out[None], out[0.0]
+    assert coarse[1] > 0.95 and coarse[0] > 150, out
+    assert coarse[0] > 1.4 * one_scale[0] and one_scale[1] < 0.85, out
+
+
 def test_coarse_keypoints_need_dog():
     with pytest.raises(RordError, match="DoG"):
         _extractor(detector="d2", coarse_share=0.5)

@@ -136,7 +136,7 @@ RORD_GLUE_CONF = {
     "filter_threshold": 0.02,
     # max_keypoints × this many more DoG keypoints, found and described at half size (None: the
     # features' preset's, 0.5: strecha AUC@10 0.942 → 0.946, H@5 0.725 → 0.750, PhotoTourism
-    # inliers up on all 6 pairs, 2.4× the matching time; docs/results.md)
+    # inliers up on all 6 pairs, 2.1× the matching time; docs/results.md)
     "coarse_share": None,
     "weights": None,  # a matcher file of `rord train-matcher` (default: the shipped one)
 }
