@@ -6,8 +6,8 @@ random in-plane rotation in [0°, 360°) (as the paper's Rotated HPatches). Mutu
 (two-head models: the correspondence ensemble's matches, before RANSAC; any pair-matcher spec of
 rord.pipelines.matchers, e.g. rord-ce:distance for the paper's rule, rord-ce-union for the union
 preset, aliked+lightglue; and upright:NAME, NAME behind the rotation front-end); a match is
-correct when its reprojection error under the true H is within t px. Also times each model on one 640×480 photo. Prints markdown
-tables.
+correct when its reprojection error under the true H is within t px. Also times each model on one
+640×480 photo. Prints markdown tables.
 
     python benchmarks/rotation_mma.py --models sift rord-ce rord-ce:distance rord-ce-d2 --pairs 100
 """

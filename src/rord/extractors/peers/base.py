@@ -18,7 +18,7 @@ import torch.hub as hub
 
 from rord.conf import merge_conf
 from rord.errors import RordError
-from rord.extractors.dense import bounded_size, resolve_device
+from rord.extractors.dense import bounded_size, rescale_points, resolve_device
 from rord.io.images import to_rgb_uint8
 from rord.types import Features
 
@@ -90,8 +90,7 @@ class PeerExtractor:
         desc = np.asarray(desc, np.float32).reshape(len(xy), -1)
         if len(xy) == 0:
             desc = np.zeros((0, self.descriptor_dim), np.float32)
-        # pixel-centre convention: (x + 0.5) scales with the image
-        xy = (xy + 0.5) * np.array([w0 / w1, h0 / h1], np.float32) - 0.5
+        xy = rescale_points(xy, (w1, h1), (w0, h0))
         desc /= np.linalg.norm(desc, axis=1, keepdims=True) + 1e-12
         kp = np.concatenate([xy, np.full((len(xy), 1), 1.0 / f, np.float32)], axis=1)
         feats = Features(kp, scores, desc, (w0, h0)).top_k(self.conf["max_keypoints"])
