@@ -39,17 +39,27 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from rord.errors import RordError
+from rord.eval.collections import collection_auc, read_models
 from rord.io.images import read_image, write_image
 from rord.pipelines.reconstruct import reconstruct
 from rord.pipelines.rotation.estimate import wrap_deg
 from rord.pipelines.rotation.frontend import turn_image
 
 ROOT = Path(__file__).resolve().parents[1]
-SCENES = ["fountain-P11", "Herz-Jesus-P8", "entry-P10", "castle-P19"]
+STRECHA = ["fountain-P11", "Herz-Jesus-P8", "entry-P10", "castle-P19"]
+SHARED = ["tum-fr2-desk", "kitti-00"]  # shared/data sequences with their ground-truth poses
+SCENES = STRECHA + SHARED  # and every folder of --collections (images/ + gt.txt)
 SETTINGS = ["asshot", "quarter", "uniform"]
+# "orient": the method's orientation file is scored (orientation error columns)
 METHODS = {
     "colmap-sift": None,
+    "default": {"matcher": "auto", "orient": True},
+    "sift": {"matcher": "sift", "orient": False},
+    "sift+aliked-lg-all": {
+        "matcher": "sift+aliked+lightglue",
+        "learned_pairs": "all",
+        "orient": True,
+    },
     "aliked-lg": {"matcher": "aliked+lightglue", "orient": False},
     "orient-aliked-lg": {"matcher": "aliked+lightglue", "orient": True},
     "orient-rord": {"matcher": "rord", "orient": True},
@@ -69,14 +79,68 @@ def shared_data() -> Path:
 
 
 # -- ground truth ---------------------------------------------------------------------------------
-def read_gt(scene: str) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """name → (R world→camera, camera centre) from the LIDAR ``.camera`` files."""
+def read_gt(
+    scene: str, collections: Path | None = None
+) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """name → (R world→camera, camera centre) of a scene's images."""
     out = {}
-    for p in sorted((shared_data() / "strecha_mvs" / "cameras" / scene).glob("*.camera")):
-        v = np.array(p.read_text().split(), np.float64)
-        Rc, C = v[12:21].reshape(3, 3), v[21:24]
-        out[p.name.removesuffix(".camera")] = (Rc.T, C)
+    if scene in STRECHA:  # the LIDAR ``.camera`` files
+        for p in sorted((shared_data() / "strecha_mvs" / "cameras" / scene).glob("*.camera")):
+            v = np.array(p.read_text().split(), np.float64)
+            Rc, C = v[12:21].reshape(3, 3), v[21:24]
+            out[p.name.removesuffix(".camera")] = (Rc.T, C)
+    elif scene == "tum-fr2-desk":  # mocap T_world_cam, nearest timestamp (< 0.2 ms)
+        d = shared_data() / "tum_fr2_desk"
+        gt = np.loadtxt(d / "groundtruth.txt", comments="#")
+        for p in sorted((d / "rgb").glob("*.png")):
+            row = gt[np.argmin(np.abs(gt[:, 0] - float(p.stem)))]
+            Rwc = quat_to_R(row[7], row[4], row[5], row[6])
+            out[p.name] = (Rwc.T, row[1:4])
+    elif scene == "kitti-00":  # 3×4 T_world_cam0 per frame
+        d = shared_data() / "kitti_odometry_00"
+        poses = np.loadtxt(d / "poses.txt").reshape(-1, 3, 4)
+        for p, T in zip(sorted((d / "image_0").glob("*.png")), poses):
+            out[p.name] = (T[:, :3].T, T[:, 3])
+    else:  # a fetched collection: gt.txt 'name qw qx qy qz tx ty tz' (world→camera)
+        for line in (collections / scene / "gt.txt").read_text().splitlines():
+            if not line.strip() or line.startswith("#"):
+                continue
+            n, *v = line.split()
+            R = quat_to_R(*map(float, v[:4]))
+            t = np.array(v[4:7], np.float64)
+            out[n] = (R, -R.T @ t)
     return out
+
+
+def scene_images(scene: str, collections: Path | None) -> list[Path]:
+    if scene in STRECHA:
+        return sorted((shared_data() / "strecha_mvs" / "images" / scene).glob("*.jpg"))
+    if scene == "tum-fr2-desk":
+        return sorted((shared_data() / "tum_fr2_desk" / "rgb").glob("*.png"))
+    if scene == "kitti-00":
+        return sorted((shared_data() / "kitti_odometry_00" / "image_0").glob("*.png"))
+    return sorted(p for p in (collections / scene / "images").iterdir() if p.is_file())
+
+
+def list_scenes(collections: Path | None) -> list[str]:
+    extra = (
+        sorted(d.name for d in collections.iterdir() if (d / "gt.txt").is_file())
+        if collections
+        else []
+    )
+    return SCENES + extra
+
+
+def quat_to_R(w: float, x: float, y: float, z: float) -> np.ndarray:
+    q = np.array([w, x, y, z], np.float64)
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def gt_rolls(gt: dict) -> dict[str, float]:
@@ -89,82 +153,6 @@ def gt_rolls(gt: dict) -> dict[str, float]:
         u = R @ up
         out[n] = float(wrap_deg(90.0 - math.degrees(math.atan2(-u[1], u[0]))))
     return out
-
-
-def turn_rotation(rho_deg: float) -> np.ndarray:
-    """The camera rotation of an image turned counter-clockwise by rho on screen (x right, y
-    down): its camera coordinates are Rz · the original's."""
-    c, s = math.cos(math.radians(rho_deg)), math.sin(math.radians(rho_deg))
-    return np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def angle_deg(R: np.ndarray) -> float:
-    return math.degrees(math.acos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)))
-
-
-def vec_angle(a: np.ndarray, b: np.ndarray) -> float:
-    n = np.linalg.norm(a) * np.linalg.norm(b)
-    return math.degrees(math.acos(np.clip(a @ b / n, -1.0, 1.0))) if n > 0 else 180.0
-
-
-def pose_auc(errors: list[float], thresholds=THRESHOLDS) -> list[float]:
-    """Area under the recall-vs-error curve up to each threshold (failures = ∞), as SuperGlue."""
-    e = np.sort(np.asarray(errors, np.float64))
-    recall = (np.arange(len(e)) + 1) / len(e)
-    e, recall = np.r_[0.0, e], np.r_[0.0, recall]
-    out = []
-    for t in thresholds:
-        k = np.searchsorted(e, t)
-        x, y = np.r_[e[:k], t], np.r_[recall[:k], recall[k - 1]]
-        out.append(float(np.trapezoid(y, x) / t))
-    return out
-
-
-def read_models(sparse: Path) -> list:
-    import pycolmap
-
-    dirs = (
-        [sparse]
-        if (sparse / "images.bin").exists()
-        else sorted(d for d in sparse.iterdir() if d.is_dir() and (d / "images.bin").exists())
-        if sparse.is_dir()
-        else []
-    )
-    return [pycolmap.Reconstruction(str(d)) for d in dirs]
-
-
-def evaluate(models: list, gt: dict, turns: dict[str, float]) -> dict:
-    """Registered images, pose AUC over all pairs, and the camera centres for the figure."""
-    poses, model_of = {}, {}
-    for k, rec in enumerate(models):
-        for iid in rec.reg_image_ids():
-            im = rec.images[iid]
-            if im.name in poses:  # in two models: keep the first (largest)
-                continue
-            T = im.cam_from_world() if callable(im.cam_from_world) else im.cam_from_world
-            R, t = np.asarray(T.rotation.matrix()), np.asarray(T.translation)
-            Rz = turn_rotation(turns.get(im.name, 0.0))
-            poses[im.name] = (Rz.T @ R, Rz.T @ t)  # the original (unturned) camera
-            model_of[im.name] = k
-    names = sorted(gt)
-    errs = []
-    for i, a in enumerate(names):
-        for b in names[i + 1 :]:
-            if a not in poses or b not in poses or model_of[a] != model_of[b]:
-                errs.append(math.inf)
-                continue
-            (Ra, ta), (Rb, tb) = poses[a], poses[b]
-            Rab, tab = Rb @ Ra.T, tb - Rb @ Ra.T @ ta
-            (Ga, Ca), (Gb, Cb) = gt[a], gt[b]
-            ga, gb = -Ga @ Ca, -Gb @ Cb
-            Gab, gab = Gb @ Ga.T, gb - Gb @ Ga.T @ ga
-            errs.append(max(angle_deg(Rab.T @ Gab), vec_angle(tab, gab)))
-    centres = {n: -R.T @ t for n, (R, t) in poses.items() if model_of[n] == 0}
-    return {
-        "registered": len(poses),
-        "auc": pose_auc(errs),
-        "centres": centres,
-    }
 
 
 def orientation_errors(path: Path, truth: dict[str, float]) -> dict:
@@ -194,10 +182,14 @@ def orientation_errors(path: Path, truth: dict[str, float]) -> dict:
 
 
 # -- the runs -------------------------------------------------------------------------------------
-def prepare(scene: str, setting: str, max_edge: int, seed: int, work: Path) -> tuple[Path, dict]:
-    """The setting's image folder (written once) and name → turn applied."""
-    src = sorted((shared_data() / "strecha_mvs" / "images" / scene).glob("*.jpg"))
-    rng = np.random.default_rng([seed, SCENES.index(scene) if scene in SCENES else 99])
+def prepare(
+    scene: str, setting: str, max_edge: int, seed: int, work: Path, collections: Path | None
+) -> tuple[Path, dict]:
+    """The setting's image folder (written once, JPEG quality 95 under the source's name with a
+    .jpg suffix) and name → turn applied."""
+    src = scene_images(scene, collections)
+    scenes = list_scenes(collections)
+    rng = np.random.default_rng([seed, scenes.index(scene)])
     if setting == "asshot":
         angles = np.zeros(len(src))
     elif setting == "quarter":
@@ -218,9 +210,13 @@ def prepare(scene: str, setting: str, max_edge: int, seed: int, work: Path) -> t
             if f < 1:
                 img = cv2.resize(img, None, fx=f, fy=f, interpolation=cv2.INTER_AREA)
             img = turn_image(img, turns[p.name])[0]
-            write_image(tmp / p.name, img)  # .jpg: JPEG (write_image picks by suffix)
+            write_image(tmp / jpg_name(p.name), img)  # .jpg: JPEG (write_image picks by suffix)
         tmp.rename(folder)
-    return folder, turns
+    return folder, {jpg_name(n): a for n, a in turns.items()}
+
+
+def jpg_name(name: str) -> str:
+    return str(Path(name).with_suffix(".jpg"))
 
 
 def run_colmap_sift(images: Path, out: Path) -> dict:
@@ -229,9 +225,7 @@ def run_colmap_sift(images: Path, out: Path) -> dict:
     from rord.pipelines.colmap import quiet
 
     done = out / "timings.json"
-    if done.is_file():  # an earlier run of the benchmark: reused
-        return {"timings": json.loads(done.read_text()), "sparse": out / "sparse"}
-    shutil.rmtree(out, ignore_errors=True)
+    shutil.rmtree(out, ignore_errors=True)  # run again: its time is the row's yardstick
     out.mkdir(parents=True)
     db, sparse = out / "database.db", out / "sparse"
     sparse.mkdir()
@@ -252,21 +246,23 @@ def run_colmap_sift(images: Path, out: Path) -> dict:
     return {"timings": t, "sparse": sparse}
 
 
+def sift_first(method: str) -> bool:
+    m = METHODS[method]
+    return m is not None and (m["matcher"] == "auto" or m["matcher"].startswith("sift"))
+
+
 def run_method(
     method: str, images: Path, out: Path, shared_orientation: Path | None, extra: dict
 ) -> dict:
+    """One fresh run (the row's time is measured beside COLMAP's, in the same run)."""
+    shutil.rmtree(out, ignore_errors=True)
     if METHODS[method] is None:
         return run_colmap_sift(images, out)
     conf = dict(METHODS[method]) | extra
-    if conf["orient"] and shared_orientation is not None and shared_orientation.is_file():
+    shared = shared_orientation is not None and shared_orientation.is_file()
+    if conf["orient"] and shared and not sift_first(method):
         conf["orientation"] = str(shared_orientation)  # oriented once per setting
-    try:  # an earlier run with the same settings resumes (its stages' times are kept)
-        sparse = reconstruct(images, out, conf, progress=False)
-    except RordError as e:
-        if "other settings" not in str(e):
-            raise
-        shutil.rmtree(out, ignore_errors=True)
-        sparse = reconstruct(images, out, conf, progress=False)
+    sparse = reconstruct(images, out, conf, progress=False)
     summary = json.loads((out / "summary.json").read_text())
     return {"timings": summary["timings"], "sparse": sparse, "summary": summary}
 
@@ -283,7 +279,7 @@ def figure(rows: list[dict], gt_all: dict, path: Path) -> None:
 
     keys = sorted(
         {(r["scene"], r["setting"]) for r in rows},
-        key=lambda k: (SCENES.index(k[0]), SETTINGS.index(k[1])),
+        key=lambda k: (SCENE_ORDER.index(k[0]), SETTINGS.index(k[1])),
     )
     methods = [m for m in METHODS if any(r["method"] == m for r in rows)]
     fig, axes = plt.subplots(
@@ -339,17 +335,33 @@ def similarity(X: np.ndarray, Y: np.ndarray):
     return lambda Z: s * Z @ R.T + (my - s * R @ mx)
 
 
+SCENE_ORDER: list[str] = list(SCENES)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scenes", nargs="+", default=SCENES[:2], choices=SCENES)
+    ap.add_argument(
+        "--collections", default=None, help="a folder of collections (NAME/images, NAME/gt.txt)"
+    )
+    ap.add_argument(
+        "--scenes",
+        nargs="+",
+        default=STRECHA[:2],
+        help=f"{', '.join(SCENES)}, a collection's name, or 'all'",
+    )
     ap.add_argument("--settings", nargs="+", default=SETTINGS, choices=SETTINGS)
-    ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
+    ap.add_argument(
+        "--methods", nargs="+", default=["colmap-sift", "default"], choices=list(METHODS)
+    )
     ap.add_argument("--max-edge", type=int, default=1024)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument(
-        "--max-keypoints", type=int, default=1024, help="rord's pipelines (hloc's ALIKED default)"
+        "--max-keypoints",
+        type=int,
+        default=None,
+        help="rord's pipelines (default: each extractor's own)",
     )
-    ap.add_argument("--threads", type=int, default=1, help="torch threads (1: shared cores)")
+    ap.add_argument("--threads", type=int, default=2, help="torch threads (COLMAP uses every core)")
     ap.add_argument("--work", default="/tmp/rord_bench_reconstruct", help="images and outputs")
     ap.add_argument(
         "--figure", default=None, help="PNG of the camera centres (default: WORK/cameras.png)"
@@ -359,69 +371,84 @@ def main() -> None:
     import torch
 
     torch.set_num_threads(args.threads)
-    extra = {"max_keypoints": args.max_keypoints}
+    collections = Path(args.collections) if args.collections else None
+    known = list_scenes(collections)
+    SCENE_ORDER[:] = known
+    scenes = known if args.scenes == ["all"] else args.scenes
+    bad = [s for s in scenes if s not in known]
+    if bad:
+        raise SystemExit(f"unknown scene(s) {bad} (known: {', '.join(known)})")
+    extra = {"max_keypoints": args.max_keypoints} if args.max_keypoints else {}
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     head = (
-        f"{'scene':<14} {'setting':<8} {'method':<17} {'reg':>5} {'ori med/max°':>13} {'wq':>3} "
+        f"{'scene':<16} {'setting':<8} {'method':<19} {'reg':>5} {'mod':>3} {'ori med/max°':>13} {'wq':>3} "
         f"{'AUC@5':>6} {'@10':>6} {'@20':>6} {'orient':>7} {'extract':>7} {'match':>6} "
-        f"{'v+map':>6} {'total s':>8}"
+        f"{'v+map':>6} {'wall s':>7} {'×colmap':>7}"
     )
     print(head)
     print("-" * len(head), flush=True)
     rows, gt_all = [], {}
-    for scene in args.scenes:
-        gt = read_gt(scene)
+    for scene in scenes:
+        gt = {jpg_name(n): v for n, v in read_gt(scene, collections).items()}
         gt_all[scene] = gt
         rolls = gt_rolls(gt)
         for setting in args.settings:
-            images, turns = prepare(scene, setting, args.max_edge, args.seed, work)
+            images, turns = prepare(scene, setting, args.max_edge, args.seed, work, collections)
             truth = {n: float(wrap_deg(rolls[n] - turns[n])) for n in gt}
-            shared = None
+            shared, colmap_wall = None, None
             for method in args.methods:
                 out = work / "runs" / images.name / method
                 t0 = time.perf_counter()
                 try:
                     res = run_method(method, images, out, shared, extra)
                 except Exception as e:  # noqa: BLE001 - one failed run is a row, not the end
-                    print(f"{scene:<14} {setting:<8} {method:<17} FAILED: {e}", flush=True)
+                    print(f"{scene:<16} {setting:<8} {method:<19} FAILED: {e}", flush=True)
                     continue
                 wall = time.perf_counter() - t0
+                if method == "colmap-sift":
+                    colmap_wall = wall
                 t = res["timings"]
-                if METHODS[method] and METHODS[method]["orient"]:
+                scored = METHODS[method] is not None and METHODS[method]["orient"]
+                if scored and not sift_first(method):
                     if shared is None:
                         shared = out / "orientation.txt"
                         orient_s = t.get("orient", 0.0)
                     t["orient"] = orient_s  # shared: the first oriented method's time
+                own = out / "orientation.txt"
                 ori = (
-                    orientation_errors(shared, truth)
-                    if METHODS[method] and METHODS[method]["orient"]
+                    orientation_errors(shared if not sift_first(method) else own, truth)
+                    if scored
                     else {}
                 )
-                ev = evaluate(read_models(Path(res["sparse"])), gt, turns)
-                total = sum(v for k, v in t.items() if k != "total_this_run")
+                models = read_models(Path(res["sparse"]))
+                ev = collection_auc(models, gt, turns, THRESHOLDS)
                 row = {
                     "scene": scene,
                     "setting": setting,
                     "method": method,
                     "images": len(gt),
                     "registered": ev["registered"],
+                    "models": len(models),
                     "auc": ev["auc"],
                     "orientation": ori,
                     "timings": t,
-                    "total": total,
                     "wall": wall,
+                    "ratio": wall / colmap_wall if colmap_wall else None,
+                    "model_from": res.get("summary", {}).get("model_from"),
                     "centres": {n: c.tolist() for n, c in ev["centres"].items()},
                 }
                 rows.append(row)
+                ext = t.get("extract", 0) + t.get("sift", 0)
+                vmap = sum(t.get(k, 0) for k in ("verify", "map", "sift_map"))
                 print(
-                    f"{scene:<14} {setting:<8} {method:<17} {ev['registered']:>2}/{len(gt):<2} "
+                    f"{scene:<16} {setting:<8} {method:<19} {ev['registered']:>2}/{len(gt):<2} {len(models):>3} "
                     f"{fmt(ori.get('median'), '.1f'):>6}/{fmt(ori.get('max'), '.1f'):<6} "
                     f"{ori.get('wrong_q', '-'):>3} "
                     + " ".join(f"{a:>6.3f}" for a in ev["auc"])
-                    + f" {fmt(t.get('orient'), '.1f'):>7} {fmt(t.get('extract'), '.1f'):>7} "
+                    + f" {fmt(t.get('orient'), '.1f'):>7} {fmt(ext, '.1f'):>7} "
                     f"{fmt(t.get('match', 0) + t.get('pairs', 0), '.1f'):>6} "
-                    f"{fmt(t.get('verify', 0) + t.get('map', 0), '.1f'):>6} {total:>8.1f}",
+                    f"{fmt(vmap, '.1f'):>6} {wall:>7.1f} {fmt(row['ratio'], '.2f'):>7}",
                     flush=True,
                 )
                 (work / "results.partial.json").write_text(json.dumps(rows))

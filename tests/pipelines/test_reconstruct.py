@@ -201,21 +201,29 @@ def test_lightglue_on_an_oriented_store(tmp_path, matcher, model):
 @pytest.mark.slow
 @needs_pycolmap
 def test_reconstruct_turned_copies_registers_and_orients(tmp_path):
+    """COLMAP's SIFT and rord's own features on every pair (learned_pairs='all'): the
+    collection is oriented (quarter turns and 37°), both matchers' matches are mapped together,
+    a rerun skips every stage, other settings refuse."""
     from rord.pipelines.reconstruct import reconstruct
 
     folder = turned_copies(tmp_path / "img")
     out = tmp_path / "out"
-    conf = {"matcher": "sift", "orient_conf": CHEAP_ORIENT}
+    conf = {"matcher": "sift+rord", "learned_pairs": "all", "orient_conf": CHEAP_ORIENT}
     sparse = reconstruct(folder, out, conf, progress=False)
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["registered"] >= 3, summary
+    assert summary["registered"] == 4 and summary["model_from"] == "union", summary
+    assert summary["learned_pairs"] == 6 and summary["sift_registered"] == 4
     assert (sparse / "images.bin").is_file() or (sparse / "0" / "images.bin").is_file()
     from rord.io.orientation import read_orientation
 
     angles = read_orientation(out / "orientation.txt")
     err = orientation_errors(angles, {p.name: a for p, a in zip(FRAMES, TURNS)})
     assert err.max() < 15.0, err  # real frames: the camera itself rolls a little between them
-    assert "registered 4 of 4" in (out / "summary.txt").read_text() or summary["registered"] == 3
+    # the union holds SIFT's keypoints and rord's: more 3D points than SIFT's model alone
+    from rord.eval.collections import read_models
+
+    union, sift = read_models(sparse)[0], read_models(out / "sparse_sift")[0]
+    assert union.num_points3D() > sift.num_points3D() > 50
     # a rerun skips every stage; other settings refuse
     reconstruct(folder, out, conf, progress=False)
     again = json.loads((out / "summary.json").read_text())
@@ -238,7 +246,7 @@ def test_reconstruct_extracts_on_dask_workers_as_in_one_process(tmp_path, capsys
     folder = turned_copies(tmp_path / "img")
     ori = tmp_path / "orientation.txt"
     ori.write_text("".join(f"{p.name} {-a} 1\n" for p, a in zip(FRAMES, TURNS)))
-    base = ["reconstruct", str(folder), "--matcher", "sift", "--orientation", str(ori), "--quiet"]
+    base = ["reconstruct", str(folder), "--matcher", "rord", "--orientation", str(ori), "--quiet"]
     assert main([*base, "--out", str(tmp_path / "one")]) == 0
     assert main([*base, "--out", str(tmp_path / "dask"), "--workers", "2"]) == 0
     capsys.readouterr()
@@ -271,7 +279,6 @@ def test_reconstruct_cli_names_an_unreadable_file_and_goes_on(tmp_path, capsys):
             str(out),
             "--matcher",
             "sift",
-            "--no-orient",
             "--quiet",
         ]
     )
@@ -321,7 +328,7 @@ def test_bad_input_is_one_line(tmp_path, capsys):
                 "--out",
                 str(tmp_path / f"r-{label}"),
                 "--matcher",
-                "sift",
+                "rord",
                 "--orientation",
                 str(bad),
             ],

@@ -293,10 +293,13 @@ def list_images(
         if src.is_dir():
             root = src.absolute()
             paths = sorted(
-                p
-                for p in root.rglob("*")
-                if is_image_file(p)
-                and not any(part.startswith(".") for part in p.relative_to(root).parts)
+                (
+                    p
+                    for p in root.rglob("*")
+                    if is_image_file(p)
+                    and not any(part.startswith(".") for part in p.relative_to(root).parts)
+                ),
+                key=lambda p: natural_key(p.relative_to(root).as_posix()),
             )
             if not paths:
                 raise RordError(f"no images ({', '.join(sorted(IMAGE_EXTS))}) found in {src}")
