@@ -1,0 +1,234 @@
+"""Photos to a COLMAP model in one call, hloc style: ``reconstruct(images, out, conf) -> Path``.
+
+Two kinds of pipeline (``conf["matcher"]``):
+
+* **COLMAP's SIFT under a learned matcher** (``sift+NAME``, the default ``auto``): COLMAP's own
+  SIFT pipeline runs first (``sift``: extraction, matching of the planned pairs, verification
+  into ``sift.db``; ``sift_map``: its incremental mapper into ``sparse_sift``). SIFT is rotation
+  invariant, so this needs no orientation, and it is the floor: the result is never below
+  COLMAP's own on the same images. Only where SIFT leaves images out of its largest model (or on
+  every pair, with ``learned_pairs='all'``) do the learned stages run, on the pairs that touch
+  those images: ``orient`` the collection, ``extract`` the learned features upright,
+  ``match`` → ``matches.h5``, ``verify`` → ``database.db`` (SIFT's database with the learned
+  keypoints appended and, per matched pair, the union of both matchers' matches, verified again
+  by COLMAP), ``map`` → ``sparse_union``. The model that registers more images becomes
+  ``sparse/``. Plain ``sift`` is COLMAP's pipeline alone.
+* **a learned matcher alone** (``aliked+lightglue``, ``rord`` … of ``PIPELINES``): ``orient``,
+  ``extract``, ``pairs``, ``match``, ``verify`` (``database.db``), ``map`` (``sparse/``).
+
+Each stage's output is written atomically into ``out`` and recorded in ``out/reconstruct.json``:
+a rerun skips the finished stages (a stage whose output is gone is redone, and every later stage
+with it), and a rerun with other settings refuses. Image names are as in ``images`` (a folder's
+names in natural order: img2 before img10), cameras in the pixels of the files as given.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+from rord.conf import atomic_write_bytes, atomic_write_json, merge_conf
+from rord.errors import RordError
+from rord.pipelines import colmap
+from rord.pipelines.reconstruct.options import LEARNED_PAIRS, default_conf
+from rord.pipelines.reconstruct.stages import Run, place, say
+from rord.pipelines.stores.oriented import MODES
+
+
+def _largest(models: list[dict]) -> set[str]:
+    return set(models[0]["registered"]) if models else set()
+
+
+def _score(models: list[dict]) -> tuple[int, int]:
+    """(images in the largest model, images registered in any): the larger, the better."""
+    return len(_largest(models)), len({n for m in models for n in m["registered"]})
+
+
+def reconstruct(
+    images: str | Path,
+    out: str | Path,
+    conf: dict | None = None,
+    progress: bool = True,
+) -> Path:
+    """Photos (a folder or an image list) to a COLMAP model in ``out/sparse``; see module
+    docstring. Returns ``out/sparse``. Images that cannot be read, oriented or registered are
+    named in ``out/summary.txt``; an error only when nothing could be reconstructed at all."""
+    t_all = time.perf_counter()
+    c = merge_conf(default_conf, conf)
+    if c["turn"] not in MODES:
+        raise RordError(f"unknown turn '{c['turn']}' ({', '.join(MODES)})")
+    if c["learned_pairs"] not in LEARNED_PAIRS:
+        raise RordError(
+            f"unknown learned_pairs '{c['learned_pairs']}' ({', '.join(LEARNED_PAIRS)})"
+        )
+    out = Path(out)
+    run = Run(images, out, c, progress)
+    if run.pipe["sift"]:
+        models, chosen = _sift_first(run)
+    else:
+        models, chosen = _learned_only(run)
+    run.timings["total_this_run"] = time.perf_counter() - t_all
+    problems = list(dict.fromkeys(run.problems))  # a file both stages could not read: once
+    summary = _summary(run, models, problems, chosen)
+    atomic_write_json(out / "summary.json", summary)
+    atomic_write_bytes(out / "summary.txt", (summary_text(summary) + "\n").encode())
+    return out / "sparse"
+
+
+def _readable(run: Run, images) -> list[str]:
+    good = [n for n in run.names if n not in run.failed]
+    for n, r in run.failed.items():
+        run.problems.append(r if r.startswith(n) else f"{n}: {r}")
+    if len(good) < 2:
+        raise RordError(
+            f"fewer than two readable images in {images}"
+            + (f": {run.problems[0]}" if run.problems else "")
+        )
+    return good
+
+
+def _learned_only(run: Run) -> tuple[list[dict], str]:
+    c, out = run.c, run.out
+    pairs = run.plan(list(run.names))
+    run.orient(pairs)
+    features = run.extract(run.names)
+    good = set(_readable(run, run.root))
+    matches = run.match(features, [(a, b) for a, b in pairs if a in good and b in good])
+    database = out / "database.db"
+
+    def verify() -> dict:
+        camera = colmap.parse_camera(c["camera"]) if c["camera"] else None
+        single = c["single_camera"]
+        return colmap.export_colmap(
+            features, matches, database, camera, single is True, True, c["min_matches"],
+            camera_per_size=single == "auto",
+        )  # fmt: skip
+
+    run.stage("verify", (database,), verify)
+    return run.map("map", database, out / "sparse"), "learned"
+
+
+def _sift_first(run: Run) -> tuple[list[dict], str]:
+    """COLMAP's SIFT, then the learned matcher where SIFT left images out (module docstring)."""
+    c, out = run.c, run.out
+    pairs = run.plan(list(run.names))
+    sift_db = out / "sift.db"
+
+    def sift() -> dict:
+        camera = colmap.parse_camera(c["camera"]) if c["camera"] else None
+        return colmap.sift_database(
+            run.root, run.names, pairs, sift_db, camera, c["single_camera"], c["max_edge"],
+            c["max_keypoints"], run.device,
+        )  # fmt: skip
+
+    info = run.stage("sift", (sift_db,), sift)
+    run.failed.update({n: f"{n}: COLMAP cannot read it" for n in info["unread"]})
+    good = _readable(run, run.root)
+    sift_models = run.map("sift_map", sift_db, out / "sparse_sift")
+    keep = _largest(sift_models)
+    if run.pipe["extractor"] is None:
+        todo = []
+    elif c["learned_pairs"] == "all":
+        todo = [(a, b) for a, b in pairs if a in good and b in good]
+    else:
+        todo = [(a, b) for a, b in pairs if a in good and b in good and not {a, b} <= keep]
+    chosen, models = "sift", sift_models
+    if todo:
+        say(run.progress, f"the learned matcher on {len(todo)} of {len(pairs)} pairs")
+        run.orient(pairs)
+        features = run.extract(sorted({n for p in todo for n in p}, key=good.index))
+        matches = run.match(features, todo)
+        database = out / "database.db"
+
+        def verify() -> dict:
+            return colmap.add_store_matches(sift_db, features, matches, database, c["min_matches"])
+
+        run.stage("verify", (database,), verify)
+        union = run.map("map", database, out / "sparse_union")
+        better = _score(union) > _score(sift_models)
+        if better or (c["learned_pairs"] == "all" and _score(union) == _score(sift_models)):
+            chosen, models = "union", union
+    run.timings["learned_pairs"] = len(todo)
+    place(out / ("sparse_union" if chosen == "union" else "sparse_sift"), out / "sparse", models)
+    return models, chosen
+
+
+def _registered(models: list[dict] | None) -> int | None:
+    return None if models is None else len({n for m in models for n in m["registered"]})
+
+
+def _summary(run: Run, models: list[dict], problems: list[str], chosen: str) -> dict:
+    names, failed = run.names, run.failed
+    registered = sorted({n for m in models for n in m["registered"]})
+    best = models[0] if models else None
+    sift = run.state.info("sift_map").get("models")
+    return {
+        "matcher": run.pipe["name"],
+        "model_from": chosen,  # 'sift' (COLMAP's SIFT alone), 'union' (with the learned), 'learned'
+        "images": len(names),
+        "registered": len(registered),
+        "sift_registered": _registered(sift),
+        "learned_pairs": run.timings.get("learned_pairs", 0),
+        "union_registered": _registered(run.state.info("map").get("models"))
+        if run.pipe["sift"]
+        else None,
+        "models": [
+            {
+                k: m[k]
+                for k in (
+                    "model",
+                    "registered_images",
+                    "points3D",
+                    "mean_reprojection_error",
+                    "path",
+                )
+            }
+            for m in models
+        ],
+        "points3D": best["points3D"] if best else 0,
+        "mean_reprojection_error": best["mean_reprojection_error"] if best else math.nan,
+        "not_registered": [n for n in names if n not in registered and n not in failed],
+        "unreadable": sorted(failed),
+        "not_oriented": list(run.not_oriented),
+        "turned": {n: t for n, (t, _) in run.turns.items() if t},
+        "timings": run.timings,
+        "problems": problems,
+    }
+
+
+def summary_text(s: dict) -> str:
+    """The one-screen summary of a reconstruction."""
+    lines = [f"{s['matcher']}: registered {s['registered']} of {s['images']} images"]
+    if s.get("learned_pairs"):
+        kept = "kept" if s["model_from"] == "union" else "not better: COLMAP's SIFT model kept"
+        lines.append(
+            f"  COLMAP's SIFT alone registered {s['sift_registered']}; the learned matcher on "
+            f"{s['learned_pairs']} pairs: {s['union_registered']} ({kept})"
+        )
+    for m in s["models"]:
+        lines.append(
+            f"  model {m['model']}: {m['registered_images']} images, {m['points3D']} points, "
+            f"mean reprojection error {m['mean_reprojection_error']:.2f} px → {m['path']}"
+        )
+    if not s["models"]:
+        lines.append("  no model: the images share too few verified matches")
+    if s["turned"]:
+        lines.append(f"  turned upright before extraction: {len(s['turned'])} image(s)")
+    for key, label in (
+        ("unreadable", "unreadable"),
+        ("not_oriented", "not oriented"),
+        ("not_registered", "not registered"),
+    ):
+        if s[key]:
+            more = f" … ({len(s[key])})" if len(s[key]) > 8 else ""
+            lines.append(f"  {label}: {', '.join(s[key][:8])}{more}")
+    t = s["timings"]
+    lines.append(
+        "  time: "
+        + ", ".join(
+            f"{k} {v:.1f} s" for k, v in t.items() if k not in ("total_this_run", "learned_pairs")
+        )
+        + f" (this run {t.get('total_this_run', 0.0):.1f} s)"
+    )
+    return "\n".join(lines)

@@ -1,0 +1,247 @@
+"""The stages of one ``reconstruct`` call (``Run``), and COLMAP's mapper into a model folder."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import sys
+import time
+import uuid
+from pathlib import Path
+
+from rord.conf import merge_conf
+from rord.io.images import list_images
+from rord.io.pairs import read_pairs, write_pairs
+from rord.pipelines import colmap
+from rord.pipelines.pairs import exhaustive, sequential
+from rord.pipelines.reconstruct.options import (
+    LEARNED_STAGES,
+    OUTPUTS,
+    SIFT_STAGES,
+    pipeline,
+    resolve_device,
+)
+from rord.pipelines.reconstruct.state import RunState, settings
+from rord.pipelines.rotation.orient import default_conf as ORIENT_CONF
+from rord.pipelines.rotation.orient import orient_collection
+from rord.pipelines.stores.distributed import check_scheduler, extract_distributed
+from rord.pipelines.stores.extract import extract_to_store, extractor_meta
+from rord.pipelines.stores.glue import match_store
+from rord.pipelines.stores.oriented import orientation_meta, read_turns
+from rord.presets import (
+    extraction_conf,
+    load_model,
+)
+
+
+def say(progress: bool, text: str) -> None:
+    if progress:
+        print(f"reconstruct: {text}", file=sys.stderr, flush=True)
+
+
+class Run:
+    """One ``reconstruct`` call: the merged conf, the state file and what the stages report."""
+
+    def __init__(self, images, out: Path, c: dict, progress: bool) -> None:
+        self.c, self.out, self.progress = c, out, progress
+        self.pipe = pipeline(c["matcher"])
+        self.device = resolve_device(c["device"])
+        self.dask = c["scheduler"] is not None or c["workers"] is not None
+        if self.dask:
+            check_scheduler(c["scheduler"], c["workers"])
+        self.root, self.names = list_images(images)
+        self.given = (
+            read_turns(c["orientation"], self.names, c["turn"], c["keep_deg"])
+            if c["orientation"]
+            else None
+        )
+        out.mkdir(parents=True, exist_ok=True)
+        order = SIFT_STAGES if self.pipe["sift"] else LEARNED_STAGES
+        self.state = RunState(out, settings(c, self.names, self.root), order)
+        self.timings: dict[str, float] = {}
+        self.problems: list[str] = []
+        self.failed: dict[str, str] = {}
+        self.not_oriented: list[str] = []
+        self.turns: dict[str, tuple[float, float]] = {}
+
+    def stage(self, name: str, outputs: tuple[Path, ...], fn) -> dict:
+        """Run ``fn() -> info`` unless the stage is done with its outputs in place. A stage that
+        runs removes every later stage's output first: those were made from its old output (its
+        own partial output stays, for the stores to resume from)."""
+        if not self.state.done(name, *outputs):
+            order = self.state.order
+            for later in order[order.index(name) + 1 :]:
+                for f in OUTPUTS[later]:
+                    p = self.out / f
+                    if p.is_dir():
+                        shutil.rmtree(p)
+                    elif p.exists():
+                        p.unlink()
+            say(self.progress, f"{name} …")
+            t0 = time.perf_counter()
+            info = fn()
+            self.state.finish(name, {"seconds": time.perf_counter() - t0, **info})
+        info = self.state.info(name)
+        self.timings[name] = info["seconds"]
+        return info
+
+    # -- the stages ------------------------------------------------------------------------------
+    def plan(self, good: list[str]) -> list[tuple[str, str]]:
+        pairs_file = self.out / "pairs.txt"
+
+        def run() -> dict:
+            mode = self.c["pairs"]
+            if mode not in ("auto", "exhaustive", "sequential"):
+                keep = set(good)
+                pairs = [(a, b) for a, b in read_pairs(mode) if a in keep and b in keep]
+            else:
+                if mode == "auto":
+                    mode = "exhaustive" if len(good) <= self.c["exhaustive_max"] else "sequential"
+                pairs = (
+                    exhaustive(good) if mode == "exhaustive" else sequential(good, self.c["window"])
+                )
+            write_pairs(pairs_file, pairs)
+            return {"pairs": len(pairs)}
+
+        self.stage("pairs", (pairs_file,), run)
+        return read_pairs(pairs_file)
+
+    def orient(self, pairs: list[tuple[str, str]]) -> None:
+        """The ``orient`` stage (unless given a file or turned off): the turns of ``self.turns``."""
+        c = self.c
+        if self.given is not None:
+            self.turns = self.given
+            return
+        if not c["orient"]:
+            return
+        orient_file = self.out / "orientation.txt"
+
+        def run() -> dict:
+            oc = merge_conf(ORIENT_CONF, c["orient_conf"])
+            oc["estimate"] = dict(oc["estimate"]) | {"device": self.device}
+            o = orient_collection(
+                {n: self.root / n for n in self.names if n not in self.failed},
+                pairs, oc, self.progress,
+            )  # fmt: skip
+            o.write(orient_file)
+            return {"not_oriented": o.not_oriented, "problems": o.problems}
+
+        info = self.stage("orient", (orient_file,), run)
+        self.turns = read_turns(orient_file, self.names, c["turn"], c["keep_deg"])
+        self.not_oriented = info["not_oriented"]
+        self.problems += info["problems"]
+
+    def extract(self, names: list[str]) -> Path:
+        c, features = self.c, self.out / "features.h5"
+
+        def run() -> dict:
+            model = self.pipe["extractor"]
+            turns = {n: t for n, t in self.turns.items() if n in set(names)}
+            ori = orientation_meta(turns, c["turn"], c["keep_deg"]) if turns else None
+            if self.dask:
+                spec = {
+                    "model": model,
+                    "weights": None,
+                    "device": self.device,
+                    "max_keypoints": c["max_keypoints"],
+                    "multiscale": None,
+                    "max_edge": c["max_edge"],
+                }
+                res = extract_distributed(
+                    self.root, names, features, spec, False, c["scheduler"], c["workers"],
+                    turns=turns or None, orientation=ori,
+                )  # fmt: skip
+            else:
+                ex_conf = extraction_conf(model, self.device, c["max_keypoints"], c["max_edge"])
+                ex = load_model(model, None, ex_conf)
+                meta = extractor_meta(ex, model, None, False)
+                meta.pop("device", None)  # where it ran is not what it gives: resumable anywhere
+                if turns:
+                    meta["orientation"] = ori
+                res = extract_to_store(
+                    ex, self.root, names, features, meta, show_progress=self.progress,
+                    turns=turns or None,
+                )  # fmt: skip
+            return {
+                "failed": res["failed"],
+                "turned": sum(1 for t, _ in turns.values() if t),
+                "images": len(names),
+            }
+
+        info = self.stage("extract", (features,), run)
+        self.failed.update(info["failed"])
+        return features
+
+    def match(self, features: Path, pairs: list[tuple[str, str]]) -> Path:
+        matches = self.out / "matches.h5"
+
+        def run() -> dict:
+            glue_conf = {"device": self.device}
+            res = match_store(
+                features, pairs, matches, self.pipe["matcher"], None,
+                glue_conf if self.pipe["matcher"] else None, show_progress=self.progress,
+            )  # fmt: skip
+            return {"failed": res["failed"], "pairs": len(pairs)}
+
+        info = self.stage("match", (matches,), run)
+        self.problems += list(info["failed"].values())
+        return matches
+
+    def map(self, stage: str, database: Path, sparse: Path) -> list[dict]:
+        def run() -> dict:
+            return {"models": map_models(database, self.root, sparse, self.c["mapper"])}
+
+        return self.stage(stage, (sparse,), run)["models"]
+
+
+def place(src: Path, dst: Path, models: list[dict]) -> None:
+    """The chosen model folder as ``dst`` (a copy, replaced atomically); ``models``' paths too."""
+    tmp = dst.with_name(f".{dst.name}.{uuid.uuid4().hex[:8]}.tmp")
+    try:
+        shutil.copytree(src, tmp)
+        if dst.exists():
+            shutil.rmtree(dst)
+        os.replace(tmp, dst)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    for m in models:
+        m["path"] = (
+            str(dst / Path(m["path"]).relative_to(src)) if m["path"] != str(src) else str(dst)
+        )
+
+
+def map_models(database: Path, root: Path, sparse: Path, mapper: dict) -> list[dict]:
+    """COLMAP's mapper into a temporary folder; one model's files go straight into ``sparse``,
+    several into ``sparse/0``, ``sparse/1`` … (largest first); then moved into place. A model
+    whose images all lie in a larger one (COLMAP keeps such a failed start) is dropped."""
+    tmp = sparse.with_name(f".{sparse.name}.{uuid.uuid4().hex[:8]}.tmp")
+    try:
+        rows, seen = [], set()
+        for r in colmap.reconstruct(database, root, tmp, mapper or None):
+            if set(r["registered"]) <= seen:
+                shutil.rmtree(tmp / str(r["model"]))
+                continue
+            seen |= set(r["registered"])
+            rows.append(r)
+        if len(rows) == 1:
+            only = tmp / str(rows[0]["model"])
+            for p in only.iterdir():
+                os.replace(p, tmp / p.name)
+            only.rmdir()
+            rows[0]["path"] = str(sparse)
+        else:
+            staging = tmp / ".order"
+            staging.mkdir()
+            for k, r in enumerate(rows):  # renumber largest first
+                os.replace(tmp / str(r["model"]), staging / str(k))
+            for p in staging.iterdir():
+                os.replace(p, tmp / p.name)
+            staging.rmdir()
+            for k, r in enumerate(rows):
+                r["model"], r["path"] = k, str(sparse / str(k))
+        if sparse.exists():
+            shutil.rmtree(sparse)
+        os.replace(tmp, sparse)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return rows
