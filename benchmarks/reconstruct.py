@@ -54,6 +54,7 @@ SETTINGS = ["asshot", "quarter", "uniform"]
 METHODS = {
     "colmap-sift": None,
     "default": {"matcher": "auto", "orient": True},
+    "default-global": {"matcher": "auto", "orient": True, "mapper": "global"},
     "sift": {"matcher": "sift", "orient": False},
     "sift+aliked-lg-all": {
         "matcher": "sift+aliked+lightglue",

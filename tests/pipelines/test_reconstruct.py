@@ -338,3 +338,22 @@ def test_bad_input_is_one_line(tmp_path, capsys):
             assert len(err.strip().splitlines()) == 1, err
             assert ("not_there.png" in err) if label == "missing" else ("number" in err), err
         assert not (tmp_path / f"{label}.h5").exists()
+
+
+def test_keypoints_on_the_black_canvas_edge_are_dropped():
+    """A continuous turn puts the photo's edge against black: keypoints there (a corner no
+    other view has) are dropped; a quarter turn has no such edge and keeps them."""
+    from rord.pipelines.stores.oriented import CANVAS_BORDER_PX
+
+    w, h = 640, 480
+    orig = np.array([[2.0, 100.0], [320.0, 240.0], [637.0, 470.0], [100.0, 12.0]])
+    for angle, kept in ((37.0, [False, True, False, True]), (90.0, [True, True, True, True])):
+        _, H = turn_image(np.zeros((h, w, 3), np.uint8), angle)
+        q = np.c_[orig, np.ones(len(orig))] @ H.T
+        xy = (q[:, :2] / q[:, 2:]).astype(np.float32)
+        kp = np.c_[xy, np.ones(len(xy), np.float32)]
+        f = Features(kp, np.ones(len(xy), np.float32), np.eye(len(xy), 8, dtype=np.float32))
+        back = features_to_original({"s": f}, H, (w, h))["s"]
+        want = orig[np.array(kept)]
+        assert np.allclose(back.xy, want, atol=1e-2), (angle, back.xy)
+    assert CANVAS_BORDER_PX >= 4

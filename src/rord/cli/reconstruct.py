@@ -32,6 +32,7 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     conf = {
         "matcher": args.matcher,
         "learned_pairs": args.learned_pairs,
+        "mapper": args.mapper,
         "orient": not args.no_orient,
         "turn": args.turn,
         "orientation": args.orientation,
@@ -98,6 +99,12 @@ def register_cli(sub: argparse._SubParsersAction) -> None:
         choices=["auto", "quarter", "continuous"],
         help="auto (default): the nearest quarter turn (lossless) when it leaves at most 25°, else "
         "the angle itself; quarter: always the nearest quarter turn; continuous: the angle",
+    )
+    r.add_argument(
+        "--mapper",
+        choices=("incremental", "global"),
+        default="incremental",
+        help="COLMAP's incremental mapper (default) or its global one (GLOMAP)",
     )
     r.add_argument("--camera", default=None, help="'MODEL p1 p2 …' or a camera file (fx fy cx cy)")
     r.add_argument(

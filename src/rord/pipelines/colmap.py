@@ -38,6 +38,19 @@ FIXED_INTRINSICS: dict[str, Any] = {
 }
 
 
+# the same for COLMAP's global mapper (its bundle adjustment)
+FIXED_INTRINSICS_GLOBAL: dict[str, Any] = {
+    "mapper": {
+        "bundle_adjustment": {
+            "refine_focal_length": False,
+            "refine_principal_point": False,
+            "refine_extra_params": False,
+        }
+    }
+}
+MAPPERS = ("incremental", "global")
+
+
 def _pycolmap() -> Any:
     try:
         import pycolmap
@@ -381,8 +394,10 @@ def reconstruct(
     output: str | Path,
     options: dict | None = None,
     refine_intrinsics: bool | None = None,
+    kind: str = "incremental",
 ) -> list[dict]:
-    """COLMAP's incremental mapper on ``database``; models land in ``output/0``, ``output/1`` …
+    """COLMAP's incremental mapper (``kind='global'``: its global mapper, GLOMAP's rotation
+    averaging and global positioning) on ``database``; models land in ``output/0``, ``output/1`` …
 
     ``refine_intrinsics``: let bundle adjustment change focal length and distortion; None (the
     default) = only when the intrinsics were not given (``given_intrinsics``). ``options``
@@ -393,17 +408,25 @@ def reconstruct(
     pycolmap = _pycolmap()
     if refine_intrinsics is None:
         refine_intrinsics = not given_intrinsics(database)
-    conf = merge_conf({} if refine_intrinsics else FIXED_INTRINSICS, options, strict=False)
+    if kind not in MAPPERS:
+        raise RordError(f"unknown mapper '{kind}' (known: {', '.join(MAPPERS)})")
+    fixed = FIXED_INTRINSICS if kind == "incremental" else FIXED_INTRINSICS_GLOBAL
+    conf = merge_conf({} if refine_intrinsics else fixed, options, strict=False)
     output = Path(output)
     tmp = output.with_name(f".{output.name}.{uuid.uuid4().hex[:8]}.tmp")
     tmp.mkdir(parents=True)
     try:
+        Options, run = (
+            (pycolmap.IncrementalPipelineOptions, pycolmap.incremental_mapping)
+            if kind == "incremental"
+            else (pycolmap.GlobalPipelineOptions, pycolmap.global_mapping)
+        )
         try:
-            opts = pycolmap.IncrementalPipelineOptions(conf)
+            opts = Options(conf)
         except (TypeError, ValueError, KeyError) as e:
             raise RordError(f"bad COLMAP mapper options: {e}") from None
         with quiet(pycolmap):
-            models = pycolmap.incremental_mapping(str(database), str(image_dir), str(tmp), opts)
+            models = run(str(database), str(image_dir), str(tmp), opts)
         if output.exists():
             shutil.rmtree(output)
         os.replace(tmp, output)

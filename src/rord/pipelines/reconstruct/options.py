@@ -60,7 +60,8 @@ default_conf: dict[str, Any] = {
     "camera": None,  # 'MODEL p1 p2 …' or a camera file (rord.pipelines.colmap.parse_camera)
     "single_camera": "auto",  # 'auto': one camera per image size (COLMAP's AUTO); True / False
     "min_matches": 15,
-    "mapper": None,  # pycolmap.IncrementalPipelineOptions fields
+    "mapper": "incremental",  # COLMAP's 'incremental' or 'global' mapper
+    "mapper_options": None,  # pycolmap.IncrementalPipelineOptions / GlobalPipelineOptions fields
     # the extract stage on Dask workers (rord.pipelines.stores.distributed): a scheduler address
     # or 'local', and/or a local cluster's worker count; how the work is spread is not a setting
     "scheduler": None,

@@ -58,6 +58,8 @@ def reconstruct(
     c = merge_conf(default_conf, conf)
     if c["turn"] not in MODES:
         raise RordError(f"unknown turn '{c['turn']}' ({', '.join(MODES)})")
+    if c["mapper"] not in colmap.MAPPERS:
+        raise RordError(f"unknown mapper '{c['mapper']}' ({', '.join(colmap.MAPPERS)})")
     if c["learned_pairs"] not in LEARNED_PAIRS:
         raise RordError(
             f"unknown learned_pairs '{c['learned_pairs']}' ({', '.join(LEARNED_PAIRS)})"

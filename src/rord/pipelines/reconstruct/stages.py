@@ -189,7 +189,11 @@ class Run:
 
     def map(self, stage: str, database: Path, sparse: Path) -> list[dict]:
         def run() -> dict:
-            return {"models": map_models(database, self.root, sparse, self.c["mapper"])}
+            return {
+                "models": map_models(
+                    database, self.root, sparse, self.c["mapper"], self.c["mapper_options"]
+                )
+            }
 
         return self.stage(stage, (sparse,), run)["models"]
 
@@ -210,14 +214,16 @@ def place(src: Path, dst: Path, models: list[dict]) -> None:
         )
 
 
-def map_models(database: Path, root: Path, sparse: Path, mapper: dict) -> list[dict]:
+def map_models(
+    database: Path, root: Path, sparse: Path, kind: str, options: dict | None
+) -> list[dict]:
     """COLMAP's mapper into a temporary folder; one model's files go straight into ``sparse``,
     several into ``sparse/0``, ``sparse/1`` … (largest first); then moved into place. A model
     whose images all lie in a larger one (COLMAP keeps such a failed start) is dropped."""
     tmp = sparse.with_name(f".{sparse.name}.{uuid.uuid4().hex[:8]}.tmp")
     try:
         rows, seen = [], set()
-        for r in colmap.reconstruct(database, root, tmp, mapper or None):
+        for r in colmap.reconstruct(database, root, tmp, options or None, kind=kind):
             if set(r["registered"]) <= seen:
                 shutil.rmtree(tmp / str(r["model"]))
                 continue

@@ -88,6 +88,9 @@ def orientation_meta(turns: Mapping[str, tuple[float, float]], mode: str, keep_d
     }
 
 
+CANVAS_BORDER_PX = 8.0  # keypoints this close to a continuously turned photo's edge are dropped
+
+
 def turn_for_extraction(image: np.ndarray, turn: float) -> tuple[np.ndarray, np.ndarray | None]:
     """The image as the extractor sees it, and H (original pixels → turned) or None (no turn)."""
     if not turn:
@@ -99,16 +102,21 @@ def features_to_original(
     feats: dict[str, Features], H: np.ndarray, size: tuple[int, int]
 ) -> dict[str, Features]:
     """Features extracted on a turned image back in the original image's pixels (``size`` =
-    its (width, height)); keypoints off the original image are dropped with their rows."""
+    its (width, height)); keypoints off the original image are dropped with their rows, and so,
+    after a turn that is not a quarter turn, are those within ``CANVAS_BORDER_PX`` of its edge:
+    there the extractor saw the edge of the photo against the black canvas, a corner that is in
+    no other view (on a 37° turn, 5-7 % of SIFT's and ALIKED's keypoints; upright, none)."""
     Hinv = np.linalg.inv(H)
     w, h = size
+    quarter = bool(np.all(np.isclose(np.abs(H[:2, :2]), np.round(np.abs(H[:2, :2])))))
+    m = -0.5 if quarter else CANVAS_BORDER_PX - 0.5
     out = {}
     for name, f in feats.items():
         xy = f.xy.astype(np.float64)
         q = np.c_[xy, np.ones(len(xy))] @ Hinv.T
         p = q[:, :2] / q[:, 2:3]
         p = np.round(p, 3)  # exact for quarter turns; the same ops on every head (shared sets)
-        keep = (p[:, 0] >= -0.5) & (p[:, 1] >= -0.5) & (p[:, 0] <= w - 0.5) & (p[:, 1] <= h - 0.5)
+        keep = (p[:, 0] >= m) & (p[:, 1] >= m) & (p[:, 0] <= w - 1 - m) & (p[:, 1] <= h - 1 - m)
         kp = f.keypoints[keep].copy()
         kp[:, :2] = p[keep]
         out[name] = Features(kp, f.scores[keep], f.descriptors[keep], (int(w), int(h)), f.group)
