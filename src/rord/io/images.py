@@ -40,6 +40,7 @@ MIN_SIDE = (
 # sale; a 200 MP RGB image alone takes 600 MB decoded); RORD_MAX_PIXELS overrides it
 DEFAULT_MAX_PIXELS = 200_000_000
 MAX_PIXELS_ENV = "RORD_MAX_PIXELS"
+EXIF_IFD = 0x8769  # the Exif sub-IFD (focal length tags)
 EXIF_ORIENTATION = 0x0112
 _PIL_LOCK = threading.Lock()
 
@@ -66,6 +67,7 @@ class ImageHeader:
     height: int
     format: str  # Pillow's name: PNG, JPEG, TIFF, WEBP, BMP, PPM ...
     orientation: int = 1  # EXIF orientation tag (1: none / upright; not applied by rord)
+    camera: str = ""  # EXIF make, model and focal length ('' without EXIF): which camera shot it
 
     @property
     def pixels(self) -> int:
@@ -82,7 +84,7 @@ def image_header(path: str | Path) -> ImageHeader | None:
             with Image.open(p) as im:
                 w, h = im.size
                 fmt = im.format or "?"
-                orientation = _orientation(im)
+                orientation, camera = _exif(im)
         except UnidentifiedImageError:
             return _tiff_header(p)
         except PermissionError:
@@ -93,11 +95,12 @@ def image_header(path: str | Path) -> ImageHeader | None:
             ) from None
         finally:
             Image.MAX_IMAGE_PIXELS = limit
-    return ImageHeader(int(w), int(h), fmt, orientation if 1 <= orientation <= 8 else 1)
+    return ImageHeader(int(w), int(h), fmt, orientation if 1 <= orientation <= 8 else 1, camera)
 
 
-def _orientation(im: Image.Image) -> int:
-    """The EXIF orientation tag, from header data only (a PNG's getexif() would decode it all)."""
+def _exif(im: Image.Image) -> tuple[int, str]:
+    """The EXIF orientation tag and the camera (make, model, focal length), from header data
+    only (a PNG's getexif() would decode it all)."""
     try:
         if im.format == "PNG":
             exif = Image.Exif()
@@ -105,9 +108,16 @@ def _orientation(im: Image.Image) -> int:
                 exif.load(im.info["exif"])
         else:
             exif = im.getexif()
-        return int(exif.get(EXIF_ORIENTATION, 1) or 1)
+        orientation = int(exif.get(EXIF_ORIENTATION, 1) or 1)
     except Exception:  # noqa: BLE001 - a broken EXIF block is no reason to refuse the image
-        return 1
+        return 1, ""
+    try:
+        sub = exif.get_ifd(EXIF_IFD)
+        parts = [exif.get(271), exif.get(272), sub.get(37386), sub.get(41989)]
+        camera = "/".join("" if v is None else str(v).strip() for v in parts).strip("/")
+    except Exception:  # noqa: BLE001 - no camera said: grouped by size alone
+        camera = ""
+    return orientation, camera
 
 
 def _tiff_header(p: Path) -> ImageHeader | None:

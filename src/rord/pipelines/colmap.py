@@ -27,6 +27,7 @@ from rord.conf import merge_conf
 from rord.errors import RordError
 from rord.io.camera import read_camera
 from rord.io.h5store import FeatureStore, list_items
+from rord.io.images import image_header
 
 DEFAULT_FOCAL_FACTOR = 1.2  # COLMAP's prior for images without EXIF: f = 1.2 · max(w, h)
 # mapper options that hold the cameras' intrinsics fixed (bundle adjustment and image registration)
@@ -220,15 +221,28 @@ def export_colmap(
     return stats
 
 
-def _camera_reader(pycolmap: Any, camera: tuple[str, list[float]] | None, single: Any):
-    """COLMAP's image reader options and camera mode for ``sift_database``."""
-    reader = pycolmap.ImageReaderOptions()
-    if camera is not None:
-        reader.camera_model = camera[0]
-        reader.camera_params = ",".join(repr(float(v)) for v in camera[1])
-        return reader, pycolmap.CameraMode.SINGLE
-    modes = {"auto": "AUTO", True: "SINGLE", False: "PER_IMAGE"}
-    return reader, getattr(pycolmap.CameraMode, modes[single])
+def camera_groups(root: Path, names: list[str], single: Any) -> list[list[str]]:
+    """The images that share one camera in ``sift_database``. 'colmap' (the default): COLMAP's
+    own AUTO mode (one group, COLMAP decides: images without EXIF each get their own camera);
+    'size': one camera per image size and EXIF camera (make, model, focal length); True: one for
+    all; False: one each. Measured on TUM fr2 desk (20 frames, 2 cm apart): COLMAP's AUTO gave
+    pose AUC@10 0.000 in three runs, 'size' 0.448 once and 0.000 once: on a short sequence
+    the mapper trades focal length for structure either way (benchmarks/reconstruct.py)."""
+    if single is True or single == "colmap":
+        return [list(names)]
+    if single is False:
+        return [[n] for n in names]
+    if single != "size":
+        raise RordError(f"unknown camera sharing {single!r} (colmap, size, True, False)")
+    groups: dict[tuple, list[str]] = {}
+    for n in names:
+        try:
+            h = image_header(root / n)
+            key = (h.width, h.height, h.camera) if h is not None else ("?", n)
+        except RordError:
+            key = ("?", n)  # COLMAP will say it cannot read it
+        groups.setdefault(key, []).append(n)
+    return list(groups.values())
 
 
 def _write_pair_list(path: Path, pairs: list[tuple[str, str]]) -> None:
@@ -250,15 +264,23 @@ def sift_database(
     device: str = "cpu",
 ) -> dict:
     """COLMAP's own SIFT pipeline up to a verified ``database`` (replaced atomically):
-    extraction (RootSIFT, rotation invariant; ``single_camera`` 'auto' = COLMAP's AUTO cameras,
-    one per image size and EXIF focal length), matching of ``pairs`` (ratio test and cross
-    check) and two-view verification. This is the floor of ``rord reconstruct``: the result of
+    extraction (RootSIFT, rotation invariant; cameras shared as ``camera_groups`` says, or the
+    given ``camera`` for all), matching of ``pairs`` (ratio test and cross check) and two-view
+    verification. This is the floor of ``rord reconstruct``: the result of
     COLMAP itself on the same images. Returns counts and the names COLMAP could not read."""
     pycolmap = _pycolmap()
     database = Path(database)
     tmp = database.with_name(f".{database.name}.{uuid.uuid4().hex[:8]}.tmp")
     pairs_txt = tmp.with_suffix(".pairs.txt")
-    reader, mode = _camera_reader(pycolmap, camera, single_camera)
+    reader = pycolmap.ImageReaderOptions()
+    if camera is not None:
+        reader.camera_model = camera[0]
+        reader.camera_params = ",".join(repr(float(v)) for v in camera[1])
+        if single_camera is False:
+            raise RordError("given intrinsics are shared: they need one camera for all images")
+        single_camera = True
+    mode = pycolmap.CameraMode.AUTO if single_camera == "colmap" else pycolmap.CameraMode.SINGLE
+    groups = camera_groups(Path(root), list(names), single_camera)
     ex = pycolmap.FeatureExtractionOptions()
     if max_edge:
         ex.max_image_size = int(max_edge)
@@ -266,11 +288,12 @@ def sift_database(
         ex.sift.max_num_features = int(max_keypoints)
     dev = pycolmap.Device.cuda if device == "cuda" else pycolmap.Device.cpu
     try:
-        with quiet(pycolmap, 2):  # COLMAP warns about its threads' memory on every call
-            pycolmap.extract_features(
-                tmp, root, image_names=list(names), camera_mode=mode, reader_options=reader,
-                extraction_options=ex, device=dev,
-            )  # fmt: skip
+        for group in groups:  # one call per camera group: SINGLE gives each call its camera
+            with quiet(pycolmap, 2):  # COLMAP warns about its threads' memory on every call
+                pycolmap.extract_features(
+                    tmp, root, image_names=group, camera_mode=mode, reader_options=reader,
+                    extraction_options=ex, device=dev,
+                )  # fmt: skip
         db = pycolmap.Database.open(str(tmp))
         try:
             have = {im.name for im in db.read_all_images()}

@@ -58,7 +58,9 @@ default_conf: dict[str, Any] = {
     "exhaustive_max": 40,
     "window": 10,
     "camera": None,  # 'MODEL p1 p2 …' or a camera file (rord.pipelines.colmap.parse_camera)
-    "single_camera": "auto",  # 'auto': one camera per image size (COLMAP's AUTO); True / False
+    # cameras: 'colmap' COLMAP's AUTO (without EXIF: one per image); 'size' one per image size
+    # and EXIF camera; True one for all; False one per image (rord.pipelines.colmap.camera_groups)
+    "single_camera": "colmap",
     "min_matches": 15,
     "mapper": "incremental",  # COLMAP's 'incremental' or 'global' mapper
     "mapper_options": None,  # pycolmap.IncrementalPipelineOptions / GlobalPipelineOptions fields

@@ -60,6 +60,8 @@ def reconstruct(
         raise RordError(f"unknown turn '{c['turn']}' ({', '.join(MODES)})")
     if c["mapper"] not in colmap.MAPPERS:
         raise RordError(f"unknown mapper '{c['mapper']}' ({', '.join(colmap.MAPPERS)})")
+    if c["single_camera"] not in (True, False, "colmap", "size"):
+        raise RordError(f"unknown single_camera {c['single_camera']!r} (colmap, size, True, False)")
     if c["learned_pairs"] not in LEARNED_PAIRS:
         raise RordError(
             f"unknown learned_pairs '{c['learned_pairs']}' ({', '.join(LEARNED_PAIRS)})"
@@ -104,7 +106,7 @@ def _learned_only(run: Run) -> tuple[list[dict], str]:
         single = c["single_camera"]
         return colmap.export_colmap(
             features, matches, database, camera, single is True, True, c["min_matches"],
-            camera_per_size=single == "auto",
+            camera_per_size=single == "size",
         )  # fmt: skip
 
     run.stage("verify", (database,), verify)

@@ -191,8 +191,13 @@ class Run:
         def run() -> dict:
             return {
                 "models": map_models(
-                    database, self.root, sparse, self.c["mapper"], self.c["mapper_options"]
-                )
+                    database,
+                    self.root,
+                    sparse,
+                    self.c["mapper"],
+                    self.c["mapper_options"],
+                    refine=self.c["camera"] is None,
+                )  # fmt: skip
             }
 
         return self.stage(stage, (sparse,), run)["models"]
@@ -215,15 +220,16 @@ def place(src: Path, dst: Path, models: list[dict]) -> None:
 
 
 def map_models(
-    database: Path, root: Path, sparse: Path, kind: str, options: dict | None
+    database: Path, root: Path, sparse: Path, kind: str, options: dict | None, refine: bool
 ) -> list[dict]:
     """COLMAP's mapper into a temporary folder; one model's files go straight into ``sparse``,
-    several into ``sparse/0``, ``sparse/1`` … (largest first); then moved into place. A model
+    several into ``sparse/0``, ``sparse/1`` … (largest first); then moved into place. Intrinsics
+    are refined (``refine``) unless they were given: EXIF focal lengths are a prior. A model
     whose images all lie in a larger one (COLMAP keeps such a failed start) is dropped."""
     tmp = sparse.with_name(f".{sparse.name}.{uuid.uuid4().hex[:8]}.tmp")
     try:
         rows, seen = [], set()
-        for r in colmap.reconstruct(database, root, tmp, options or None, kind=kind):
+        for r in colmap.reconstruct(database, root, tmp, options or None, refine, kind):
             if set(r["registered"]) <= seen:
                 shutil.rmtree(tmp / str(r["model"]))
                 continue
