@@ -183,3 +183,17 @@ def test_options_that_do_not_apply_are_one_line_errors(tmp_path, capsys):
         err = capsys.readouterr().err
         assert needle in err and len(err.strip().splitlines()) == 1, err
     assert not (tmp_path / "o" / "reconstruct.json").exists()
+
+
+def test_the_orientation_retry_pass_follows_max_edge():
+    """The estimator's second pass is at twice its first edge by default: a first pass above the
+    old fixed 960 px no longer turns the retry off without a word; a retry edge that cannot
+    run is a one-line error."""
+    from rord.errors import RordError
+    from rord.pipelines.rotation.estimate import ESTIMATE_CONF, retry_edge
+
+    assert retry_edge(ESTIMATE_CONF) == 960
+    assert retry_edge(ESTIMATE_CONF | {"max_edge": 1200}) == 2400
+    assert retry_edge(ESTIMATE_CONF | {"retry_max_edge": None}) is None
+    with pytest.raises(RordError, match="must be above max_edge"):
+        retry_edge(ESTIMATE_CONF | {"max_edge": 1200, "retry_max_edge": 960})

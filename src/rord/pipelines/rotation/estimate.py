@@ -48,10 +48,27 @@ ESTIMATE_CONF: dict[str, Any] = {
     # when to trust the estimate: at least this many similarity inliers and this vote margin
     "min_inliers": 12,
     "min_confidence": 0.5,
-    # not confident at max_edge: estimate again at this longer edge (None: don't)
-    "retry_max_edge": 960,
+    # not confident at max_edge: estimate again at this longer edge ('auto': twice max_edge,
+    # 960 px by default; None: don't). A number not above max_edge is an error, not a silent
+    # "no retry"
+    "retry_max_edge": "auto",
     "retry_max_keypoints": 2048,
 }
+
+
+def retry_edge(conf: dict) -> int | None:
+    """The second pass's longer edge of an estimator conf (``retry_max_edge``), or None."""
+    retry = conf["retry_max_edge"]
+    if retry is None:
+        return None
+    if retry == "auto":
+        return 2 * int(conf["max_edge"])
+    if not isinstance(retry, int | float) or retry <= conf["max_edge"]:
+        raise RordError(
+            f"retry_max_edge ({retry!r}) must be above max_edge ({conf['max_edge']}), 'auto' "
+            "(twice max_edge) or None (no second pass)"
+        )
+    return int(retry)
 
 
 def _rot_angle(M: np.ndarray) -> float:
@@ -83,6 +100,7 @@ class RotationEstimator:
 
     def __init__(self, conf: dict | None = None, extractor: Any = None) -> None:
         self.conf = merge_conf(ESTIMATE_CONF, conf)
+        retry_edge(self.conf)  # a retry edge that can never run is an error now, not later
         if extractor is None:
             c = self.conf
             ex_conf = extraction_conf(c["model"], c["device"], c["max_keypoints"], c["max_edge"])
@@ -137,8 +155,8 @@ class RotationEstimator:
         first use; None when there is none. A caller that keeps features of many images asks it
         for the retry pass's features and ``estimate_features``, then picks with
         ``better_estimate``."""
-        retry = self.conf["retry_max_edge"]
-        if not retry or retry <= self.conf["max_edge"]:
+        retry = retry_edge(self.conf)
+        if retry is None:
             return None
         if self._retry is None:
             self._retry = RotationEstimator(
