@@ -339,6 +339,26 @@ def similarity(X: np.ndarray, Y: np.ndarray):
 SCENE_ORDER: list[str] = list(SCENES)
 
 
+def rescore(path: Path, work: Path, collections: Path | None) -> None:
+    """The rows of an earlier run, their models scored again (a markdown table)."""
+    rows = json.loads(path.read_text())
+    print(
+        "| scene | setting | method | registered | models | AUC@5 | AUC@10 | AUC@20 | wall s | × COLMAP |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        gt = {jpg_name(n): v for n, v in read_gt(r["scene"], collections).items()}
+        _, turns = prepare(r["scene"], r["setting"], 1024, 0, work, collections)
+        folder = work / "runs" / f"{r['scene']}-{r['setting']}-1024-0" / r["method"] / "sparse"
+        models = read_models(folder)
+        ev = collection_auc(models, gt, turns, THRESHOLDS)
+        auc = " | ".join(f"{a:.3f}" for a in ev["auc"])
+        print(
+            f"| {r['scene']} | {r['setting']} | {r['method']} | {ev['registered']}/{len(gt)} | "
+            f"{len(models)} | {auc} | {r['wall']:.1f} | {fmt(r['ratio'], '.2f')} |"
+        )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument(
@@ -368,7 +388,20 @@ def main() -> None:
         "--figure", default=None, help="PNG of the camera centres (default: WORK/cameras.png)"
     )
     ap.add_argument("--json", default=None, help="all numbers as JSON (default: WORK/results.json)")
+    ap.add_argument(
+        "--rescore",
+        default=None,
+        metavar="JSON",
+        help="no runs: score the models of an earlier run's JSON again, as a markdown table",
+    )
     args = ap.parse_args()
+    if args.rescore:
+        rescore(
+            Path(args.rescore),
+            Path(args.work),
+            Path(args.collections) if args.collections else None,
+        )
+        return
     import torch
 
     torch.set_num_threads(args.threads)

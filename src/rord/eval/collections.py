@@ -16,8 +16,8 @@ Cameras = dict[str, tuple[np.ndarray, np.ndarray]]
 
 
 def read_models(sparse: str | Path) -> list[Any]:
-    """The pycolmap models of ``rord reconstruct``'s ``sparse`` (one model, or ``sparse/0`` …),
-    in folder order (largest first)."""
+    """The pycolmap models of a ``sparse`` folder (one model, or ``sparse/0`` …), largest first
+    (COLMAP numbers them in the order it built them)."""
     import pycolmap
 
     sparse = Path(sparse)
@@ -29,7 +29,8 @@ def read_models(sparse: str | Path) -> list[Any]:
         (d for d in sparse.iterdir() if d.is_dir() and (d / "images.bin").exists()),
         key=lambda d: int(d.name) if d.name.isdigit() else 1 << 30,
     )
-    return [pycolmap.Reconstruction(str(d)) for d in dirs]
+    models = [pycolmap.Reconstruction(str(d)) for d in dirs]
+    return sorted(models, key=lambda m: -m.num_reg_images())
 
 
 def turn_rotation(rho_deg: float) -> np.ndarray:

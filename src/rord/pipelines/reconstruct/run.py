@@ -31,6 +31,7 @@ from pathlib import Path
 from rord.conf import atomic_write_bytes, atomic_write_json, merge_conf
 from rord.errors import RordError
 from rord.pipelines import colmap
+from rord.pipelines.colmap import sift as colmap_sift
 from rord.pipelines.reconstruct.options import LEARNED_PAIRS, default_conf
 from rord.pipelines.reconstruct.stages import Run, place, say
 from rord.pipelines.stores.oriented import MODES
@@ -121,7 +122,7 @@ def _sift_first(run: Run) -> tuple[list[dict], str]:
 
     def sift() -> dict:
         camera = colmap.parse_camera(c["camera"]) if c["camera"] else None
-        return colmap.sift_database(
+        return colmap_sift.sift_database(
             run.root, run.names, pairs, sift_db, camera, c["single_camera"], c["max_edge"],
             c["max_keypoints"], run.device,
         )  # fmt: skip
@@ -146,7 +147,9 @@ def _sift_first(run: Run) -> tuple[list[dict], str]:
         database = out / "database.db"
 
         def verify() -> dict:
-            return colmap.add_store_matches(sift_db, features, matches, database, c["min_matches"])
+            return colmap_sift.add_store_matches(
+                sift_db, features, matches, database, c["min_matches"]
+            )
 
         run.stage("verify", (database,), verify)
         union = run.map("map", database, out / "sparse_union")

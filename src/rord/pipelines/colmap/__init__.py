@@ -1,4 +1,5 @@
-"""Export a rord feature + match store to a COLMAP database (pycolmap), and reconstruct from it.
+"""Export a rord feature + match store to a COLMAP database (pycolmap), and reconstruct from it
+(COLMAP's own SIFT pipeline into a database, and learned matches added to it: ``.sift``).
 
 Keypoints move by +0.5 px on the way: rord and hloc's features.h5 put the centre of the top-left
 pixel at (0, 0), COLMAP at (0.5, 0.5). The database follows COLMAP ≥ 3.12 (one rig per camera,
@@ -27,7 +28,6 @@ from rord.conf import merge_conf
 from rord.errors import RordError
 from rord.io.camera import read_camera
 from rord.io.h5store import FeatureStore, list_items
-from rord.io.images import image_header
 
 DEFAULT_FOCAL_FACTOR = 1.2  # COLMAP's prior for images without EXIF: f = 1.2 · max(w, h)
 # mapper options that hold the cameras' intrinsics fixed (bundle adjustment and image registration)
@@ -214,184 +214,6 @@ def export_colmap(
         os.replace(tmp, database)
     except OSError as e:
         raise RordError(f"cannot export to COLMAP: {e}") from None
-    finally:
-        for p in (tmp, pairs_txt):
-            with contextlib.suppress(OSError):
-                p.unlink()
-    return stats
-
-
-def camera_groups(root: Path, names: list[str], single: Any) -> list[list[str]]:
-    """The images that share one camera in ``sift_database``. 'colmap' (the default): COLMAP's
-    own AUTO mode (one group, COLMAP decides: images without EXIF each get their own camera);
-    'size': one camera per image size and EXIF camera (make, model, focal length); True: one for
-    all; False: one each. Measured on TUM fr2 desk (20 frames, 2 cm apart): COLMAP's AUTO gave
-    pose AUC@10 0.000 in three runs, 'size' 0.448 once and 0.000 once: on a short sequence
-    the mapper trades focal length for structure either way (benchmarks/reconstruct.py)."""
-    if single is True or single == "colmap":
-        return [list(names)]
-    if single is False:
-        return [[n] for n in names]
-    if single != "size":
-        raise RordError(f"unknown camera sharing {single!r} (colmap, size, True, False)")
-    groups: dict[tuple, list[str]] = {}
-    for n in names:
-        try:
-            h = image_header(root / n)
-            key = (h.width, h.height, h.camera) if h is not None else ("?", n)
-        except RordError:
-            key = ("?", n)  # COLMAP will say it cannot read it
-        groups.setdefault(key, []).append(n)
-    return list(groups.values())
-
-
-def _write_pair_list(path: Path, pairs: list[tuple[str, str]]) -> None:
-    bad = next((n for p in pairs for n in p if any(c.isspace() for c in n)), None)
-    if bad is not None:
-        raise RordError(f"COLMAP pair lists cannot hold image names with spaces: {bad!r}")
-    path.write_text("".join(f"{a} {b}\n" for a, b in pairs))
-
-
-def sift_database(
-    root: str | Path,
-    names: list[str],
-    pairs: list[tuple[str, str]],
-    database: str | Path,
-    camera: tuple[str, list[float]] | None = None,
-    single_camera: Any = "auto",
-    max_edge: int | None = None,
-    max_keypoints: int | None = None,
-    device: str = "cpu",
-) -> dict:
-    """COLMAP's own SIFT pipeline up to a verified ``database`` (replaced atomically):
-    extraction (RootSIFT, rotation invariant; cameras shared as ``camera_groups`` says, or the
-    given ``camera`` for all), matching of ``pairs`` (ratio test and cross check) and two-view
-    verification. This is the floor of ``rord reconstruct``: the result of
-    COLMAP itself on the same images. Returns counts and the names COLMAP could not read."""
-    pycolmap = _pycolmap()
-    database = Path(database)
-    tmp = database.with_name(f".{database.name}.{uuid.uuid4().hex[:8]}.tmp")
-    pairs_txt = tmp.with_suffix(".pairs.txt")
-    reader = pycolmap.ImageReaderOptions()
-    if camera is not None:
-        reader.camera_model = camera[0]
-        reader.camera_params = ",".join(repr(float(v)) for v in camera[1])
-        if single_camera is False:
-            raise RordError("given intrinsics are shared: they need one camera for all images")
-        single_camera = True
-    mode = pycolmap.CameraMode.AUTO if single_camera == "colmap" else pycolmap.CameraMode.SINGLE
-    groups = camera_groups(Path(root), list(names), single_camera)
-    ex = pycolmap.FeatureExtractionOptions()
-    if max_edge:
-        ex.max_image_size = int(max_edge)
-    if max_keypoints:
-        ex.sift.max_num_features = int(max_keypoints)
-    dev = pycolmap.Device.cuda if device == "cuda" else pycolmap.Device.cpu
-    try:
-        for group in groups:  # one call per camera group: SINGLE gives each call its camera
-            with quiet(pycolmap, 2):  # COLMAP warns about its threads' memory on every call
-                pycolmap.extract_features(
-                    tmp, root, image_names=group, camera_mode=mode, reader_options=reader,
-                    extraction_options=ex, device=dev,
-                )  # fmt: skip
-        db = pycolmap.Database.open(str(tmp))
-        try:
-            have = {im.name for im in db.read_all_images()}
-        finally:
-            db.close()
-        unread = [n for n in names if n not in have]
-        todo = [(a, b) for a, b in pairs if a in have and b in have]
-        if todo:
-            _write_pair_list(pairs_txt, todo)
-            with quiet(pycolmap, 2):
-                pycolmap.match_image_pairs(
-                    tmp, pairing_options=pycolmap.ImportedPairingOptions(
-                        match_list_path=str(pairs_txt)
-                    ), device=dev,
-                )  # fmt: skip
-        db = pycolmap.Database.open(str(tmp))
-        try:
-            verified = int(db.num_verified_image_pairs())
-        finally:
-            db.close()
-        os.replace(tmp, database)
-    except (OSError, RuntimeError, ValueError) as e:
-        raise RordError(f"COLMAP's SIFT pipeline failed: {e}") from None
-    finally:
-        for p in (tmp, pairs_txt):
-            with contextlib.suppress(OSError):
-                p.unlink()
-    return {"images": len(have), "pairs": len(todo), "verified_pairs": verified, "unread": unread}
-
-
-def add_store_matches(
-    database: str | Path,
-    features: str | Path,
-    matches: str | Path,
-    out: str | Path,
-    min_matches: int = 15,
-) -> dict:
-    """``database`` (a verified SIFT database) plus a rord feature and match store, into ``out``
-    (replaced atomically): each image's store keypoints are appended to its SIFT keypoints, and
-    each stored pair gets the union of its SIFT matches and the store's, verified again by
-    COLMAP. Pairs the store does not hold keep their SIFT geometry untouched."""
-    pycolmap = _pycolmap()
-    out = Path(out)
-    tmp = out.with_name(f".{out.name}.{uuid.uuid4().hex[:8]}.tmp")
-    pairs_txt = tmp.with_suffix(".pairs.txt")
-    stats = {"pairs": 0, "learned_matches": 0}
-    try:
-        shutil.copyfile(database, tmp)
-        db = pycolmap.Database.open(str(tmp))
-        try:
-            ids = {im.name: im.image_id for im in db.read_all_images()}
-            offset: dict[str, int] = {}
-            with FeatureStore(features) as fs, h5py.File(matches, "r") as mf:
-                for n in fs.names():
-                    if n not in ids:
-                        continue
-                    sift = np.asarray(db.read_keypoints(ids[n]), np.float32).reshape(-1, 6)
-                    xy = fs.file[n]["keypoints"][()].astype(np.float32) + 0.5  # COLMAP origin
-                    extra = np.zeros((len(xy), 6), np.float32)
-                    extra[:, :2], extra[:, 2], extra[:, 5] = xy, 1.0, 1.0  # unit affine shape
-                    db.update_keypoints(ids[n], np.ascontiguousarray(np.vstack([sift, extra])))
-                    offset[n] = len(sift)
-                by_key = {n.replace("/", "-"): n for n in offset}
-                lines = []
-                for key in sorted(list_items(mf, "matches")):
-                    k0, k1 = key.split("/")
-                    if k0 not in by_key or k1 not in by_key or k0 == k1:
-                        continue
-                    n0, n1 = by_key[k0], by_key[k1]
-                    m0 = mf[key]["matches0"][()]
-                    idx = np.flatnonzero(m0 >= 0)
-                    learned = np.stack([idx + offset[n0], m0[idx] + offset[n1]], 1)
-                    i0, i1 = ids[n0], ids[n1]
-                    old = np.zeros((0, 2), np.int64)
-                    if db.exists_matches(i0, i1):
-                        old = np.asarray(db.read_matches(i0, i1), np.int64).reshape(-1, 2)
-                        db.delete_matches(i0, i1)
-                    if db.exists_two_view_geometry(i0, i1):
-                        db.delete_two_view_geometry(i0, i1)
-                    both = np.unique(np.vstack([old, learned]), axis=0).astype(np.uint32)
-                    if len(both) < min_matches:
-                        if len(old):
-                            db.write_matches(i0, i1, old.astype(np.uint32))
-                            lines.append((n0, n1))
-                        continue
-                    db.write_matches(i0, i1, np.ascontiguousarray(both))
-                    stats["learned_matches"] += len(learned)
-                    lines.append((n0, n1))
-        finally:
-            db.close()
-        stats["pairs"] = len(lines)
-        if lines:
-            _write_pair_list(pairs_txt, lines)
-            with quiet(pycolmap):
-                pycolmap.verify_matches(str(tmp), str(pairs_txt))
-        os.replace(tmp, out)
-    except (OSError, RuntimeError, ValueError) as e:
-        raise RordError(f"cannot add the learned matches to COLMAP's database: {e}") from None
     finally:
         for p in (tmp, pairs_txt):
             with contextlib.suppress(OSError):
