@@ -174,6 +174,7 @@ def match_store(
     settings = (
         {"filter_threshold": glue.conf["filter_threshold"]} | GLUE_CONF | dict(glue_conf or {})
     )
+    settings.pop("device", None)  # where it runs is not what it gives: resumable on any device
     extra = {"matcher": matcher, "glue": settings, "frame": "turned"}
     return match_to_store(
         features,
