@@ -197,3 +197,23 @@ def test_the_orientation_retry_pass_follows_max_edge():
     assert retry_edge(ESTIMATE_CONF | {"retry_max_edge": None}) is None
     with pytest.raises(RordError, match="must be above max_edge"):
         retry_edge(ESTIMATE_CONF | {"max_edge": 1200, "retry_max_edge": 960})
+
+
+def test_the_learned_matcher_goes_where_sift_failed():
+    """Each image outside SIFT's largest model gets its k planned partners with the most SIFT
+    matches, and nothing else: the learned cost follows the failed images."""
+    from rord.pipelines.reconstruct.run import learned_partners
+
+    names = [f"i{k}" for k in range(6)]
+    pairs = [(a, b) for i, a in enumerate(names) for b in names[i + 1 :]]
+    keep = {"i0", "i1", "i2", "i3", "i4"}  # i5 was left out
+    counts = {
+        frozenset(("i5", "i2")): 90,
+        frozenset(("i5", "i0")): 40,
+        frozenset(("i1", "i2")): 500,
+    }
+    assert learned_partners(pairs, set(names), keep, counts, 2) == [("i0", "i5"), ("i2", "i5")]
+    assert len(learned_partners(pairs, set(names), keep, counts, 10)) == 5
+    assert learned_partners(pairs, set(names), set(names), counts, 10) == []
+    unreadable = set(names) - {"i2"}
+    assert ("i2", "i5") not in learned_partners(pairs, unreadable, keep, counts, 2)

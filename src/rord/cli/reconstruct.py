@@ -18,7 +18,15 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     if pipe["extractor"] is None:  # plain sift: COLMAP's pipeline, no learned stages
         refuse(
             args,
-            ("no_orient", "orientation", "turn", "learned_pairs", "scheduler", "workers"),
+            (
+                "no_orient",
+                "orientation",
+                "turn",
+                "learned_pairs",
+                "learned_partners",
+                "scheduler",
+                "workers",
+            ),  # fmt: skip
             "does not apply with --matcher sift (COLMAP's SIFT needs no orientation)",
         )
     if not pipe["sift"]:
@@ -32,6 +40,7 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     conf = {
         "matcher": args.matcher,
         "learned_pairs": args.learned_pairs,
+        "learned_partners": args.learned_partners,
         "mapper": args.mapper,
         "orient": not args.no_orient,
         "turn": args.turn,
@@ -99,6 +108,14 @@ def register_cli(sub: argparse._SubParsersAction) -> None:
         choices=["auto", "quarter", "continuous"],
         help="auto (default): the nearest quarter turn (lossless) when it leaves at most 25°, else "
         "the angle itself; quarter: always the nearest quarter turn; continuous: the angle",
+    )
+    r.add_argument(
+        "--learned-partners",
+        type=int,
+        default=10,
+        metavar="K",
+        help="--learned-pairs failed: each image SIFT left out with its K planned partners that "
+        "share the most SIFT matches",
     )
     r.add_argument(
         "--mapper",

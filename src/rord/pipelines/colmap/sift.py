@@ -196,3 +196,21 @@ def add_store_matches(
             with contextlib.suppress(OSError):
                 p.unlink()
     return stats
+
+
+def pair_match_counts(database: str | Path) -> dict[frozenset, int]:
+    """{image name a, b} → SIFT's match count for the pair (before verification): how much two
+    images seem to share, the ranking of partners for the learned matcher."""
+    pycolmap = _pycolmap()
+    db = pycolmap.Database.open(str(database))
+    try:
+        names = {im.image_id: im.name for im in db.read_all_images()}
+        pair_ids, counts = db.read_num_matches()
+    finally:
+        db.close()
+    out = {}
+    for pid, n in zip(pair_ids, counts):
+        i, j = pycolmap.pair_id_to_image_pair(int(pid))
+        if i in names and j in names:
+            out[frozenset((names[i], names[j]))] = int(n)
+    return out

@@ -44,6 +44,7 @@ default_conf: dict[str, Any] = {
     # sift+NAME: the learned matcher on the pairs that touch an image SIFT's largest model left
     # out ('failed'), or on every planned pair ('all': slower, for accuracy)
     "learned_pairs": "failed",
+    "learned_partners": 10,  # 'failed': each such image with its k best partners by SIFT matches
     "orient": True,  # False: the learned features see the images as shot
     # 'auto': the nearest quarter turn (lossless) when it leaves ≤ keep_deg, else the angle on an
     # enlarged canvas; 'quarter' | 'continuous' (rord.pipelines.stores.oriented.image_turns)

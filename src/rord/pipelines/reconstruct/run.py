@@ -63,6 +63,8 @@ def reconstruct(
         raise RordError(f"unknown mapper '{c['mapper']}' ({', '.join(colmap.MAPPERS)})")
     if c["single_camera"] not in (True, False, "colmap", "size"):
         raise RordError(f"unknown single_camera {c['single_camera']!r} (colmap, size, True, False)")
+    if not isinstance(c["learned_partners"], int) or c["learned_partners"] < 1:
+        raise RordError(f"learned_partners must be at least 1 (got {c['learned_partners']!r})")
     if c["learned_pairs"] not in LEARNED_PAIRS:
         raise RordError(
             f"unknown learned_pairs '{c['learned_pairs']}' ({', '.join(LEARNED_PAIRS)})"
@@ -79,6 +81,27 @@ def reconstruct(
     atomic_write_json(out / "summary.json", summary)
     atomic_write_bytes(out / "summary.txt", (summary_text(summary) + "\n").encode())
     return out / "sparse"
+
+
+def learned_partners(
+    pairs: list[tuple[str, str]],
+    good: set[str],
+    keep: set[str],
+    counts: dict[frozenset, int],
+    k: int,
+) -> list[tuple[str, str]]:
+    """The pairs for the learned matcher where SIFT failed: each image outside SIFT's largest
+    model (``keep``) with its ``k`` planned partners that share the most SIFT matches (so the
+    cost follows the images that failed, not the collection). In plan order."""
+    partners: dict[str, list[tuple[int, int]]] = {}
+    for idx, (a, b) in enumerate(pairs):
+        if a in good and b in good:
+            n = counts.get(frozenset((a, b)), 0)
+            for x in (a, b):
+                if x not in keep:
+                    partners.setdefault(x, []).append((-n, idx))
+    chosen = {idx for lst in partners.values() for _, idx in sorted(lst)[:k]}
+    return [pairs[i] for i in sorted(chosen)]
 
 
 def _readable(run: Run, images) -> list[str]:
@@ -137,7 +160,8 @@ def _sift_first(run: Run) -> tuple[list[dict], str]:
     elif c["learned_pairs"] == "all":
         todo = [(a, b) for a, b in pairs if a in good and b in good]
     else:
-        todo = [(a, b) for a, b in pairs if a in good and b in good and not {a, b} <= keep]
+        counts = colmap_sift.pair_match_counts(sift_db)
+        todo = learned_partners(pairs, set(good), keep, counts, c["learned_partners"])
     chosen, models = "sift", sift_models
     if todo:
         say(run.progress, f"the learned matcher on {len(todo)} of {len(pairs)} pairs")
