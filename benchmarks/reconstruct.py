@@ -342,6 +342,7 @@ SCENE_ORDER: list[str] = list(SCENES)
 def rescore(path: Path, work: Path, collections: Path | None) -> None:
     """The rows of an earlier run, their models scored again (a markdown table)."""
     rows = json.loads(path.read_text())
+    scored = []
     print(
         "| scene | setting | method | registered | models | AUC@5 | AUC@10 | AUC@20 | wall s | × COLMAP |"
     )
@@ -356,6 +357,30 @@ def rescore(path: Path, work: Path, collections: Path | None) -> None:
         print(
             f"| {r['scene']} | {r['setting']} | {r['method']} | {ev['registered']}/{len(gt)} | "
             f"{len(models)} | {auc} | {r['wall']:.1f} | {fmt(r['ratio'], '.2f')} |"
+        )
+        scored.append(r | {"registered": ev["registered"], "auc": ev["auc"], "models": len(models)})
+    summary(scored)
+
+
+def summary(rows: list[dict]) -> None:
+    """Per method against COLMAP SIFT in the same scene and setting: registered and AUC@10 at
+    least COLMAP's (and within 0.01 of it), and the wall-time ratio."""
+    anchor = {(r["scene"], r["setting"]): r for r in rows if r["method"] == "colmap-sift"}
+    for m in dict.fromkeys(r["method"] for r in rows if r["method"] != "colmap-sift"):
+        mine = [(r, anchor[r["scene"], r["setting"]]) for r in rows if r["method"] == m]
+        mine = [(r, a) for r, a in mine if a is not None]
+        if not mine:
+            continue
+        n = len(mine)
+        reg = sum(r["registered"] >= a["registered"] for r, a in mine)
+        auc = sum(r["auc"][1] >= a["auc"][1] for r, a in mine)
+        near = sum(r["auc"][1] >= a["auc"][1] - 0.01 for r, a in mine)
+        ratios = sorted(r["wall"] / a["wall"] for r, a in mine)
+        print(
+            f"{m}: registered ≥ COLMAP {reg}/{n}, AUC@10 ≥ COLMAP {auc}/{n} (within 0.01: "
+            f"{near}/{n}), mean AUC@10 {np.mean([r['auc'][1] for r, _ in mine]):.3f} vs "
+            f"{np.mean([a['auc'][1] for _, a in mine]):.3f}, time × COLMAP median "
+            f"{np.median(ratios):.2f}, max {ratios[-1]:.2f}, ≤ 1.5 in {sum(x <= 1.5 for x in ratios)}/{n}"
         )
 
 

@@ -217,3 +217,31 @@ def test_the_learned_matcher_goes_where_sift_failed():
     assert learned_partners(pairs, set(names), set(names), counts, 10) == []
     unreadable = set(names) - {"i2"}
     assert ("i2", "i5") not in learned_partners(pairs, unreadable, keep, counts, 2)
+
+
+@needs_pycolmap
+def test_one_image_and_a_folder_where_nothing_overlaps(tmp_path, capsys):
+    """One image is a one-line error; photos that share nothing give no model (exit 1) and a
+    summary that says so, nothing half-written."""
+    import skimage.data
+
+    from rord.cli import main
+    from rord.io.images import write_image
+
+    one = tmp_path / "one"
+    one.mkdir()
+    write_image(one / "a.png", skimage.data.astronaut())
+    assert main(["reconstruct", str(one), "--out", str(tmp_path / "o1"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "fewer than two readable images" in err and len(err.strip().splitlines()) == 1, err
+    apart = tmp_path / "apart"
+    apart.mkdir()
+    write_image(apart / "a.png", skimage.data.astronaut())
+    write_image(apart / "b.png", skimage.data.coffee())
+    out = tmp_path / "o2"
+    assert main(["reconstruct", str(apart), "--out", str(out), "--matcher", "sift", "--quiet"]) == 1
+    captured = capsys.readouterr()
+    assert "no model could be built" in captured.err
+    s = json.loads((out / "summary.json").read_text())
+    assert s["registered"] == 0 and s["models"] == [] and s["not_registered"] == ["a.png", "b.png"]
+    assert not [p.name for p in out.iterdir() if p.name.startswith(".")]  # no temporary left

@@ -10,6 +10,7 @@ import uuid
 from pathlib import Path
 
 from rord.conf import merge_conf
+from rord.errors import RordError
 from rord.io.images import list_images
 from rord.io.pairs import read_pairs, write_pairs
 from rord.pipelines import colmap
@@ -50,6 +51,8 @@ class Run:
         if self.dask:
             check_scheduler(c["scheduler"], c["workers"])
         self.root, self.names = list_images(images)
+        if len(self.names) < 2:
+            raise RordError(f"fewer than two readable images in {images}: nothing to reconstruct")
         self.given = (
             read_turns(c["orientation"], self.names, c["turn"], c["keep_deg"])
             if c["orientation"]
