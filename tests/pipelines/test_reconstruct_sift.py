@@ -245,3 +245,30 @@ def test_one_image_and_a_folder_where_nothing_overlaps(tmp_path, capsys):
     s = json.loads((out / "summary.json").read_text())
     assert s["registered"] == 0 and s["models"] == [] and s["not_registered"] == ["a.png", "b.png"]
     assert not [p.name for p in out.iterdir() if p.name.startswith(".")]  # no temporary left
+
+
+def test_the_mapper_runs_again_while_images_are_left_out(tmp_path, monkeypatch):
+    """A mapper start that leaves images out is tried again and the better attempt kept (COLMAP's
+    random start decides forward-motion sequences); a complete first attempt is not repeated."""
+    from rord.pipelines.reconstruct import stages
+    from rord.pipelines.reconstruct.options import default_conf
+
+    calls = []
+
+    def fake_map(database, root, sparse, kind, options, refine):
+        calls.append(sparse)
+        sparse.mkdir(parents=True)
+        n = [2, 5, 3][len(calls) - 1]
+        (sparse / "images.bin").write_text(str(n))
+        return [{"registered": [f"i{k}" for k in range(n)], "path": str(sparse)}]
+
+    monkeypatch.setattr(stages, "map_models", fake_map)
+    run = stages.Run.__new__(stages.Run)
+    run.c = dict(default_conf) | {"map_attempts": 3}
+    run.out, run.root, run.progress, run.timings = tmp_path, tmp_path, False, {}
+    run.state = stages.RunState(tmp_path, {"x": 1}, ("map",))
+    models = run.map("map", tmp_path / "db", tmp_path / "sparse", expected=5)
+    assert len(calls) == 2 and len(models[0]["registered"]) == 5
+    assert (tmp_path / "sparse" / "images.bin").read_text() == "5"
+    assert models[0]["path"] == str(tmp_path / "sparse")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["reconstruct.json", "sparse"]

@@ -63,6 +63,8 @@ def reconstruct(
         raise RordError(f"unknown mapper '{c['mapper']}' ({', '.join(colmap.MAPPERS)})")
     if c["single_camera"] not in (True, False, "colmap", "size"):
         raise RordError(f"unknown single_camera {c['single_camera']!r} (colmap, size, True, False)")
+    if not isinstance(c["map_attempts"], int) or c["map_attempts"] < 1:
+        raise RordError(f"map_attempts must be at least 1 (got {c['map_attempts']!r})")
     if not isinstance(c["learned_partners"], int) or c["learned_partners"] < 1:
         raise RordError(f"learned_partners must be at least 1 (got {c['learned_partners']!r})")
     if c["learned_pairs"] not in LEARNED_PAIRS:
@@ -134,7 +136,7 @@ def _learned_only(run: Run) -> tuple[list[dict], str]:
         )  # fmt: skip
 
     run.stage("verify", (database,), verify)
-    return run.map("map", database, out / "sparse"), "learned"
+    return run.map("map", database, out / "sparse", len(good)), "learned"
 
 
 def _sift_first(run: Run) -> tuple[list[dict], str]:
@@ -153,7 +155,7 @@ def _sift_first(run: Run) -> tuple[list[dict], str]:
     info = run.stage("sift", (sift_db,), sift)
     run.failed.update({n: f"{n}: COLMAP cannot read it" for n in info["unread"]})
     good = _readable(run, run.root)
-    sift_models = run.map("sift_map", sift_db, out / "sparse_sift")
+    sift_models = run.map("sift_map", sift_db, out / "sparse_sift", len(good))
     keep = _largest(sift_models)
     if run.pipe["extractor"] is None:
         todo = []
@@ -176,7 +178,7 @@ def _sift_first(run: Run) -> tuple[list[dict], str]:
             )
 
         run.stage("verify", (database,), verify)
-        union = run.map("map", database, out / "sparse_union")
+        union = run.map("map", database, out / "sparse_union", len(good))
         better = _score(union) > _score(sift_models)
         if better or (c["learned_pairs"] == "all" and _score(union) == _score(sift_models)):
             chosen, models = "union", union

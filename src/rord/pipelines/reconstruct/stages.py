@@ -190,18 +190,36 @@ class Run:
         self.problems += list(info["failed"].values())
         return matches
 
-    def map(self, stage: str, database: Path, sparse: Path) -> list[dict]:
+    def map(self, stage: str, database: Path, sparse: Path, expected: int) -> list[dict]:
+        """COLMAP's mapper; while its largest model holds fewer than ``expected`` images it runs
+        again, up to ``map_attempts`` times, and the best attempt is kept. The mapper's random
+        start decides whole collections: KITTI 01 (forward motion, 26 frames) gave 26 and 2
+        images in two runs of the same database."""
+
         def run() -> dict:
-            return {
-                "models": map_models(
-                    database,
-                    self.root,
-                    sparse,
-                    self.c["mapper"],
-                    self.c["mapper_options"],
+            best, tries = None, 0
+            for tries in range(1, self.c["map_attempts"] + 1):
+                tmp = sparse.with_name(f"{sparse.name}.try{tries}")
+                models = map_models(
+                    database, self.root, tmp, self.c["mapper"], self.c["mapper_options"],
                     refine=self.c["camera"] is None,
                 )  # fmt: skip
-            }
+                score = (len(models[0]["registered"]) if models else 0, len(models))
+                if best is None or score[0] > best[0][0]:
+                    if best is not None:
+                        shutil.rmtree(best[1], ignore_errors=True)
+                    best = (score, tmp, models)
+                else:
+                    shutil.rmtree(tmp, ignore_errors=True)
+                if score[0] >= expected:
+                    break
+            _, tmp, models = best
+            if sparse.exists():
+                shutil.rmtree(sparse)
+            os.replace(tmp, sparse)
+            for m in models:
+                m["path"] = m["path"].replace(str(tmp), str(sparse), 1)
+            return {"models": models, "attempts": tries}
 
         return self.stage(stage, (sparse,), run)["models"]
 
