@@ -62,7 +62,8 @@ def orientation_errors(angles: dict, turns: dict) -> np.ndarray:
 def test_features_back_in_original_pixels():
     rng = np.random.default_rng(0)
     w, h = 64, 48
-    xy = rng.uniform(0, [w - 1, h - 1], (50, 2)).astype(np.float32)
+    m = 8.0  # rord.pipelines.stores.oriented.CANVAS_BORDER_PX: the canvas edge of a 33° turn
+    xy = rng.uniform(m, [w - 1 - m, h - 1 - m], (50, 2)).astype(np.float32)
     for turn in (90.0, 180.0, -90.0, 33.0):
         img = np.zeros((h, w, 3), np.uint8)
         _, H = turn_image(img, turn)
