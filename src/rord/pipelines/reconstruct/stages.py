@@ -194,7 +194,7 @@ class Run:
         """COLMAP's mapper; while its largest model holds fewer than ``expected`` images it runs
         again, up to ``map_attempts`` times, and the best attempt is kept. The mapper's random
         start decides whole collections: KITTI 01 (forward motion, 26 frames) gave 26 and 2
-        images in two runs of the same database."""
+        images in two runs of the same database (91 s and 3.7 s)."""
 
         def run() -> dict:
             best, tries = None, 0
