@@ -64,8 +64,8 @@ default_conf: dict[str, Any] = {
     "single_camera": "colmap",
     "min_matches": 15,
     "mapper": "incremental",  # COLMAP's 'incremental' or 'global' mapper
-    "mapper_options": None,
-    "map_attempts": 3,  # the mapper again (a new random start) while images are left out  # pycolmap.IncrementalPipelineOptions / GlobalPipelineOptions fields
+    "mapper_options": None,  # pycolmap.IncrementalPipelineOptions / GlobalPipelineOptions fields
+    "map_attempts": 3,  # the mapper again (a new random start) while images are left out
     # the extract stage on Dask workers (rord.pipelines.stores.distributed): a scheduler address
     # or 'local', and/or a local cluster's worker count; how the work is spread is not a setting
     "scheduler": None,
