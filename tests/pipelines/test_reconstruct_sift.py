@@ -178,6 +178,11 @@ def test_options_that_do_not_apply_are_one_line_errors(tmp_path, capsys):
         (["--matcher", "sift", "--workers", "2"], "--workers does not apply"),
         (["--matcher", "rord", "--learned-pairs", "all"], "--learned-pairs applies only"),
         (["--matcher", "nope"], "unknown matcher 'nope'"),
+        (
+            ["--learned-pairs", "all", "--learned-partners", "3"],
+            "applies only with --learned-pairs",
+        ),
+        (["--learned-partners", "0"], "--learned-partners must be at least 1"),
     ):
         assert main(["reconstruct", str(folder), "--out", str(tmp_path / "o"), *argv]) == 2
         err = capsys.readouterr().err

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from rord.cli.common import check_outputs, refuse, set_command
+from rord.errors import RordError
 from rord.pipelines.reconstruct import PIPELINES, pipeline, reconstruct, summary_text
 from rord.pipelines.stores.match import set_threads
 
@@ -30,7 +31,15 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
             "does not apply with --matcher sift (COLMAP's SIFT needs no orientation)",
         )
     if not pipe["sift"]:
-        refuse(args, ("learned_pairs",), "applies only with --matcher sift+NAME or auto")
+        refuse(
+            args,
+            ("learned_pairs", "learned_partners"),
+            "applies only with --matcher sift+NAME or auto",
+        )
+    if args.learned_pairs == "all":
+        refuse(args, ("learned_partners",), "applies only with --learned-pairs failed")
+    if args.learned_partners < 1:
+        raise RordError(f"--learned-partners must be at least 1 (got {args.learned_partners})")
     if args.no_orient:
         refuse(args, ("orientation", "turn"), "does not apply with --no-orient")
     if args.pairs is not None:
