@@ -39,7 +39,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from rord.eval.collections import collection_auc, read_models
+from rord.eval.collections import collection_auc, quat_to_R, read_models
 from rord.io.images import read_image, write_image
 from rord.pipelines.reconstruct import reconstruct
 from rord.pipelines.rotation.estimate import wrap_deg
@@ -130,18 +130,6 @@ def list_scenes(collections: Path | None) -> list[str]:
         else []
     )
     return SCENES + extra
-
-
-def quat_to_R(w: float, x: float, y: float, z: float) -> np.ndarray:
-    q = np.array([w, x, y, z], np.float64)
-    w, x, y, z = q / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
 
 
 def gt_rolls(gt: dict) -> dict[str, float]:

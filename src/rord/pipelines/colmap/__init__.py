@@ -73,6 +73,24 @@ def quiet(pycolmap: Any, level: int = 1):
         pycolmap.logging.minloglevel = old
 
 
+@contextlib.contextmanager
+def database_in_place(path: Path, what: str, errors: tuple = (OSError, RuntimeError, ValueError)):
+    """(a temporary database beside ``path``, its pair-list file): the database is moved onto
+    ``path`` when the block ends and both are removed whatever happens, so ``path`` is never
+    half written; ``errors`` become one line, '``what``: …'."""
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
+    pairs_txt = tmp.with_suffix(".pairs.txt")
+    try:
+        yield tmp, pairs_txt
+        os.replace(tmp, path)
+    except errors as e:
+        raise RordError(f"{what}: {e}") from None
+    finally:
+        for p in (tmp, pairs_txt):
+            with contextlib.suppress(OSError):
+                p.unlink()
+
+
 def parse_camera(spec: str) -> tuple[str, list[float]]:
     """A camera from 'MODEL p1 p2 …', or a file with that line or rord's 'fx fy cx cy [depth]'.
 
@@ -138,10 +156,8 @@ def export_colmap(
     """
     pycolmap = _pycolmap()
     database = Path(database)
-    tmp = database.with_name(f".{database.name}.{uuid.uuid4().hex[:8]}.tmp")
-    pairs_txt = tmp.with_suffix(".pairs.txt")
     stats = {"images": 0, "pairs": 0, "verified_pairs": 0}
-    try:
+    with database_in_place(database, "cannot export to COLMAP", (OSError,)) as (tmp, pairs_txt):
         with FeatureStore(features) as fs, h5py.File(matches, "r") as mf:
             names = fs.names()
             if any(any(c.isspace() for c in n) for n in names):
@@ -211,13 +227,6 @@ def export_colmap(
         db = pycolmap.Database.open(str(tmp))
         stats["verified_pairs"] = int(db.num_verified_image_pairs())
         db.close()
-        os.replace(tmp, database)
-    except OSError as e:
-        raise RordError(f"cannot export to COLMAP: {e}") from None
-    finally:
-        for p in (tmp, pairs_txt):
-            with contextlib.suppress(OSError):
-                p.unlink()
     return stats
 
 

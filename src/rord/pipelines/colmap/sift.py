@@ -4,10 +4,7 @@ both matchers' matches, verified again by COLMAP)."""
 
 from __future__ import annotations
 
-import contextlib
-import os
 import shutil
-import uuid
 from pathlib import Path
 from typing import Any
 
@@ -17,7 +14,7 @@ import numpy as np
 from rord.errors import RordError
 from rord.io.h5store import FeatureStore, list_items
 from rord.io.images import image_header
-from rord.pipelines.colmap import _pycolmap, quiet
+from rord.pipelines.colmap import _pycolmap, database_in_place, quiet
 
 
 def camera_groups(root: Path, names: list[str], single: Any) -> list[list[str]]:
@@ -69,8 +66,6 @@ def sift_database(
     COLMAP itself on the same images. Returns counts and the names COLMAP could not read."""
     pycolmap = _pycolmap()
     database = Path(database)
-    tmp = database.with_name(f".{database.name}.{uuid.uuid4().hex[:8]}.tmp")
-    pairs_txt = tmp.with_suffix(".pairs.txt")
     reader = pycolmap.ImageReaderOptions()
     if camera is not None:
         reader.camera_model = camera[0]
@@ -86,7 +81,7 @@ def sift_database(
     if max_keypoints:
         ex.sift.max_num_features = int(max_keypoints)
     dev = pycolmap.Device.cuda if device == "cuda" else pycolmap.Device.cpu
-    try:
+    with database_in_place(database, "COLMAP's SIFT pipeline failed") as (tmp, pairs_txt):
         for group in groups:  # one call per camera group: SINGLE gives each call its camera
             with quiet(pycolmap, 2):  # COLMAP warns about its threads' memory on every call
                 pycolmap.extract_features(
@@ -113,13 +108,6 @@ def sift_database(
             verified = int(db.num_verified_image_pairs())
         finally:
             db.close()
-        os.replace(tmp, database)
-    except (OSError, RuntimeError, ValueError) as e:
-        raise RordError(f"COLMAP's SIFT pipeline failed: {e}") from None
-    finally:
-        for p in (tmp, pairs_txt):
-            with contextlib.suppress(OSError):
-                p.unlink()
     return {"images": len(have), "pairs": len(todo), "verified_pairs": verified, "unread": unread}
 
 
@@ -136,10 +124,9 @@ def add_store_matches(
     COLMAP. Pairs the store does not hold keep their SIFT geometry untouched."""
     pycolmap = _pycolmap()
     out = Path(out)
-    tmp = out.with_name(f".{out.name}.{uuid.uuid4().hex[:8]}.tmp")
-    pairs_txt = tmp.with_suffix(".pairs.txt")
     stats = {"pairs": 0, "learned_matches": 0}
-    try:
+    what = "cannot add the learned matches to COLMAP's database"
+    with database_in_place(out, what) as (tmp, pairs_txt):
         shutil.copyfile(database, tmp)
         db = pycolmap.Database.open(str(tmp))
         try:
@@ -188,13 +175,6 @@ def add_store_matches(
             _write_pair_list(pairs_txt, lines)
             with quiet(pycolmap):
                 pycolmap.verify_matches(str(tmp), str(pairs_txt))
-        os.replace(tmp, out)
-    except (OSError, RuntimeError, ValueError) as e:
-        raise RordError(f"cannot add the learned matches to COLMAP's database: {e}") from None
-    finally:
-        for p in (tmp, pairs_txt):
-            with contextlib.suppress(OSError):
-                p.unlink()
     return stats
 
 
