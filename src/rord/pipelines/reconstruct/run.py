@@ -43,7 +43,7 @@ def _largest(models: list[dict]) -> set[str]:
 
 def _score(models: list[dict]) -> tuple[int, int]:
     """(images in the largest model, images registered in any): the larger, the better."""
-    return len(_largest(models)), len({n for m in models for n in m["registered"]})
+    return len(_largest(models)), _registered(models) or 0
 
 
 def reconstruct(
@@ -155,20 +155,22 @@ def _sift_first(run: Run) -> tuple[list[dict], str]:
     info = run.stage("sift", (sift_db,), sift)
     run.failed.update({n: f"{n}: COLMAP cannot read it" for n in info["unread"]})
     good = _readable(run, run.root)
+    readable = set(good)
     sift_models = run.map("sift_map", sift_db, out / "sparse_sift", len(good))
     keep = _largest(sift_models)
     if run.pipe["extractor"] is None:
         todo = []
     elif c["learned_pairs"] == "all":
-        todo = [(a, b) for a, b in pairs if a in good and b in good]
+        todo = [(a, b) for a, b in pairs if a in readable and b in readable]
     else:
         counts = colmap_sift.pair_match_counts(sift_db)
-        todo = learned_partners(pairs, set(good), keep, counts, c["learned_partners"])
+        todo = learned_partners(pairs, readable, keep, counts, c["learned_partners"])
     chosen, models = "sift", sift_models
     if todo:
         say(run.progress, f"the learned matcher on {len(todo)} of {len(pairs)} pairs")
         run.orient(pairs)
-        features = run.extract(sorted({n for p in todo for n in p}, key=good.index))
+        used = {n for p in todo for n in p}
+        features = run.extract([n for n in good if n in used])
         matches = run.match(features, todo)
         database = out / "database.db"
 
@@ -179,8 +181,8 @@ def _sift_first(run: Run) -> tuple[list[dict], str]:
 
         run.stage("verify", (database,), verify)
         union = run.map("map", database, out / "sparse_union", len(good))
-        better = _score(union) > _score(sift_models)
-        if better or (c["learned_pairs"] == "all" and _score(union) == _score(sift_models)):
+        u, s = _score(union), _score(sift_models)
+        if u > s or (c["learned_pairs"] == "all" and u == s):
             chosen, models = "union", union
     run.timings["learned_pairs"] = len(todo)
     place(out / ("sparse_union" if chosen == "union" else "sparse_sift"), out / "sparse", models)

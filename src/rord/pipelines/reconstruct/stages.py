@@ -89,19 +89,21 @@ class Run:
         return info
 
     # -- the stages ------------------------------------------------------------------------------
-    def plan(self, good: list[str]) -> list[tuple[str, str]]:
+    def plan(self, names: list[str]) -> list[tuple[str, str]]:
         pairs_file = self.out / "pairs.txt"
 
         def run() -> dict:
             mode = self.c["pairs"]
             if mode not in ("auto", "exhaustive", "sequential"):
-                keep = set(good)
+                keep = set(names)
                 pairs = [(a, b) for a, b in read_pairs(mode) if a in keep and b in keep]
             else:
                 if mode == "auto":
-                    mode = "exhaustive" if len(good) <= self.c["exhaustive_max"] else "sequential"
+                    mode = "exhaustive" if len(names) <= self.c["exhaustive_max"] else "sequential"
                 pairs = (
-                    exhaustive(good) if mode == "exhaustive" else sequential(good, self.c["window"])
+                    exhaustive(names)
+                    if mode == "exhaustive"
+                    else sequential(names, self.c["window"])
                 )
             write_pairs(pairs_file, pairs)
             return {"pairs": len(pairs)}
@@ -139,7 +141,8 @@ class Run:
 
         def run() -> dict:
             model = self.pipe["extractor"]
-            turns = {n: t for n, t in self.turns.items() if n in set(names)}
+            wanted = set(names)
+            turns = {n: t for n, t in self.turns.items() if n in wanted}
             ori = orientation_meta(turns, c["turn"], c["keep_deg"]) if turns else None
             if self.dask:
                 spec = {
@@ -204,14 +207,14 @@ class Run:
                     database, self.root, tmp, self.c["mapper"], self.c["mapper_options"],
                     refine=self.c["camera"] is None,
                 )  # fmt: skip
-                score = (len(models[0]["registered"]) if models else 0, len(models))
-                if best is None or score[0] > best[0][0]:
+                score = len(models[0]["registered"]) if models else 0  # the largest model
+                if best is None or score > best[0]:
                     if best is not None:
                         shutil.rmtree(best[1], ignore_errors=True)
                     best = (score, tmp, models)
                 else:
                     shutil.rmtree(tmp, ignore_errors=True)
-                if score[0] >= expected:
+                if score >= expected:
                     break
             _, tmp, models = best
             if sparse.exists():
