@@ -136,11 +136,12 @@ def test_light_modules_do_not_import_torch():
 # inside pipelines/, one folder a concern, lowest first: matchers know no rotation or store,
 # the front-end no store, the stores and the collection pipelines sit on top
 PIPELINE_LAYERS = [
-    ["pairs", "pair", "matchers"],
+    ["pairs", "pair", "matchers", "retrieval"],
     ["rotation", "rgbd", "colmap"],
     ["stores"],
     ["folder"],
     ["reconstruct"],
+    ["localize"],
 ]
 PIPELINE_LAYER = {part: i for i, parts in enumerate(PIPELINE_LAYERS) for part in parts}
 

@@ -4,10 +4,12 @@ both matchers' matches, verified again by COLMAP)."""
 
 from __future__ import annotations
 
+import functools
 import shutil
 from pathlib import Path
 from typing import Any
 
+import cv2
 import h5py
 import numpy as np
 
@@ -194,3 +196,38 @@ def pair_match_counts(database: str | Path) -> dict[frozenset, int]:
         if i in names and j in names:
             out[frozenset((names[i], names[j]))] = int(n)
     return out
+
+
+COLMAP_MAX_EDGE = 3200  # FeatureExtractionOptions.max_image_size: COLMAP's own default
+
+
+@functools.lru_cache(maxsize=4)
+def _extractor(max_keypoints: int | None) -> Any:
+    pycolmap = _pycolmap()
+    opts = pycolmap.FeatureExtractionOptions()
+    if max_keypoints:
+        opts.sift.max_num_features = int(max_keypoints)
+    with quiet(pycolmap, 2):
+        return pycolmap.FeatureExtractor.create(opts, pycolmap.Device.cpu)
+
+
+def sift_features(
+    gray: np.ndarray, max_edge: int | None = None, max_keypoints: int | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """COLMAP's SIFT of one grey image (uint8, H×W), as its extraction would give it: the image
+    shrunk to ``max_edge`` (COLMAP's 3200 by default) and the keypoints scaled back.
+    Returns (xy (N, 2) float64 in COLMAP's pixel convention (0.5 = the first pixel's centre),
+    descriptors (N, 128) float32 with unit L2 norm)."""
+    pycolmap = _pycolmap()
+    h, w = gray.shape[:2]
+    edge = int(max_edge or COLMAP_MAX_EDGE)
+    s = min(1.0, edge / max(h, w))
+    img = gray if s == 1.0 else cv2.resize(gray, (round(w * s), round(h * s)), cv2.INTER_AREA)
+    with quiet(pycolmap, 2):
+        kps, desc = _extractor(max_keypoints).extract_from_uint8_array(np.ascontiguousarray(img))
+    xy = np.array([(k.x, k.y) for k in kps], np.float64).reshape(-1, 2)
+    if s != 1.0:
+        xy *= (w / img.shape[1], h / img.shape[0])
+    d = np.asarray(desc.data, np.float32).reshape(-1, 128)
+    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+    return xy, d

@@ -1,0 +1,360 @@
+"""``localize(queries, model, out, conf)``: the loop over queries, one result file each, the
+settings that a rerun must share, the camera of a query and the written poses."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from rord.conf import atomic_write_bytes, atomic_write_json, merge_conf
+from rord.errors import RordError
+from rord.io.images import list_images, read_image
+from rord.matching.mnn import mutual_nn
+from rord.pipelines.colmap import _pycolmap, parse_camera
+from rord.pipelines.colmap.sift import sift_features
+from rord.pipelines.localize.map import LocalizationMap, find_model
+from rord.progress import track
+
+LEARNED = ("aliked+lightglue", "disk+lightglue", "xfeat+lighterglue", "rord+lightglue")
+SIFT = "sift"
+
+default_conf: dict[str, Any] = {
+    # 'sift' (COLMAP's features alone), 'sift+NAME' (the learned NAME where SIFT's pose is weak)
+    # or NAME alone; 'auto': sift+aliked+lightglue with the peers installed, else sift
+    "matcher": "auto",
+    "orient": True,  # the learned matcher behind the rotation front-end (False: queries as shot)
+    "candidates": 10,  # database images per query, nearest by VLAD of SIFT
+    "learned_candidates": 5,  # of those (most SIFT correspondences first), for the learned matcher
+    "enough_inliers": 50,  # SIFT's pose with this many inliers needs no learned matcher
+    "min_inliers": 12,  # fewer: the query is left unlocalized
+    "ransac_px": 12.0,  # absolute pose RANSAC threshold (hloc's for Aachen)
+    "ratio": 0.8,  # SIFT's ratio test
+    "lift_px": 4.0,  # a matched database pixel this close to a track observation gets 3D
+    # 'auto': the model's camera for a query of its size (one camera in the model for that
+    # size), else the EXIF focal length refined, else the focal length estimated; 'estimate'; or
+    # 'MODEL p1 p2 …' / a camera file (rord.pipelines.colmap.parse_camera) for every query
+    "camera": "auto",
+    "max_edge": None,  # SIFT: COLMAP's 3200; the learned matcher: its own default
+    "max_keypoints": None,
+    "codebook": 64,  # visual words of the VLAD codebook (trained on the model's images)
+    "device": None,  # the learned matcher's: None / 'auto' (CUDA where torch sees it), 'cpu'
+}
+NOT_SETTINGS = ("device",)
+
+
+def resolve_matcher(name: str) -> tuple[bool, str | None]:
+    """(SIFT first?, the learned matcher or None)."""
+    if name == "auto":
+        from rord.pipelines.stores.glue import glue_missing
+
+        return True, ("aliked+lightglue" if glue_missing("aliked+lightglue") is None else None)
+    if name == SIFT:
+        return True, None
+    sift, learned = (True, name[len(SIFT) + 1 :]) if name.startswith(f"{SIFT}+") else (False, name)
+    if learned not in LEARNED:
+        known = ", ".join(["auto", SIFT, *LEARNED, "sift+ any of these"])
+        raise RordError(f"unknown localization matcher '{name}' (known: {known})")
+    return sift, learned
+
+
+def localize(
+    queries: str | Path | list[str | Path],
+    model: str | Path,
+    out: str | Path,
+    conf: dict | None = None,
+    images: str | Path | None = None,
+    progress: bool = True,
+    viz: str | Path | None = None,
+) -> Path:
+    """Queries (a folder, an image list or files) to poses in ``out`` (see the package
+    docstring). ``model``: a ``rord reconstruct`` output or a COLMAP model folder (then
+    ``images``: its images folder). ``viz``: a folder for one picture per localized query (it
+    beside its best candidate, the inlier matches drawn). Returns ``out``."""
+    conf = merge_conf(default_conf, conf)
+    sift_first, learned = resolve_matcher(conf["matcher"])
+    if not sift_first and learned is None:
+        raise RordError("no matcher: give sift, sift+NAME or NAME")
+    for k in ("candidates", "learned_candidates", "min_inliers", "codebook"):
+        if int(conf[k]) < 1:
+            raise RordError(f"localize: {k} must be at least 1 (got {conf[k]})")
+    out = Path(out)
+    if out.suffix == ".json":
+        raise RordError(f"--out {out}: the poses are text (the details go to a .json beside it)")
+    if isinstance(queries, (list, tuple)):
+        qroot, qnames = list_images(None, [str(q) for q in queries])
+    else:
+        qroot, qnames = list_images(queries)
+    model_dir, root = find_model(model, images)
+    work = out.with_name(out.name + ".work")
+    _check_settings(work, conf, model_dir, root)
+    camera = None
+    if conf["camera"] not in ("auto", "estimate"):
+        camera = parse_camera(str(conf["camera"]))
+    lmap = LocalizationMap(model_dir, root, work, conf, progress)
+    front = None
+    if learned is not None:
+        front = _learned_matcher(learned, conf)
+    results = {}
+    for i, name in enumerate(track(qnames, "localize", "query", progress)):
+        part = work / "queries" / f"{hashlib.sha1(name.encode()).hexdigest()[:16]}.json"
+        if part.is_file():
+            try:
+                r = json.loads(part.read_text())
+                if r.get("name") == name:
+                    results[name] = r
+                    continue
+            except ValueError:
+                pass  # a part from a killed write is redone
+        t0 = time.perf_counter()
+        try:
+            r = _localize_one(qroot / name, lmap, conf, sift_first, front, camera, i, viz, name)
+        except RordError as e:
+            r = {"localized": False, "reason": str(e)}
+        r = {"name": name, **r, "seconds": round(time.perf_counter() - t0, 3)}
+        atomic_write_json(part, r)
+        results[name] = r
+    _write_outputs(out, [results[n] for n in qnames])
+    return out
+
+
+def _check_settings(work: Path, conf: dict, model_dir: Path, root: Path) -> None:
+    s = {k: v for k, v in conf.items() if k not in NOT_SETTINGS}
+    s["matcher"] = list(resolve_matcher(conf["matcher"]))
+    digest = hashlib.sha256()
+    for f in ("cameras", "images", "points3D"):
+        p = model_dir / f"{f}.bin"
+        p = p if p.is_file() else model_dir / f"{f}.txt"
+        digest.update(p.read_bytes())
+    s["model"] = {"path": str(model_dir.absolute()), "sha256": digest.hexdigest()}
+    s["images"] = str(root.absolute())
+    s = json.loads(json.dumps(s, default=str))
+    path = work / "localize.json"
+    if path.is_file():
+        try:
+            old = json.loads(path.read_text())
+        except ValueError:
+            old = None
+        if old != s:
+            diff = next(
+                (k for k in sorted(set(s) | set(old or {})) if (old or {}).get(k) != s.get(k)),
+                "?",
+            )
+            raise RordError(
+                f"{work} holds a localization with other settings ({diff}): use another "
+                "--out, or remove it to start again"
+            )
+        return
+    atomic_write_json(path, s)
+
+
+def _learned_matcher(name: str, conf: dict) -> Any:
+    from rord.pipelines.reconstruct.options import resolve_device
+    from rord.pipelines.rotation.frontend import UprightFrontEnd, load_upright_matcher
+
+    mconf = {"device": resolve_device(conf["device"])}
+    if conf["max_edge"]:
+        mconf["max_edge"] = int(conf["max_edge"])
+    if conf["max_keypoints"]:
+        mconf["max_keypoints"] = int(conf["max_keypoints"])
+    matcher = load_upright_matcher(name, mconf)
+    return UprightFrontEnd(matcher) if conf["orient"] else matcher
+
+
+def query_camera(path: Path, width: int, height: int, lmap: LocalizationMap, given: Any) -> tuple:
+    """(pycolmap.Camera, refine the focal length?, how it was chosen)."""
+    pycolmap = _pycolmap()
+    if given is not None:
+        cam = pycolmap.Camera.create_from_model_name(0, given[0], 1.0, width, height)
+        cam.params = given[1]
+        return cam, False, "given"
+    if lmap.conf["camera"] == "auto":
+        same = {
+            c.camera_id: c
+            for c in lmap.rec.cameras.values()
+            if (c.width, c.height) == (width, height)
+        }
+        if len(same) == 1:
+            return next(iter(same.values())), False, "model"
+        focal = _exif_focal(path, width, height)
+        if focal is not None:
+            cam = pycolmap.Camera.create_from_model_name(0, "SIMPLE_RADIAL", focal, width, height)
+            return cam, True, "exif"
+    focal = 1.2 * max(width, height)  # COLMAP's prior without EXIF
+    cam = pycolmap.Camera.create_from_model_name(0, "SIMPLE_RADIAL", focal, width, height)
+    return cam, True, "estimated"
+
+
+def _exif_focal(path: Path, width: int, height: int) -> float | None:
+    pycolmap = _pycolmap()
+    bitmap = pycolmap.Bitmap.read(str(path), False)
+    f = bitmap.exif_focal_length() if bitmap is not None else None
+    return float(f) if f else None
+
+
+def _pose(p2: list, p3: list, cam: Any, refine_focal: bool, conf: dict) -> dict | None:
+    pycolmap = _pycolmap()
+    if not p2 or sum(len(a) for a in p2) < 4:
+        return None
+    est = pycolmap.AbsolutePoseEstimationOptions()
+    est.ransac.max_error = float(conf["ransac_px"])
+    est.estimate_focal_length = refine_focal
+    ref = pycolmap.AbsolutePoseRefinementOptions()
+    ref.refine_focal_length = refine_focal
+    cam = pycolmap.Camera(cam.todict())  # estimation may change the focal length
+    a, b = np.vstack(p2).astype(np.float64), np.vstack(p3).astype(np.float64)
+    r = pycolmap.estimate_and_refine_absolute_pose(a, b, cam, est, ref)
+    if r is None:
+        return None
+    return {"pose": r["cam_from_world"], "inliers": int(r["num_inliers"]), "camera": cam,
+            "mask": np.asarray(r["inlier_mask"], bool), "correspondences": len(a)}  # fmt: skip
+
+
+def _localize_one(
+    path: Path,
+    lmap: LocalizationMap,
+    conf: dict,
+    sift_first: bool,
+    front: Any,
+    given: Any,
+    index: int,
+    viz: str | Path | None,
+    key: str,
+) -> dict:
+    rgb = read_image(path)
+    h, w = rgb.shape[:2]
+    cam, refine, cam_from = query_camera(path, w, h, lmap, given)
+    gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+    xy, desc = sift_features(gray, conf["max_edge"], conf["max_keypoints"])
+    if len(desc) < 8:
+        return {"localized": False, "reason": "the query has no SIFT features (blank image?)"}
+    cands = lmap.candidates(desc, int(conf["candidates"]))
+    p2, p3, owner, counts = [], [], [], {}
+    if sift_first:
+        for c in cands:
+            cxy, cdesc = lmap.sift(c)
+            i0, i1, _ = mutual_nn(desc, cdesc.astype(np.float32), ratio=conf["ratio"])
+            ok, xyz = lmap.lift(c, cxy[i1])
+            p2.append(xy[i0[ok]])
+            p3.append(xyz[ok])
+            owner.append((c, cxy[i1[ok]]))
+            counts[c] = int(ok.sum())
+    best = _pose(p2, p3, cam, refine, conf) if sift_first else None
+    used, rotation = SIFT, None
+    if front is not None and (best is None or best["inliers"] < conf["enough_inliers"]):
+        rank = {c: r for r, c in enumerate(cands)}
+        order = sorted(cands, key=lambda c: (-counts.get(c, 0), rank[c]))
+        l2, l3, lown, rots, qcache = [], [], [], [], {}
+        for c in order[: int(conf["learned_candidates"])]:
+            m = _learned_match(front, rgb, lmap.read(c), (f"query:{index}", c), qcache)
+            if not len(m):
+                continue
+            if "rotation_deg" in m.info:
+                rots.append((len(m), float(m.info["rotation_deg"])))
+            db = np.asarray(m.pts1, np.float64) + 0.5  # rord's pixels → COLMAP's
+            ok, xyz = lmap.lift(c, db)
+            l2.append(np.asarray(m.pts0, np.float64)[ok] + 0.5)
+            l3.append(xyz[ok])
+            lown.append((c, db[ok]))
+        both = _pose(p2 + l2, p3 + l3, cam, refine, conf)
+        if both is not None and (best is None or both["inliers"] > best["inliers"]):
+            best, used = both, (f"{SIFT}+{_name(front)}" if sift_first else _name(front))
+            p2, owner = p2 + l2, owner + lown
+        if rots:
+            rotation = max(rots)[1]  # of the candidate with most matches: query vs database
+    if best is None or best["inliers"] < conf["min_inliers"]:
+        n = 0 if best is None else best["inliers"]
+        return {"localized": False, "candidates": cands, "inliers": n, "camera": cam_from,
+                "reason": f"no pose: {n} inliers (fewer than {conf['min_inliers']}) among "
+                f"{sum(len(a) for a in p2)} 2D-3D correspondences from {len(cands)} candidates"}  # fmt: skip
+    pose = best["pose"]
+    qx, qy, qz, qw = (float(v) for v in pose.rotation.quat)
+    res = {
+        "localized": True,
+        "qvec": [qw, qx, qy, qz],
+        "tvec": [float(v) for v in pose.translation],
+        "inliers": best["inliers"],
+        "correspondences": best["correspondences"],
+        "candidates": cands,
+        "matcher": used,
+        "camera": cam_from,
+        "camera_params": [cam.model.name, *[float(v) for v in best["camera"].params]],
+        "width": w,
+        "height": h,
+    }
+    if rotation is not None:
+        res["rotation_deg"] = round(rotation, 2)
+    if viz is not None:
+        _draw(Path(viz), key, path, rgb, lmap, p2, owner, best["mask"], res)
+    return res
+
+
+def _learned_match(front: Any, query: np.ndarray, db: np.ndarray, keys: tuple, cache: dict):
+    """Query (image 0) against one candidate; the query's features are computed once."""
+    from rord.pipelines.rotation.frontend import UprightFrontEnd
+
+    if isinstance(front, UprightFrontEnd):
+        return front.match(query, db, keys=keys)
+    if hasattr(front, "extract") and hasattr(front, "match_features"):
+        if "f0" not in cache:
+            cache["f0"] = front.extract(query)
+        return front.match_features(cache["f0"], front.extract(db))
+    return front.match(query, db)
+
+
+def _name(front: Any) -> str:
+    m = getattr(front, "matcher", front)
+    return str(getattr(m, "name", type(m).__name__))
+
+
+def _draw(folder, key, path, rgb, lmap, p2, owner, mask, res) -> None:
+    """The query beside the candidate with most inliers, its inlier matches drawn."""
+    from rord.viz import draw_matches
+
+    per: dict[str, list] = {}
+    start = 0
+    for q, (c, db) in zip(p2, owner):
+        sel = mask[start : start + len(q)]
+        per.setdefault(c, []).append((q[sel], db[sel]))
+        start += len(q)
+    c, parts = max(per.items(), key=lambda kv: sum(len(a) for a, _ in kv[1]))
+    q = np.vstack([a for a, _ in parts]) - 0.5
+    d = np.vstack([b for _, b in parts]) - 0.5
+    title = f"{path.name} → {c}: {len(q)} inliers here, {res['inliers']} in all ({res['matcher']})"
+    pic = draw_matches(rgb, lmap.read(c), q, d, np.ones(len(q), bool), title=title)
+    ok, data = cv2.imencode(".jpg", cv2.cvtColor(pic, cv2.COLOR_RGB2BGR))
+    if ok:
+        atomic_write_bytes(
+            Path(folder) / f"{Path(key).with_suffix('').as_posix().replace('/', '-')}.jpg",
+            data.tobytes(),
+        )
+
+
+def _write_outputs(out: Path, results: list[dict]) -> None:
+    lines = []
+    for r in results:
+        if r.get("localized"):
+            vals = [*r["qvec"], *r["tvec"]]
+            lines.append(r["name"] + " " + " ".join(f"{v:.10g}" for v in vals))
+    atomic_write_bytes(out, "".join(f"{ln}\n" for ln in lines).encode())
+    summary = {
+        "queries": len(results),
+        "localized": sum(1 for r in results if r.get("localized")),
+        "results": results,
+    }
+    atomic_write_json(out.with_suffix(".json"), summary)
+
+
+def summary_text(out: Path) -> str:
+    """A few lines for the terminal: how many were localized, and why the others were not."""
+    s = json.loads(out.with_suffix(".json").read_text())
+    lines = [f"localized {s['localized']} of {s['queries']} queries → {out}"]
+    for r in s["results"]:
+        if not r.get("localized"):
+            lines.append(f"  {r['name']}: {r['reason']}")
+    return "\n".join(lines)
