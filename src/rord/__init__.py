@@ -25,6 +25,7 @@ _API = {
     "match_pair": "rord.api",
     "match_upright": "rord.pipelines.rotation.frontend",
     "orient_collection": "rord.pipelines.rotation.orient",
+    "localize": "rord.pipelines.localize",
     "read_orientation": "rord.io.orientation",
 }
 __all__ = [*_API, "__version__"]

@@ -96,16 +96,34 @@ class LocalizationMap:
         self.names = [im.name for im in imgs]
         self._sift: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         self._tracks: dict[str, tuple[Any, np.ndarray, np.ndarray]] = {}
+        self._points: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         cache = work / "map"
         cache.mkdir(parents=True, exist_ok=True)
         for n in track(self.names, "localize: the map's SIFT", "img", progress):
             self._sift[n] = _cached_sift(cache / f"{self.images[n].image_id}.npz", root / n, conf)
-        self.centres = train_codebook([d for _, d in self._sift.values()], conf["codebook"])
+        book = cache / "codebook.npy"
+        if book.is_file():
+            self.centres = np.load(book, allow_pickle=False)
+        else:
+            self.centres = train_codebook([d for _, d in self._sift.values()], conf["codebook"])
+            buf = io.BytesIO()
+            np.save(buf, self.centres)
+            atomic_write_bytes(book, buf.getvalue())
         self.vectors = np.stack([vlad(self._sift[n][1], self.centres) for n in self.names])
 
     def sift(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         """(xy (N, 2) COLMAP pixels, descriptors (N, 128)) of a database image."""
         return self._sift[name]
+
+    def points(self, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(descriptors (M, 128) float32, 3D points (M, 3), pixels (M, 2)) of a database image's SIFT keypoints
+        that ``lift`` gives a 3D point: only these can serve a query, so only these are matched
+        (a third to a half of them; matching is the query's largest cost)."""
+        if name not in self._points:
+            xy, desc = self._sift[name]
+            ok, xyz = self.lift(name, xy)
+            self._points[name] = (np.ascontiguousarray(desc[ok], np.float32), xyz[ok], xy[ok])
+        return self._points[name]
 
     def candidates(self, descriptors: np.ndarray, k: int) -> list[str]:
         """The ``k`` database images nearest to a query's SIFT descriptors by VLAD."""

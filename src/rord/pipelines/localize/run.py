@@ -18,6 +18,7 @@ from rord.io.images import list_images, read_image
 from rord.matching.mnn import mutual_nn
 from rord.pipelines.colmap import _pycolmap, parse_camera
 from rord.pipelines.colmap.sift import sift_features
+from rord.pipelines.localize.learned import LearnedMatcher
 from rord.pipelines.localize.map import LocalizationMap, find_model
 from rord.progress import track
 
@@ -36,8 +37,8 @@ default_conf: dict[str, Any] = {
     "ransac_px": 12.0,  # absolute pose RANSAC threshold (hloc's for Aachen)
     "ratio": 0.8,  # SIFT's ratio test
     "lift_px": 4.0,  # a matched database pixel this close to a track observation gets 3D
-    # 'auto': the model's camera for a query of its size (one camera in the model for that
-    # size), else the EXIF focal length refined, else the focal length estimated; 'estimate'; or
+    # 'auto': the model's camera for a query of its size (the median of its cameras of that size
+    # and model), else the EXIF focal length refined, else the focal length estimated; 'estimate'; or
     # 'MODEL p1 p2 …' / a camera file (rord.pipelines.colmap.parse_camera) for every query
     "camera": "auto",
     "max_edge": None,  # SIFT: COLMAP's 3200; the learned matcher: its own default
@@ -97,11 +98,9 @@ def localize(
     if conf["camera"] not in ("auto", "estimate"):
         camera = parse_camera(str(conf["camera"]))
     lmap = LocalizationMap(model_dir, root, work, conf, progress)
-    front = None
-    if learned is not None:
-        front = _learned_matcher(learned, conf)
+    front = None if learned is None else _learned_matcher(learned, conf, lmap)
     results = {}
-    for i, name in enumerate(track(qnames, "localize", "query", progress)):
+    for name in track(qnames, "localize", "query", progress):
         part = work / "queries" / f"{hashlib.sha1(name.encode()).hexdigest()[:16]}.json"
         if part.is_file():
             try:
@@ -113,7 +112,9 @@ def localize(
                 pass  # a part from a killed write is redone
         t0 = time.perf_counter()
         try:
-            r = _localize_one(qroot / name, lmap, conf, sift_first, front, camera, i, viz, name)
+            r = _localize_one(
+                qroot / name, lmap, conf, sift_first, learned, front, camera, viz, name
+            )
         except RordError as e:
             r = {"localized": False, "reason": str(e)}
         r = {"name": name, **r, "seconds": round(time.perf_counter() - t0, 3)}
@@ -153,17 +154,17 @@ def _check_settings(work: Path, conf: dict, model_dir: Path, root: Path) -> None
     atomic_write_json(path, s)
 
 
-def _learned_matcher(name: str, conf: dict) -> Any:
+def _learned_matcher(name: str, conf: dict, lmap: LocalizationMap) -> LearnedMatcher:
     from rord.pipelines.reconstruct.options import resolve_device
-    from rord.pipelines.rotation.frontend import UprightFrontEnd, load_upright_matcher
+    from rord.pipelines.rotation.frontend import load_upright_matcher
 
-    mconf = {"device": resolve_device(conf["device"])}
+    device = resolve_device(conf["device"])
+    mconf = {"device": device}
     if conf["max_edge"]:
         mconf["max_edge"] = int(conf["max_edge"])
     if conf["max_keypoints"]:
         mconf["max_keypoints"] = int(conf["max_keypoints"])
-    matcher = load_upright_matcher(name, mconf)
-    return UprightFrontEnd(matcher) if conf["orient"] else matcher
+    return LearnedMatcher(load_upright_matcher(name, mconf), lmap, conf["orient"], device)
 
 
 def query_camera(path: Path, width: int, height: int, lmap: LocalizationMap, given: Any) -> tuple:
@@ -174,13 +175,12 @@ def query_camera(path: Path, width: int, height: int, lmap: LocalizationMap, giv
         cam.params = given[1]
         return cam, False, "given"
     if lmap.conf["camera"] == "auto":
-        same = {
-            c.camera_id: c
-            for c in lmap.rec.cameras.values()
-            if (c.width, c.height) == (width, height)
-        }
-        if len(same) == 1:
-            return next(iter(same.values())), False, "model"
+        same = [c for c in lmap.rec.cameras.values() if (c.width, c.height) == (width, height)]
+        kinds = {c.model.name for c in same}
+        if len(kinds) == 1:  # one camera, or one per image (COLMAP without EXIF): their median
+            cam = pycolmap.Camera(same[0].todict())
+            cam.params = np.median(np.stack([c.params for c in same]), 0)
+            return cam, False, "model"
         focal = _exif_focal(path, width, height)
         if focal is not None:
             cam = pycolmap.Camera.create_from_model_name(0, "SIMPLE_RADIAL", focal, width, height)
@@ -220,9 +220,9 @@ def _localize_one(
     lmap: LocalizationMap,
     conf: dict,
     sift_first: bool,
-    front: Any,
+    learned: str | None,
+    front: LearnedMatcher | None,
     given: Any,
-    index: int,
     viz: str | Path | None,
     key: str,
 ) -> dict:
@@ -237,25 +237,24 @@ def _localize_one(
     p2, p3, owner, counts = [], [], [], {}
     if sift_first:
         for c in cands:
-            cxy, cdesc = lmap.sift(c)
-            i0, i1, _ = mutual_nn(desc, cdesc.astype(np.float32), ratio=conf["ratio"])
-            ok, xyz = lmap.lift(c, cxy[i1])
-            p2.append(xy[i0[ok]])
-            p3.append(xyz[ok])
-            owner.append((c, cxy[i1[ok]]))
-            counts[c] = int(ok.sum())
+            cdesc, cxyz, cxy = lmap.points(c)
+            i0, i1, _ = mutual_nn(desc, cdesc, ratio=conf["ratio"])
+            p2.append(xy[i0])
+            p3.append(cxyz[i1])
+            owner.append((c, cxy[i1]))
+            counts[c] = len(i0)
     best = _pose(p2, p3, cam, refine, conf) if sift_first else None
-    used, rotation = SIFT, None
+    used, turn_info = SIFT, None
     if front is not None and (best is None or best["inliers"] < conf["enough_inliers"]):
         rank = {c: r for r, c in enumerate(cands)}
         order = sorted(cands, key=lambda c: (-counts.get(c, 0), rank[c]))
-        l2, l3, lown, rots, qcache = [], [], [], [], {}
-        for c in order[: int(conf["learned_candidates"])]:
-            m = _learned_match(front, rgb, lmap.read(c), (f"query:{index}", c), qcache)
+        l2, l3, lown = [], [], []
+        top = order[: int(conf["learned_candidates"])]
+        described, turn_info = front.query(rgb, top[0])
+        for c in top:
+            m = front.match(described, c)
             if not len(m):
                 continue
-            if "rotation_deg" in m.info:
-                rots.append((len(m), float(m.info["rotation_deg"])))
             db = np.asarray(m.pts1, np.float64) + 0.5  # rord's pixels → COLMAP's
             ok, xyz = lmap.lift(c, db)
             l2.append(np.asarray(m.pts0, np.float64)[ok] + 0.5)
@@ -263,10 +262,8 @@ def _localize_one(
             lown.append((c, db[ok]))
         both = _pose(p2 + l2, p3 + l3, cam, refine, conf)
         if both is not None and (best is None or both["inliers"] > best["inliers"]):
-            best, used = both, (f"{SIFT}+{_name(front)}" if sift_first else _name(front))
+            best, used = both, (f"{SIFT}+{learned}" if sift_first else learned)
             p2, owner = p2 + l2, owner + lown
-        if rots:
-            rotation = max(rots)[1]  # of the candidate with most matches: query vs database
     if best is None or best["inliers"] < conf["min_inliers"]:
         n = 0 if best is None else best["inliers"]
         return {"localized": False, "candidates": cands, "inliers": n, "camera": cam_from,
@@ -287,29 +284,11 @@ def _localize_one(
         "width": w,
         "height": h,
     }
-    if rotation is not None:
-        res["rotation_deg"] = round(rotation, 2)
+    if turn_info is not None:  # the query's rotation w.r.t. its first learned candidate
+        res |= {k: round(v, 2) if isinstance(v, float) else v for k, v in turn_info.items()}
     if viz is not None:
         _draw(Path(viz), key, path, rgb, lmap, p2, owner, best["mask"], res)
     return res
-
-
-def _learned_match(front: Any, query: np.ndarray, db: np.ndarray, keys: tuple, cache: dict):
-    """Query (image 0) against one candidate; the query's features are computed once."""
-    from rord.pipelines.rotation.frontend import UprightFrontEnd
-
-    if isinstance(front, UprightFrontEnd):
-        return front.match(query, db, keys=keys)
-    if hasattr(front, "extract") and hasattr(front, "match_features"):
-        if "f0" not in cache:
-            cache["f0"] = front.extract(query)
-        return front.match_features(cache["f0"], front.extract(db))
-    return front.match(query, db)
-
-
-def _name(front: Any) -> str:
-    m = getattr(front, "matcher", front)
-    return str(getattr(m, "name", type(m).__name__))
 
 
 def _draw(folder, key, path, rgb, lmap, p2, owner, mask, res) -> None:
