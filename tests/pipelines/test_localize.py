@@ -88,9 +88,13 @@ def test_sift_localizes_a_held_out_frame_as_shot_and_turned(scene, tmp_path):
     from rord.pipelines.localize import localize
 
     model, queries = scene
-    out = localize(queries, model, tmp_path / "poses.txt", {"matcher": "sift"}, progress=False)
+    viz = tmp_path / "viz"
+    out = localize(
+        queries, model, tmp_path / "poses.txt", {"matcher": "sift"}, progress=False, viz=viz
+    )
     res = {r["name"]: r for r in json.loads(out.with_suffix(".json").read_text())["results"]}
     assert all(r["localized"] for r in res.values()), res
+    assert sorted(p.name for p in viz.glob("*.jpg")) == sorted(TURNS)
     assert res["q-asshot.jpg"]["camera"] == "model"  # same size as the model's camera
     assert res["q-090.jpg"]["camera"] == "estimated"  # portrait: no model camera of that size
     err = errors(out, model)
