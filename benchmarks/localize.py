@@ -11,7 +11,7 @@ enlarged canvas ("uniform"). Methods:
   front-end where SIFT's pose is weak);
 * ``sift``: COLMAP's SIFT features and absolute pose alone;
 * ``hloc``: the plain hloc-style recipe: ALIKED + LightGlue on the query as shot, the same
-  candidates, 2D-3D through the same tracks;
+  candidates, 2D-3D through the same tracks (as shot only, unless ``--hloc-turned``);
 * ``colmap``: COLMAP's own registration: its whole SIFT pipeline (extraction, exhaustive
   matching, incremental mapping) over the model's images and the queries together.
 
@@ -183,6 +183,7 @@ def main() -> None:
     ap.add_argument("--max-edge", type=int, default=1024)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--hloc-turned", action="store_true", help="hloc on turned queries too")
     args = ap.parse_args()
     scenes = args.scenes or rb.list_scenes(args.collections)
     rows = []
@@ -214,6 +215,8 @@ def main() -> None:
                 {n: src[n] for n in q_names}, w / f"q-{setting}", args.max_edge, turns
             )
             for method in args.methods:
+                if method == "hloc" and setting != "asshot" and not args.hloc_turned:
+                    continue  # its reference is the queries as shot (it has no rotation step)
                 t0 = time.perf_counter()
                 if METHODS[method] is None:
                     res, secs = run_colmap(db_dir, q_dir, w / f"colmap-{setting}")

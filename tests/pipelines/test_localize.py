@@ -232,3 +232,58 @@ def test_the_learned_matcher_localizes_a_half_turned_query(scene, tmp_path):
 
 
 assert FIXTURES.is_dir()
+
+
+def test_retrieval_pairs_are_the_same_whatever_the_turn(tmp_path):
+    """`rord pairs --pairs-mode retrieval --num-matched 1` on the six frames as shot and each
+    turned by a quarter turn: every pair two consecutive frames; with a uniform turn per frame,
+    all but at most one."""
+    from rord.cli import main
+    from rord.io.images import read_image, write_image
+    from rord.io.pairs import read_pairs
+    from rord.pipelines.rotation.frontend import turn_image
+
+    rng = np.random.default_rng(0)
+    for setting, angles in (
+        ("asshot", [0.0] * 6),
+        ("quarter", list(90.0 * rng.integers(0, 4, 6))),
+        ("uniform", list(rng.uniform(0, 360, 6))),
+    ):
+        d = tmp_path / setting
+        d.mkdir()
+        for n, a in zip(NAMES, angles):
+            write_image(d / n, turn_image(read_image(TUM / n), a)[0])
+        assert main(["pairs", "--images", str(d), "--pairs-mode", "retrieval", "--num-matched",
+                     "1", "--out", str(tmp_path / f"{setting}.txt"), "--quiet"]) == 0  # fmt: skip
+    pairs = {s: {frozenset(p) for p in read_pairs(tmp_path / f"{s}.txt")} for s in
+             ("asshot", "quarter", "uniform")}  # fmt: skip
+    consecutive = {frozenset(p) for p in zip(NAMES, NAMES[1:])}
+    for s in ("asshot", "quarter"):
+        assert len(pairs[s]) >= 3 and pairs[s] <= consecutive, (s, pairs[s])
+    # measured: 3 or 4 pairs, all but at most one of them consecutive frames
+    assert len(pairs["uniform"] & consecutive) >= len(pairs["uniform"]) - 1, pairs["uniform"]
+    assert main(["pairs", "--images", str(tmp_path / "asshot"), "--num-matched", "3",
+                 "--out", str(tmp_path / "x.txt")]) == 2  # fmt: skip
+
+
+def test_reconstruct_picks_retrieval_for_an_unordered_folder_and_says_so(tmp_path, capsys):
+    """Above exhaustive_max images, a shuffled folder gets retrieval pairs and the folder in
+    order gets sequential ones with retrieval's as loop candidates (the pairs stage says which);
+    both register all six frames."""
+    from rord.pipelines.reconstruct import reconstruct
+
+    order = [NAMES[i] for i in (3, 0, 5, 1, 4, 2)]
+    shuffled = tmp_path / "shuffled"
+    shuffled.mkdir()
+    for i, n in enumerate(order):
+        shutil.copy(TUM / n, shuffled / f"img{i}.jpg")
+    conf = {"matcher": "sift", "exhaustive_max": 3, "window": 1, "num_matched": 2}
+    reconstruct(shuffled, tmp_path / "a", conf, progress=True)
+    ra = json.loads((tmp_path / "a" / "reconstruct.json").read_text())["stages"]["pairs"]
+    reconstruct(TUM, tmp_path / "b", conf, progress=True)
+    rb = json.loads((tmp_path / "b" / "reconstruct.json").read_text())["stages"]["pairs"]
+    assert ra["mode"] == "retrieval" and rb["mode"] == "sequential+retrieval", (ra, rb)
+    assert "unordered" in capsys.readouterr().err
+    for out in ("a", "b"):
+        s = json.loads((tmp_path / out / "summary.json").read_text())
+        assert s["registered"] == 6, s

@@ -43,9 +43,12 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
     if args.no_orient:
         refuse(args, ("orientation", "turn"), "does not apply with --no-orient")
     if args.pairs is not None:
-        refuse(args, ("pairs_mode", "window"), "does not apply with --pairs FILE")
-    elif args.pairs_mode == "exhaustive":
-        refuse(args, ("window",), "applies only with --pairs-mode sequential or auto")
+        refuse(args, ("pairs_mode", "window", "num_matched"), "does not apply with --pairs FILE")
+    else:
+        if args.pairs_mode in ("exhaustive", "retrieval"):
+            refuse(args, ("window",), "applies only with --pairs-mode sequential or auto")
+        if args.pairs_mode in ("exhaustive", "sequential"):
+            refuse(args, ("num_matched",), "applies only with --pairs-mode retrieval or auto")
     conf = {
         "matcher": args.matcher,
         "learned_pairs": args.learned_pairs,
@@ -59,6 +62,7 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
         "device": args.device,
         "pairs": args.pairs or args.pairs_mode,
         "window": args.window,
+        "num_matched": args.num_matched,
         "camera": args.camera,
         "scheduler": args.scheduler,
         "workers": args.workers,
@@ -135,9 +139,17 @@ def register_cli(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--camera", default=None, help="'MODEL p1 p2 …' or a camera file (fx fy cx cy)")
     r.add_argument(
         "--pairs-mode",
-        choices=("auto", "exhaustive", "sequential"),
+        choices=("auto", "exhaustive", "sequential", "retrieval"),
         default="auto",
-        help="auto: exhaustive for small collections, else sequential",
+        help="auto: exhaustive up to 40 images; above, retrieval, or for a sequence (file order "
+        "follows the views) sequential with retrieval's pairs as loop candidates",
+    )
+    r.add_argument(
+        "--num-matched",
+        type=int,
+        default=20,
+        metavar="K",
+        help="retrieval: each image with its K nearest by VLAD of SIFT (rotation invariant)",
     )
     r.add_argument("--pairs", default=None, metavar="FILE", help="or the pairs of this list")
     r.add_argument("--window", type=int, default=10, help="sequential pairs: the next N images")

@@ -7,10 +7,18 @@ turned photo finds the same neighbours as the upright one; nothing is downloaded
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 
 from rord.errors import RordError
+from rord.io.images import read_image
+from rord.io.pairs import Pair
+from rord.progress import track
+
+RETRIEVAL_EDGE = 1024  # SIFT for retrieval: the longer image edge (px)
+RETRIEVAL_KEYPOINTS = 4096
 
 
 def train_codebook(
@@ -56,3 +64,63 @@ def nearest(query: np.ndarray, database: np.ndarray, k: int) -> tuple[np.ndarray
     sim = database @ query
     order = np.argsort(-sim, kind="stable")[: max(0, k)]
     return order, sim[order]
+
+
+def collection_vectors(
+    root: Path,
+    names: list[str],
+    words: int = 64,
+    max_edge: int = RETRIEVAL_EDGE,
+    progress: bool = True,
+) -> tuple[list[str], np.ndarray, dict[str, str]]:
+    """(the names that could be read, their VLAD vectors (N, words·128), name → why not) of a
+    collection: COLMAP's SIFT of each image at ``max_edge`` (retrieval needs no more), a codebook
+    trained on them."""
+    from rord.pipelines.colmap.sift import sift_features
+
+    descs, failed = {}, {}
+    for n in track(names, "pairs: retrieval (SIFT)", "img", progress):
+        try:
+            grey = cv2.cvtColor(read_image(root / n), cv2.COLOR_RGB2GRAY)
+        except RordError as e:
+            failed[n] = str(e)
+            continue
+        descs[n] = sift_features(grey, max_edge, RETRIEVAL_KEYPOINTS)[1]
+    ok = [n for n in names if n in descs]
+    if len(ok) < 2:
+        return ok, np.zeros((len(ok), words * 128), np.float32), failed
+    centres = train_codebook([descs[n] for n in ok], words)
+    return ok, np.stack([vlad(descs[n], centres) for n in ok]), failed
+
+
+def retrieval_pairs(names: list[str], vectors: np.ndarray, num_matched: int) -> list[Pair]:
+    """Each image with its ``num_matched`` nearest others by VLAD (the union: an image can be in
+    more pairs), each pair once, in the names' order."""
+    if num_matched < 1:
+        raise RordError(f"--num-matched must be at least 1 (got {num_matched})")
+    keep = set()
+    sim = vectors @ vectors.T
+    np.fill_diagonal(sim, -np.inf)
+    k = min(num_matched, len(names) - 1)
+    if k < 1:
+        return []
+    nn = np.argpartition(-sim, k - 1, axis=1)[:, :k]
+    for i, row in enumerate(nn):
+        for j in row:
+            keep.add((min(i, int(j)), max(i, int(j))))
+    return [(names[i], names[j]) for i, j in sorted(keep)]
+
+
+def is_ordered(vectors: np.ndarray) -> tuple[bool, float]:
+    """(the collection looks like a sequence, the share of consecutive images of which one is
+    among the other's two nearest by VLAD): nearly all in a video or a walk in file order,
+    about 4 / (N − 1) in a shuffled folder."""
+    n = len(vectors)
+    if n < 4:
+        return True, 1.0
+    sim = vectors @ vectors.T
+    np.fill_diagonal(sim, -np.inf)
+    top = [set(r.tolist()) for r in np.argpartition(-sim, 1, axis=1)[:, :2]]
+    hits = [(i + 1) in top[i] or i in top[i + 1] for i in range(n - 1)]
+    share = float(np.mean(hits))
+    return share >= 0.5, share

@@ -33,6 +33,8 @@ default_conf: dict[str, Any] = {
     "candidates": 10,  # database images per query, nearest by VLAD of SIFT
     "learned_candidates": 5,  # of those (most SIFT correspondences first), for the learned matcher
     "enough_inliers": 50,  # SIFT's pose with this many inliers needs no learned matcher
+    "stop_inliers": 200,  # SIFT's pose from the first half of the candidates with this many
+    # inliers is kept without matching the rest (half the time on most queries)
     "min_inliers": 12,  # fewer: the query is left unlocalized
     "ransac_px": 12.0,  # absolute pose RANSAC threshold (hloc's for Aachen)
     "ratio": 0.8,  # SIFT's ratio test
@@ -235,15 +237,21 @@ def _localize_one(
         return {"localized": False, "reason": "the query has no SIFT features (blank image?)"}
     cands = lmap.candidates(desc, int(conf["candidates"]))
     p2, p3, owner, counts = [], [], [], {}
+    best, half = None, (len(cands) + 1) // 2
     if sift_first:
-        for c in cands:
+        for j, c in enumerate(cands):
             cdesc, cxyz, cxy = lmap.points(c)
             i0, i1, _ = mutual_nn(desc, cdesc, ratio=conf["ratio"])
             p2.append(xy[i0])
             p3.append(cxyz[i1])
             owner.append((c, cxy[i1]))
             counts[c] = len(i0)
-    best = _pose(p2, p3, cam, refine, conf) if sift_first else None
+            if j + 1 == half < len(cands):  # matching is the query's largest cost
+                best = _pose(p2, p3, cam, refine, conf)
+                if best is not None and best["inliers"] >= conf["stop_inliers"]:
+                    break
+                best = None
+        best = best or _pose(p2, p3, cam, refine, conf)
     used, turn_info = SIFT, None
     if front is not None and (best is None or best["inliers"] < conf["enough_inliers"]):
         rank = {c: r for r, c in enumerate(cands)}

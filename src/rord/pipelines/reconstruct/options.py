@@ -27,6 +27,7 @@ SIFT = "sift"
 LEARNED_STAGES = ("pairs", "orient", "extract", "match", "verify", "map")
 SIFT_STAGES = ("pairs", "sift", "sift_map", "orient", "extract", "match", "verify", "map")
 LEARNED_PAIRS = ("failed", "all")
+PAIR_MODES = ("auto", "exhaustive", "sequential", "retrieval")
 # each stage's outputs in OUT (the map stage of sift+NAME writes sparse_union)
 OUTPUTS = {
     "pairs": ("pairs.txt",),
@@ -55,9 +56,13 @@ default_conf: dict[str, Any] = {
     "max_edge": None,  # extraction: longer image edge (None: the extractor's default)
     "max_keypoints": None,
     "device": None,  # None / 'auto': CUDA where torch sees it, else the CPU; 'cpu' | 'cuda'
-    "pairs": "auto",  # 'auto' | 'exhaustive' | 'sequential' | a pair list file
+    # 'auto': exhaustive up to exhaustive_max images; above, retrieval, or for a sequence
+    # (most consecutive images are retrieval neighbours) sequential with retrieval's pairs as
+    # loop candidates; 'exhaustive' | 'sequential' | 'retrieval' | a pair list file
+    "pairs": "auto",
     "exhaustive_max": 40,
     "window": 10,
+    "num_matched": 20,  # retrieval: each image with its k nearest by VLAD of SIFT
     "camera": None,  # 'MODEL p1 p2 …' or a camera file (rord.pipelines.colmap.parse_camera)
     # cameras: 'colmap' COLMAP's AUTO (without EXIF: one per image); 'size' one per image size
     # and EXIF camera; True one for all; False one per image (rord.pipelines.colmap.camera_groups)

@@ -18,11 +18,13 @@ from rord.pipelines.pairs import exhaustive, sequential
 from rord.pipelines.reconstruct.options import (
     LEARNED_STAGES,
     OUTPUTS,
+    PAIR_MODES,
     SIFT_STAGES,
     pipeline,
     resolve_device,
 )
 from rord.pipelines.reconstruct.state import RunState, settings
+from rord.pipelines.retrieval import collection_vectors, is_ordered, retrieval_pairs
 from rord.pipelines.rotation.orient import default_conf as ORIENT_CONF
 from rord.pipelines.rotation.orient import orient_collection
 from rord.pipelines.stores.distributed import check_scheduler, extract_distributed
@@ -93,23 +95,52 @@ class Run:
         pairs_file = self.out / "pairs.txt"
 
         def run() -> dict:
-            mode = self.c["pairs"]
-            if mode not in ("auto", "exhaustive", "sequential"):
+            mode, info = self.c["pairs"], {}
+            if mode not in PAIR_MODES:
                 keep = set(names)
                 pairs = [(a, b) for a, b in read_pairs(mode) if a in keep and b in keep]
             else:
-                if mode == "auto":
-                    mode = "exhaustive" if len(names) <= self.c["exhaustive_max"] else "sequential"
-                pairs = (
-                    exhaustive(names)
-                    if mode == "exhaustive"
-                    else sequential(names, self.c["window"])
-                )
+                if mode == "auto" and len(names) <= self.c["exhaustive_max"]:
+                    mode = "exhaustive"
+                if mode in ("auto", "retrieval"):
+                    pairs, info = self._retrieval(names, mode)
+                elif mode == "exhaustive":
+                    pairs = exhaustive(names)
+                else:
+                    pairs = sequential(names, self.c["window"])
+                info["mode"] = info.get("mode", mode)
             write_pairs(pairs_file, pairs)
-            return {"pairs": len(pairs)}
+            return {"pairs": len(pairs), **info}
 
         self.stage("pairs", (pairs_file,), run)
         return read_pairs(pairs_file)
+
+    def _retrieval(self, names: list[str], mode: str) -> tuple[list, dict]:
+        """Retrieval pairs; 'auto': a collection in sequence order (most consecutive images are
+        each other's retrieval neighbours) keeps its sequential pairs, retrieval's added as loop
+        candidates."""
+        k = int(self.c["num_matched"])
+        ok, vectors, _ = collection_vectors(self.root, names, progress=self.progress)
+        pairs = retrieval_pairs(ok, vectors, k)
+        info = {"mode": "retrieval"}
+        if mode == "auto":
+            ordered, share = is_ordered(vectors)
+            info = {"ordered_share": round(share, 3)}
+            if ordered:
+                seq = sequential(names, self.c["window"])
+                have = set(seq)
+                pairs = seq + [p for p in pairs if p not in have and p[::-1] not in have]
+                info["mode"] = "sequential+retrieval"
+            else:
+                info["mode"] = "retrieval"
+            say(
+                self.progress,
+                f"pairs: {info['mode']} ({len(names)} images; in {100 * share:.0f} % of consecutive "
+                "pairs one is among the other's two nearest by retrieval: "
+                + ("a sequence" if ordered else "unordered")
+                + ")",
+            )
+        return pairs, info
 
     def orient(self, pairs: list[tuple[str, str]]) -> None:
         """The ``orient`` stage (unless given a file or turned off): the turns of ``self.turns``."""
