@@ -287,3 +287,29 @@ def test_reconstruct_picks_retrieval_for_an_unordered_folder_and_says_so(tmp_pat
     for out in ("a", "b"):
         s = json.loads((tmp_path / out / "summary.json").read_text())
         assert s["registered"] == 6, s
+
+
+def test_orient_takes_retrieval_pairs(tmp_path):
+    """`rord orient --pairs-mode retrieval`: the frames, a quarter of them turned, oriented from
+    retrieval's pairs alone, each within 5° of the turn applied plus the frame's own angle (from
+    every pair of the frames as shot; up to one common offset)."""
+    from rord.cli import main
+    from rord.io.images import read_image, write_image
+    from rord.io.orientation import read_orientation
+    from rord.pipelines.rotation.frontend import turn_image
+
+    turns = dict(zip(NAMES, [0.0, 90.0, 0.0, 180.0, 270.0, 0.0]))
+    d = tmp_path / "turned"
+    d.mkdir()
+    for n, a in turns.items():
+        write_image(d / n, turn_image(read_image(TUM / n), a)[0])
+    out, plain = tmp_path / "o.txt", tmp_path / "plain.txt"
+    assert main(["orient", str(d), "--out", str(out), "--pairs-mode", "retrieval",
+                 "--num-matched", "2", "--quiet"]) == 0  # fmt: skip
+    assert main(["orient", str(TUM), "--out", str(plain), "--quiet"]) == 0  # every pair
+    est, ref = read_orientation(out), read_orientation(plain)
+    # the angle undoes the turn: angle + turn is the frame's own angle, up to one common offset
+    off = est[NAMES[0]] + turns[NAMES[0]] - ref[NAMES[0]]
+    for n, a in turns.items():
+        assert abs((est[n] + a - ref[n] - off + 180) % 360 - 180) < 5, (n, est[n], a, ref[n])
+    assert main(["orient", str(d), "--out", str(out), "--num-matched", "2"]) == 2

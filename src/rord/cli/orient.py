@@ -10,6 +10,7 @@ from rord.errors import RordError
 from rord.io.images import write_image
 from rord.io.pairs import read_pairs, read_positions
 from rord.pipelines.pairs import by_radius
+from rord.pipelines.retrieval import collection_vectors, retrieval_pairs
 from rord.pipelines.rotation.orient import (
     RETRY_MODES,
     collect_images,
@@ -20,25 +21,34 @@ from rord.pipelines.rotation.sheet import orientation_sheet
 
 ESTIMATE_CONF = default_conf["estimate"]
 
-PAIRS_MODES = ("auto", "exhaustive", "sequential", "radius")
+PAIRS_MODES = ("auto", "exhaustive", "sequential", "radius", "retrieval")
 RADIUS_ONLY = ("positions", "gps", "radius", "max_neighbours")
 
 
-def _pairs(args: argparse.Namespace, names: list[str]):
+def _pairs(args: argparse.Namespace, sources: dict):
     """A pair mode for orient_collection, or the list (radius, a pair-list file); the options of
     another mode are one-line errors, as in ``rord pairs``."""
     if args.pairs is not None:
-        refuse(args, ("pairs_mode", "window", *RADIUS_ONLY), "does not apply with --pairs FILE")
+        refuse(
+            args,
+            ("pairs_mode", "window", "num_matched", *RADIUS_ONLY),
+            "does not apply with --pairs FILE",
+        )
         return read_pairs(args.pairs)
     if args.pairs_mode not in ("auto", "sequential"):
         refuse(args, ("window",), "applies only with --pairs-mode sequential or auto")
+    if args.pairs_mode != "retrieval":
+        refuse(args, ("num_matched",), "applies only with --pairs-mode retrieval")
+    else:
+        ok, vectors, _ = collection_vectors(sources, progress=not args.quiet)
+        return retrieval_pairs(ok, vectors, args.num_matched)
     if args.pairs_mode != "radius":
         refuse(args, RADIUS_ONLY, "applies only with --pairs-mode radius")
         return args.pairs_mode
     if args.positions is None or args.radius is None:
         raise RordError("--pairs-mode radius needs --positions FILE and --radius R")
     pos = read_positions(args.positions, gps=args.gps)
-    return by_radius(names, pos, args.radius, args.max_neighbours)
+    return by_radius(list(sources), pos, args.radius, args.max_neighbours)
 
 
 def cmd_orient(args: argparse.Namespace) -> int:
@@ -54,7 +64,7 @@ def cmd_orient(args: argparse.Namespace) -> int:
         "min_confidence": args.min_confidence,
         "estimate": {"model": args.model, "max_edge": args.max_edge, "device": args.device},
     }
-    o = orient_collection(sources, _pairs(args, list(sources)), conf, progress=not args.quiet)
+    o = orient_collection(sources, _pairs(args, sources), conf, progress=not args.quiet)
     for line in o.problems:
         print(f"rord: warning: {line}", file=sys.stderr)
     if not o.oriented:
@@ -89,6 +99,13 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--pairs", default=None, metavar="FILE", help="or the pairs of this list")
     p.add_argument("--window", type=int, default=default_conf["window"], help="sequential: K")
+    p.add_argument(
+        "--num-matched",
+        type=int,
+        default=20,
+        metavar="K",
+        help="retrieval: each image with its K nearest by VLAD of SIFT (rotation invariant)",
+    )
     p.add_argument("--positions", default=None, help="radius: file of 'name x y z' or poses")
     p.add_argument("--gps", action="store_true", help="positions are 'name lat lon [alt]'")
     p.add_argument("--radius", type=float, default=None, help="radius: distance (m or pose unit)")

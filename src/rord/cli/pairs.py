@@ -45,7 +45,9 @@ def cmd_pairs(args: argparse.Namespace) -> int:
         if args.images is None:
             raise RordError("--pairs-mode retrieval needs --images (it describes the images)")
         root, _ = list_images(args.images)
-        ok, vectors, failed = collection_vectors(root, names, progress=not args.quiet)
+        ok, vectors, failed = collection_vectors(
+            {n: root / n for n in names}, progress=not args.quiet
+        )
         for n, why in failed.items():
             print(f"rord: skipped {n}: {why}", file=sys.stderr)
         pairs = retrieval_pairs(ok, vectors, args.num_matched)

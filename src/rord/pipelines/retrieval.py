@@ -7,13 +7,14 @@ turned photo finds the same neighbours as the upright one; nothing is downloaded
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from rord.errors import RordError
-from rord.io.images import read_image
+from rord.io.images import read_image, to_rgb_uint8
 from rord.io.pairs import Pair
 from rord.progress import track
 
@@ -67,26 +68,26 @@ def nearest(query: np.ndarray, database: np.ndarray, k: int) -> tuple[np.ndarray
 
 
 def collection_vectors(
-    root: Path,
-    names: list[str],
+    images: Mapping[str, Path | np.ndarray],
     words: int = 64,
     max_edge: int = RETRIEVAL_EDGE,
     progress: bool = True,
 ) -> tuple[list[str], np.ndarray, dict[str, str]]:
     """(the names that could be read, their VLAD vectors (N, words·128), name → why not) of a
-    collection: COLMAP's SIFT of each image at ``max_edge`` (retrieval needs no more), a codebook
-    trained on them."""
+    collection (name → path or RGB array): COLMAP's SIFT of each image at ``max_edge`` (retrieval
+    needs no more), a codebook trained on them."""
     from rord.pipelines.colmap.sift import sift_features
 
     descs, failed = {}, {}
-    for n in track(names, "pairs: retrieval (SIFT)", "img", progress):
+    for n, src in track(list(images.items()), "pairs: retrieval (SIFT)", "img", progress):
         try:
-            grey = cv2.cvtColor(read_image(root / n), cv2.COLOR_RGB2GRAY)
+            rgb = src if isinstance(src, np.ndarray) else read_image(src)
         except RordError as e:
             failed[n] = str(e)
             continue
+        grey = cv2.cvtColor(to_rgb_uint8(rgb), cv2.COLOR_RGB2GRAY)
         descs[n] = sift_features(grey, max_edge, RETRIEVAL_KEYPOINTS)[1]
-    ok = [n for n in names if n in descs]
+    ok = [n for n in images if n in descs]
     if len(ok) < 2:
         return ok, np.zeros((len(ok), words * 128), np.float32), failed
     centres = train_codebook([descs[n] for n in ok], words)

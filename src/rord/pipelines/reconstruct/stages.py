@@ -120,7 +120,9 @@ class Run:
         each other's retrieval neighbours) keeps its sequential pairs, retrieval's added as loop
         candidates."""
         k = int(self.c["num_matched"])
-        ok, vectors, _ = collection_vectors(self.root, names, progress=self.progress)
+        ok, vectors, _ = collection_vectors(
+            {n: self.root / n for n in names}, progress=self.progress
+        )
         pairs = retrieval_pairs(ok, vectors, k)
         info = {"mode": "retrieval"}
         if mode == "auto":
