@@ -185,6 +185,10 @@ def test_bad_models_and_cameras_are_one_line_errors(scene, tmp_path):
         localize(queries, model / "sparse", out, {"matcher": "sift"}, images=tmp_path)
     with pytest.raises(RordError, match="camera"):
         localize(queries, model, out, {"matcher": "sift", "camera": "PINHOLE x"}, progress=False)
+    with pytest.raises(RordError, match="takes 4 parameters, not 3"):
+        localize(queries, model, out, {"matcher": "sift", "camera": "PINHOLE 1 2 3"})
+    with pytest.raises(RordError, match="unknown camera model"):
+        localize(queries, model, out, {"matcher": "sift", "camera": "NOPE 1 2 3"})
     assert main(["localize", str(queries), "--model", str(model), "--out", str(out),
                  "--matcher", "sift", "--no-orient"]) == 2  # fmt: skip
     assert main(["localize", str(queries), "--model", str(model), "--out", str(out),

@@ -93,13 +93,15 @@ def localize(
         qroot, qnames = list_images(None, [str(q) for q in queries])
     else:
         qroot, qnames = list_images(queries)
-    model_dir, root = find_model(model, images)
-    work = out.with_name(out.name + ".work")
-    _check_settings(work, conf, model_dir, root)
     camera = None
     if conf["camera"] not in ("auto", "estimate"):
         camera = parse_camera(str(conf["camera"]))
+        query_camera(Path("-"), 640, 480, None, camera)  # a camera that cannot be built: now
+    model_dir, root = find_model(model, images)
+    work = out.with_name(out.name + ".work")
+    settings = _check_settings(work, conf, model_dir, root)
     lmap = LocalizationMap(model_dir, root, work, conf, progress)
+    atomic_write_json(work / "localize.json", settings)  # once the model is known to be good
     front = None if learned is None else _learned_matcher(learned, conf, lmap)
     results = {}
     for name in track(qnames, "localize", "query", progress):
@@ -126,7 +128,8 @@ def localize(
     return out
 
 
-def _check_settings(work: Path, conf: dict, model_dir: Path, root: Path) -> None:
+def _check_settings(work: Path, conf: dict, model_dir: Path, root: Path) -> dict:
+    """The settings of this run; those of a run before in ``work`` must be the same."""
     s = {k: v for k, v in conf.items() if k not in NOT_SETTINGS}
     s["matcher"] = list(resolve_matcher(conf["matcher"]))
     digest = hashlib.sha256()
@@ -152,8 +155,7 @@ def _check_settings(work: Path, conf: dict, model_dir: Path, root: Path) -> None
                 f"{work} holds a localization with other settings ({diff}): use another "
                 "--out, or remove it to start again"
             )
-        return
-    atomic_write_json(path, s)
+    return s
 
 
 def _learned_matcher(name: str, conf: dict, lmap: LocalizationMap) -> LearnedMatcher:
@@ -169,11 +171,20 @@ def _learned_matcher(name: str, conf: dict, lmap: LocalizationMap) -> LearnedMat
     return LearnedMatcher(load_upright_matcher(name, mconf), lmap, conf["orient"], device)
 
 
-def query_camera(path: Path, width: int, height: int, lmap: LocalizationMap, given: Any) -> tuple:
+def query_camera(
+    path: Path, width: int, height: int, lmap: LocalizationMap | None, given: Any
+) -> tuple:
     """(pycolmap.Camera, refine the focal length?, how it was chosen)."""
     pycolmap = _pycolmap()
     if given is not None:
-        cam = pycolmap.Camera.create_from_model_name(0, given[0], 1.0, width, height)
+        try:
+            cam = pycolmap.Camera.create_from_model_name(0, given[0], 1.0, width, height)
+        except (ValueError, RuntimeError):
+            raise RordError(f"unknown camera model {given[0]!r}") from None
+        if len(cam.params) != len(given[1]):
+            raise RordError(
+                f"camera {given[0]} takes {len(cam.params)} parameters, not {len(given[1])}"
+            )
         cam.params = given[1]
         return cam, False, "given"
     if lmap.conf["camera"] == "auto":
@@ -205,6 +216,7 @@ def _pose(p2: list, p3: list, cam: Any, refine_focal: bool, conf: dict) -> dict 
         return None
     est = pycolmap.AbsolutePoseEstimationOptions()
     est.ransac.max_error = float(conf["ransac_px"])
+    est.ransac.random_seed = 0  # the same pose on every run
     est.estimate_focal_length = refine_focal
     ref = pycolmap.AbsolutePoseRefinementOptions()
     ref.refine_focal_length = refine_focal
