@@ -4,7 +4,8 @@ Per scene (the collections of ``benchmarks/reconstruct.py``), resized to ``--max
 truth is every pair COLMAP's own exhaustive pipeline verifies with at least ``--min-inliers``
 inliers on the images as shot. Retrieval (``rord.pipelines.retrieval``: VLAD of COLMAP's SIFT
 over a codebook trained on the collection) proposes each image's K nearest; recall@K is the
-share of true pairs among the union of those proposals, as shot and with every image turned by a
+share of true pairs among the union of those proposals ("per image": each image's true partners
+among its own K nearest, out of min(K, its partners)), as shot and with every image turned by a
 seeded uniform angle, beside the share of all pairs proposed (what matching then costs).
 
     python benchmarks/retrieval.py --collections /work/collections --work /tmp/ret --k 5 10 20
@@ -64,9 +65,9 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     scenes = args.scenes or rb.list_scenes(args.collections)
-    head = " | ".join(f"recall@{k} | pairs@{k}" for k in args.k)
+    head = " | ".join(f"recall@{k} | per image@{k} | pairs@{k}" for k in args.k)
     print(f"| scene | images | true pairs | setting | {head} | s/image |")
-    print("|---|---|---|---|" + "---|---|" * len(args.k) + "---|")
+    print("|---|---|---|---|" + "---|---|---|" * len(args.k) + "---|")
     for scene in scenes:
         src = {rb.jpg_name(p.name): p for p in rb.scene_images(scene, args.collections)}
         w = args.work / scene
@@ -81,10 +82,19 @@ def main() -> None:
             names, vecs, _ = collection_vectors({n: folder / n for n in src}, progress=False)
             secs = (time.perf_counter() - t0) / len(names)
             cells = []
+            sim = vecs @ vecs.T
+            np.fill_diagonal(sim, -np.inf)
             for k in args.k:
                 got = {frozenset(p) for p in retrieval_pairs(names, vecs, k)}
                 rec = len(got & truth) / max(1, len(truth))
-                cells.append(f"{rec:.3f} | {len(got) / n_all:.2f}")
+                # per image: its true partners among its own K nearest, out of min(K, partners)
+                hits = []
+                for i, n in enumerate(names):
+                    part = {m for m in names if frozenset((n, m)) in truth}
+                    if part:
+                        top = {names[j] for j in np.argsort(-sim[i])[:k]}
+                        hits.append(len(top & part) / min(k, len(part)))
+                cells.append(f"{rec:.3f} | {np.mean(hits):.3f} | {len(got) / n_all:.2f}")
             print(f"| {scene} | {len(src)} | {len(truth)} | {setting} | {' | '.join(cells)} "
                   f"| {secs:.2f} |", flush=True)  # fmt: skip
 
