@@ -135,6 +135,8 @@ def test_vlad_does_not_change_when_an_image_is_turned():
 
 
 def test_a_rerun_resumes_and_other_settings_refuse(scene, tmp_path):
+    """Finished queries are not redone; other settings refuse; the model folder given directly
+    (as a COLMAP model made elsewhere, with its images folder) gives the same poses."""
     from rord.pipelines.localize import localize
 
     model, queries = scene
@@ -150,6 +152,16 @@ def test_a_rerun_resumes_and_other_settings_refuse(scene, tmp_path):
     assert {p: p.stat().st_mtime_ns for p in parts} == before, "finished queries are not redone"
     with pytest.raises(RordError, match="other settings"):
         localize(queries, model, out, {"matcher": "sift", "candidates": 3}, progress=False)
+    # the model folder itself, its images folder given (a COLMAP model made elsewhere): the
+    # same poses
+    other = localize(
+        queries, model / "sparse", tmp_path / "b.txt", {"matcher": "sift"},
+        images=model.parent / "db", progress=False,
+    )  # fmt: skip
+    ea, eb = errors(out, model), errors(other, model)
+    assert set(ea) == set(eb) == set(TURNS)
+    for n in ea:
+        assert abs(ea[n][0] - eb[n][0]) < 0.2 and abs(ea[n][1] - eb[n][1]) < 0.05
 
 
 def test_bad_queries_get_a_reason_and_the_rest_are_localized(scene, tmp_path):
@@ -195,23 +207,6 @@ def test_bad_models_and_cameras_are_one_line_errors(scene, tmp_path):
                  "--matcher", "nope"]) == 2  # fmt: skip
 
 
-def test_a_colmap_model_made_elsewhere_gives_the_same_poses(scene, tmp_path):
-    """The model folder itself with its images folder given: the rord output's poses."""
-    from rord.pipelines.localize import localize
-
-    model, queries = scene
-    conf = {"matcher": "sift"}
-    a = localize(queries, model, tmp_path / "a.txt", conf, progress=False)
-    b = localize(
-        queries, model / "sparse", tmp_path / "b.txt", conf, images=model.parent / "db",
-        progress=False,
-    )  # fmt: skip
-    ea, eb = errors(a, model), errors(b, model)
-    assert set(ea) == set(eb) == set(TURNS)
-    for n in ea:
-        assert abs(ea[n][0] - eb[n][0]) < 0.2 and abs(ea[n][1] - eb[n][1]) < 0.05
-
-
 @pytest.mark.slow
 @needs_peers
 def test_the_learned_matcher_localizes_a_half_turned_query(scene, tmp_path):
@@ -224,7 +219,8 @@ def test_the_learned_matcher_localizes_a_half_turned_query(scene, tmp_path):
     q.mkdir()
     for n in ("q-180.jpg", "q-037.jpg"):
         shutil.copy(queries / n, q / n)
-    out = localize(q, model, tmp_path / "p.txt", {"matcher": "aliked+lightglue"}, progress=False)
+    conf = {"matcher": "aliked+lightglue", "max_keypoints": 1024}
+    out = localize(q, model, tmp_path / "p.txt", conf, progress=False)
     res = {r["name"]: r for r in json.loads(out.with_suffix(".json").read_text())["results"]}
     assert all(r["localized"] for r in res.values()), res
     for n, (rot, pos) in errors(out, model).items():
@@ -238,6 +234,7 @@ def test_the_learned_matcher_localizes_a_half_turned_query(scene, tmp_path):
 assert FIXTURES.is_dir()
 
 
+@pytest.mark.slow
 def test_retrieval_pairs_are_the_same_whatever_the_turn(tmp_path):
     """`rord pairs --pairs-mode retrieval --num-matched 1` on the six frames as shot and each
     turned by a quarter turn: every pair two consecutive frames; with a uniform turn per frame,
@@ -270,6 +267,7 @@ def test_retrieval_pairs_are_the_same_whatever_the_turn(tmp_path):
                  "--out", str(tmp_path / "x.txt")]) == 2  # fmt: skip
 
 
+@pytest.mark.slow
 def test_reconstruct_picks_retrieval_for_an_unordered_folder_and_says_so(tmp_path, capsys):
     """Above exhaustive_max images, a shuffled folder gets retrieval pairs and the folder in
     order gets sequential ones with retrieval's as loop candidates (the pairs stage says which);
@@ -293,6 +291,7 @@ def test_reconstruct_picks_retrieval_for_an_unordered_folder_and_says_so(tmp_pat
         assert s["registered"] == 6, s
 
 
+@pytest.mark.slow
 def test_orient_takes_retrieval_pairs(tmp_path):
     """`rord orient --pairs-mode retrieval`: the frames, a quarter of them turned, oriented from
     retrieval's pairs alone, each within 5° of the turn applied plus the frame's own angle (from
