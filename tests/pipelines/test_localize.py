@@ -96,7 +96,8 @@ def test_sift_localizes_a_held_out_frame_as_shot_and_turned(scene, tmp_path):
     assert all(r["localized"] for r in res.values()), res
     assert sorted(p.name for p in viz.glob("*.jpg")) == sorted(TURNS)
     assert res["q-asshot.jpg"]["camera"] == "model"  # same size as the model's camera
-    assert res["q-090.jpg"]["camera"] == "estimated"  # portrait: no model camera of that size
+    assert res["q-090.jpg"]["camera"] == "model, turned"  # portrait: the model's, axes swapped
+    assert res["q-037.jpg"]["camera"] == "estimated"  # an enlarged canvas: no camera of its size
     err = errors(out, model)
     # measured: rotation 0.3-0.6°, centre 0.1-0.3 spacings
     for n, (rot, pos) in err.items():

@@ -40,7 +40,8 @@ default_conf: dict[str, Any] = {
     "ratio": 0.8,  # SIFT's ratio test
     "lift_px": 4.0,  # a matched database pixel this close to a track observation gets 3D
     # 'auto': the model's camera for a query of its size (the median of its cameras of that size
-    # and model), else the EXIF focal length refined, else the focal length estimated; 'estimate'; or
+    # and model; of the transposed size: a query turned a quarter), else the EXIF focal length
+    # refined, else the focal length estimated; 'estimate'; or
     # 'MODEL p1 p2 …' / a camera file (rord.pipelines.colmap.parse_camera) for every query
     "camera": "auto",
     "max_edge": None,  # SIFT: COLMAP's 3200; the learned matcher: its own default
@@ -188,12 +189,21 @@ def query_camera(
         cam.params = given[1]
         return cam, False, "given"
     if lmap.conf["camera"] == "auto":
-        same = [c for c in lmap.rec.cameras.values() if (c.width, c.height) == (width, height)]
-        kinds = {c.model.name for c in same}
-        if len(kinds) == 1:  # one camera, or one per image (COLMAP without EXIF): their median
+        for size, how in (((width, height), "model"), ((height, width), "model, turned")):
+            same = [c for c in lmap.rec.cameras.values() if (c.width, c.height) == size]
+            if len({c.model.name for c in same}) != 1:
+                continue
+            # one camera, or one per image (COLMAP without EXIF): their median
             cam = pycolmap.Camera(same[0].todict())
             cam.params = np.median(np.stack([c.params for c in same]), 0)
-            return cam, False, "model"
+            if how != "model":  # a query turned a quarter (portrait against landscape): the
+                # lens is the same, the axes swap, the principal point at the centre
+                fx, fy = cam.focal_length_x, cam.focal_length_y
+                cam.width, cam.height = width, height
+                if len(cam.focal_length_idxs()) == 2:
+                    cam.focal_length_x, cam.focal_length_y = fy, fx
+                cam.principal_point_x, cam.principal_point_y = width / 2, height / 2
+            return cam, False, how
         focal = _exif_focal(path, width, height)
         if focal is not None:
             cam = pycolmap.Camera.create_from_model_name(0, "SIMPLE_RADIAL", focal, width, height)
