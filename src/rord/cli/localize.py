@@ -8,7 +8,7 @@ import json
 import sys
 from pathlib import Path
 
-from rord.cli.common import check_outputs, refuse, set_command
+from rord.cli.common import check_outputs, given, refuse, set_command
 from rord.errors import RordError
 from rord.pipelines.localize import localize
 from rord.pipelines.localize.run import LEARNED, resolve_matcher, summary_text
@@ -34,7 +34,7 @@ def cmd_localize(args: argparse.Namespace) -> int:
         "max_keypoints": args.max_keypoints,
         "device": args.device,
     }
-    if args.learned_candidates > args.candidates:
+    if args.learned_candidates > args.candidates and given(args, "learned_candidates"):
         raise RordError(
             f"--learned-candidates {args.learned_candidates} is more than --candidates "
             f"{args.candidates}"
