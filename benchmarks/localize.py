@@ -178,13 +178,22 @@ def main() -> None:
     ap.add_argument("--scenes", nargs="*", default=None)
     ap.add_argument("--settings", nargs="*", default=["asshot", "quarter", "uniform"])
     ap.add_argument("--methods", nargs="*", default=list(METHODS))
-    ap.add_argument("--work", type=Path, required=True)
+    ap.add_argument("--work", type=Path, default=None)
     ap.add_argument("--every", type=int, default=4)
     ap.add_argument("--max-edge", type=int, default=1024)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--hloc-turned", action="store_true", help="hloc on turned queries too")
+    ap.add_argument("--rescore", type=Path, default=None, help="print the tables of a --json")
     args = ap.parse_args()
+    if args.rescore:
+        rows = json.loads(args.rescore.read_text())
+        print(table(rows))
+        print()
+        print(summary(rows))
+        return
+    if args.work is None:
+        raise SystemExit("--work DIR is needed to run")
     scenes = args.scenes or rb.list_scenes(args.collections)
     rows = []
     for scene in scenes:
@@ -242,6 +251,30 @@ def main() -> None:
                     args.json.write_text(json.dumps(rows, indent=1))
     print()
     print(table(rows))
+    print()
+    print(summary(rows))
+
+
+def summary(rows: list[dict]) -> str:
+    """Per setting and method: queries localized and within each threshold, over all scenes."""
+    th = " | ".join(f"{dm:g}u,{deg:g}°" for dm, deg in THRESHOLDS)
+    out = [f"| setting | method | scenes | localized | {th} | median s/query |",
+           "|---|---|---|---|" + "---|" * len(THRESHOLDS) + "---|"]  # fmt: skip
+    keys = sorted({(r["setting"], r["method"]) for r in rows},
+                  key=lambda k: (["asshot", "quarter", "uniform"].index(k[0]), list(METHODS).index(k[1])))  # fmt: skip
+    for setting, method in keys:
+        rs = [r for r in rows if r["setting"] == setting and r["method"] == method]
+        q = sum(r["queries"] for r in rs)
+        cells = []
+        for dm, deg in THRESHOLDS:
+            hit = sum(r[f"{dm}/{deg:g}"] * r["queries"] / 100.0 for r in rs)
+            cells.append(f"{100.0 * hit / q:.1f}")
+        loc = sum(r["localized"] for r in rs)
+        t = float(np.median([r["s_per_query"] for r in rs]))
+        out.append(
+            f"| {setting} | {method} | {len(rs)} | {loc}/{q} | {' | '.join(cells)} | {t:.2f} |"
+        )
+    return "\n".join(out)
 
 
 def _line(r: dict) -> str:
