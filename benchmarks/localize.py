@@ -85,6 +85,17 @@ def scene_unit(gt: dict) -> float:
     return float(np.median(d.min(1)))
 
 
+def model_error(db_poses: dict, gt: dict, unit: float) -> float:
+    """The model's own quality: its cameras' median centre error (GT units) after the
+    similarity (a model that is wrong cannot localize anything right)."""
+    common = [n for n in db_poses if n in gt]
+    if len(common) < 3:
+        return math.nan
+    X = np.array([-R.T @ t for R, t in (db_poses[n] for n in common)])
+    Y = np.array([gt[n][1] for n in common])
+    return float(np.median(np.linalg.norm(rb.similarity(X, Y)(X) - Y, axis=1)) / unit)
+
+
 def aligned_errors(db_poses: dict, q_poses: dict, gt: dict, turns: dict) -> dict[str, tuple]:
     """Query name → (centre error in GT units, rotation error degrees), the estimate aligned to
     the GT by the similarity of the database cameras' centres."""
@@ -210,8 +221,10 @@ def main() -> None:
         reconstruct(db_dir, model, {}, progress=False)
         t_model = time.perf_counter() - t0
         db_poses = model_poses(model / "sparse", set(db_names))
-        print(f"{scene}: model {len(db_poses)}/{len(db_names)} images ({t_model:.0f} s), "
-              f"{len(q_names)} queries, unit {unit:.3g}", flush=True)  # fmt: skip
+        m_err = model_error(db_poses, gt, unit)
+        print(f"{scene}: model {len(db_poses)}/{len(db_names)} images ({t_model:.0f} s), its "
+              f"cameras' median error {m_err:.3f} u, {len(q_names)} queries, unit {unit:.3g}",
+              flush=True)  # fmt: skip
         for setting in args.settings:
             rng = np.random.default_rng([args.seed, scenes.index(scene)])
             if setting == "asshot":
@@ -243,6 +256,7 @@ def main() -> None:
                     per_query = float(np.median([r["seconds"] for r in det]))
                 errs = aligned_errors(dbp, qp, gt, turns)
                 row = {"scene": scene, "setting": setting, "method": method,
+                       "model_images": f"{len(db_poses)}/{len(db_names)}", "model_err": m_err,
                        "queries": len(q_names), "s_per_query": per_query,
                        "wall": time.perf_counter() - t0, **score(errs, q_names, unit)}  # fmt: skip
                 rows.append(row)
