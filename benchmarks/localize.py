@@ -105,22 +105,16 @@ def aligned_errors(db_poses: dict, q_poses: dict, gt: dict, turns: dict) -> dict
     X = np.array([-R.T @ t for R, t in (db_poses[n] for n in common)])
     Y = np.array([gt[n][1] for n in common])
     f = rb.similarity(X, Y)
-    # the rotation part of the similarity, from the aligned axes
-    Rs = _rotation_of(f, X)
     out = {}
     for n, (R, t) in q_poses.items():
         Rg, Cg = gt[n]
         Rg = turn_rotation(turns.get(n, 0.0)) @ Rg
         C = f((-R.T @ t)[None])[0]
-        out[n] = (float(np.linalg.norm(C - Cg)), float(angle_deg((R @ Rs.T) @ Rg.T)))
+        # the rotation through the relative rotation to every database camera (the median):
+        # no alignment needed, so a short, nearly straight path of cameras cannot skew it
+        rot = np.median([angle_deg((R @ db_poses[d][0].T).T @ (Rg @ gt[d][0].T)) for d in common])
+        out[n] = (float(np.linalg.norm(C - Cg)), float(rot))
     return out
-
-
-def _rotation_of(f, X: np.ndarray) -> np.ndarray:
-    o = f(np.zeros((1, 3)))[0]
-    A = np.stack([f(np.eye(3)[i][None])[0] - o for i in range(3)], 1)
-    U, _, Vt = np.linalg.svd(A)
-    return U @ Vt
 
 
 def model_poses(sparse: Path, names: set[str]) -> dict:
@@ -199,6 +193,8 @@ def main() -> None:
     args = ap.parse_args()
     if args.rescore:
         rows = json.loads(args.rescore.read_text())
+        if args.work is not None:  # the errors again from the poses in --work
+            rows = [rescored(r, args) for r in rows]
         print(table(rows))
         print()
         print(summary(rows))
@@ -269,6 +265,38 @@ def main() -> None:
     print(summary(rows))
 
 
+def rescored(r: dict, args: argparse.Namespace) -> dict:
+    scenes = args.scenes or rb.list_scenes(args.collections)
+    scene, setting = r["scene"], r["setting"]
+    src = {rb.jpg_name(p.name): p for p in rb.scene_images(scene, args.collections)}
+    gt = {rb.jpg_name(n): v for n, v in rb.read_gt(scene, args.collections).items()}
+    db_names, q_names = split([n for n in src if n in gt], args.every)
+    rng = np.random.default_rng([args.seed, scenes.index(scene)])
+    turns = {n: 0.0 for n in q_names}
+    if setting == "quarter":
+        turns = {n: float(90 * rng.integers(1, 4)) for n in q_names}
+    elif setting == "uniform":
+        turns = {n: float(rng.uniform(0, 360)) for n in q_names}
+    w = args.work / scene
+    db_poses = model_poses(w / "model" / "sparse", set(db_names))
+    if r["method"] == "colmap":
+        both = model_poses(w / f"colmap-{setting}" / "sparse", set(src))
+        dbp = {n: v for n, v in both.items() if n in set(db_names)}
+        qp = {n: v for n, v in both.items() if n in set(q_names)}
+    else:
+        dbp, qp = db_poses, read_poses(w / f"{r['method']}-{setting}" / "poses.txt")
+    unit = scene_unit(gt)
+    errs = aligned_errors(dbp, qp, gt, turns)
+    return (
+        r
+        | score(errs, q_names, unit)
+        | {
+            "model_images": f"{len(db_poses)}/{len(db_names)}",
+            "model_err": model_error(db_poses, gt, unit),
+        }
+    )
+
+
 def summary(rows: list[dict]) -> str:
     """Per setting and method: queries localized and within each threshold, over all scenes."""
     th = " | ".join(f"{dm:g}u,{deg:g}°" for dm, deg in THRESHOLDS)
@@ -299,13 +327,16 @@ def _line(r: dict) -> str:
 
 def table(rows: list[dict]) -> str:
     th = " | ".join(f"{dm:g}u,{deg:g}°" for dm, deg in THRESHOLDS)
-    out = [f"| scene | setting | method | localized | {th} | median pos (u) | median rot | s/query |",
+    out = [f"| scene (model: images, camera error) | setting | method | localized | {th} "
+           "| median pos (u) | median rot | s/query |",
            "|---|---|---|---|" + "---|" * len(THRESHOLDS) + "---|---|---|"]  # fmt: skip
     for r in rows:
         ths = " | ".join(f"{r[f'{dm}/{deg:g}']:.1f}" for dm, deg in THRESHOLDS)
+        model = f" ({r['model_images']}, {r['model_err']:.3f} u)" if "model_err" in r else ""
         out.append(
-            f"| {r['scene']} | {r['setting']} | {r['method']} | {r['localized']}/{r['queries']} "
-            f"| {ths} | {r['med_pos']:.3f} | {r['med_rot']:.2f}° | {r['s_per_query']:.2f} |"
+            f"| {r['scene']}{model} | {r['setting']} | {r['method']} | {r['localized']}/"
+            f"{r['queries']} | {ths} | {r['med_pos']:.3f} | {r['med_rot']:.2f}° "
+            f"| {r['s_per_query']:.2f} |"
         )
     return "\n".join(out)
 
