@@ -297,8 +297,14 @@ def rescored(r: dict, args: argparse.Namespace) -> dict:
     )
 
 
+BAD_MODEL_U = 0.5  # a model whose cameras are this far off (median, GT units) is wrong
+
+
 def summary(rows: list[dict]) -> str:
-    """Per setting and method: queries localized and within each threshold, over all scenes."""
+    """Per setting and method: queries localized and within each threshold, over the scenes
+    whose model is right (a wrong model measures the model, not the localization)."""
+    bad = sorted({r["scene"] for r in rows if r.get("model_err", 0.0) > BAD_MODEL_U})
+    rows = [r for r in rows if r["scene"] not in bad]
     th = " | ".join(f"{dm:g}u,{deg:g}°" for dm, deg in THRESHOLDS)
     out = [f"| setting | method | scenes | localized | {th} | median s/query |",
            "|---|---|---|---|" + "---|" * len(THRESHOLDS) + "---|"]  # fmt: skip
@@ -315,6 +321,10 @@ def summary(rows: list[dict]) -> str:
         t = float(np.median([r["s_per_query"] for r in rs]))
         out.append(
             f"| {setting} | {method} | {len(rs)} | {loc}/{q} | {' | '.join(cells)} | {t:.2f} |"
+        )
+    if bad:
+        out.append(
+            f"\nleft out, their model is wrong (cameras > {BAD_MODEL_U} u): {', '.join(bad)}"
         )
     return "\n".join(out)
 
