@@ -166,7 +166,8 @@ def test_a_rerun_resumes_and_other_settings_refuse(scene, tmp_path):
 
 
 def test_bad_queries_get_a_reason_and_the_rest_are_localized(scene, tmp_path):
-    """An unreadable file and a blank image: one reason each, the others localized."""
+    """An unreadable file, a blank image and a photo of another room: one reason each, the
+    others localized."""
     import cv2
 
     from rord.pipelines.localize import localize
@@ -176,10 +177,14 @@ def test_bad_queries_get_a_reason_and_the_rest_are_localized(scene, tmp_path):
     shutil.copytree(queries, q)
     (q / "broken.jpg").write_bytes(b"not an image")
     cv2.imwrite(str(q / "blank.png"), np.full((480, 640), 128, np.uint8))
+    other = sorted((FIXTURES / "tum_fr3_office").glob("*.png"))[0]  # another room
+    shutil.copy(other, q / "elsewhere.png")
     out = localize(q, model, tmp_path / "poses.txt", {"matcher": "sift"}, progress=False)
     res = {r["name"]: r for r in json.loads(out.with_suffix(".json").read_text())["results"]}
     assert "cannot decode" in res["broken.jpg"]["reason"]
     assert not res["blank.png"]["localized"] and "no SIFT features" in res["blank.png"]["reason"]
+    assert not res["elsewhere.png"]["localized"], res["elsewhere.png"]
+    assert "no pose" in res["elsewhere.png"]["reason"]
     assert sum(r["localized"] for r in res.values()) == len(TURNS)
     assert len(out.read_text().splitlines()) == len(TURNS)
 

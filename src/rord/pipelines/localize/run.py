@@ -35,7 +35,11 @@ default_conf: dict[str, Any] = {
     "enough_inliers": 50,  # SIFT's pose with this many inliers needs no learned matcher
     "stop_inliers": 200,  # SIFT's pose from the first half of the candidates with this many
     # inliers is kept without matching the rest (half the time on most queries)
-    "min_inliers": 12,  # fewer: the query is left unlocalized
+    # fewer inliers, or a smaller share of the 2D-3D correspondences, and the query is left
+    # unlocalized (COLMAP's own registration thresholds: a photo of another room reached 12
+    # inliers of 158; every right pose of benchmarks/localize.py had ≥ 33, ≥ 30 %)
+    "min_inliers": 30,
+    "min_inlier_ratio": 0.25,
     "ransac_px": 12.0,  # absolute pose RANSAC threshold (hloc's for Aachen)
     "ratio": 0.8,  # SIFT's ratio test
     "lift_px": 4.0,  # a matched database pixel this close to a track observation gets 3D
@@ -87,6 +91,10 @@ def localize(
     for k in ("candidates", "learned_candidates", "min_inliers", "codebook"):
         if int(conf[k]) < 1:
             raise RordError(f"localize: {k} must be at least 1 (got {conf[k]})")
+    if not 0.0 <= float(conf["min_inlier_ratio"]) <= 1.0:
+        raise RordError(
+            f"localize: min_inlier_ratio must lie in [0, 1] (got {conf['min_inlier_ratio']})"
+        )
     out = Path(out)
     if out.suffix == ".json":
         raise RordError(f"--out {out}: the poses are text (the details go to a .json beside it)")
@@ -294,11 +302,13 @@ def _localize_one(
         if both is not None and (best is None or both["inliers"] > best["inliers"]):
             best, used = both, (f"{SIFT}+{learned}" if sift_first else learned)
             p2, owner = p2 + l2, owner + lown
-    if best is None or best["inliers"] < conf["min_inliers"]:
-        n = 0 if best is None else best["inliers"]
+    n = 0 if best is None else best["inliers"]
+    m = sum(len(a) for a in p2) if best is None else best["correspondences"]
+    if n < conf["min_inliers"] or n < conf["min_inlier_ratio"] * m:
         return {"localized": False, "candidates": cands, "inliers": n, "camera": cam_from,
-                "reason": f"no pose: {n} inliers (fewer than {conf['min_inliers']}) among "
-                f"{sum(len(a) for a in p2)} 2D-3D correspondences from {len(cands)} candidates"}  # fmt: skip
+                "reason": f"no pose: {n} inliers of {m} 2D-3D correspondences from "
+                f"{len(cands)} candidates (at least {conf['min_inliers']} and "
+                f"{100 * conf['min_inlier_ratio']:.0f} % needed)"}  # fmt: skip
     pose = best["pose"]
     qx, qy, qz, qw = (float(v) for v in pose.rotation.quat)
     res = {
