@@ -22,10 +22,10 @@ from rord.pipelines.rotation.frontend import turn_homography
 from rord.pipelines.rotation.sync import turn_for
 from rord.pipelines.stores.oriented import (
     features_to_original,
-    to_turned_frame,
+    features_to_turned,
     turn_for_extraction,
 )
-from rord.types import Features, Matches
+from rord.types import Matches
 
 KEEP_DEG = 25.0  # a roll an upright matcher tolerates: no turn (and quarter turns within it)
 
@@ -98,7 +98,7 @@ class LearnedMatcher:
         """The described query against a database image: points in each one's own pixels."""
         fq, tq, sq = query
         fd, td, sd = self.database(name)
-        m = self.matcher.match_features(_turned(fq, tq, sq), _turned(fd, td, sd))
+        m = self.matcher.match_features(_turned(fq, tq), _turned(fd, td))
         if not len(m):
             return m
         p0 = _back(m.pts0, tq, sq)
@@ -106,17 +106,8 @@ class LearnedMatcher:
         return Matches(p0, p1, m.idx0, m.idx1, m.distance, m.head)
 
 
-def _turned(feats: dict, turn: float, size: tuple[int, int]) -> dict:
-    """Features in original pixels → in the turned canvas the extractor saw."""
-    if not turn:
-        return feats
-    out = {}
-    for k, f in feats.items():
-        xy, canvas = to_turned_frame(f.xy, turn, size)
-        kp = f.keypoints.copy()
-        kp[:, :2] = xy
-        out[k] = Features(kp, f.scores, f.descriptors, canvas, f.group)
-    return out
+def _turned(feats: dict, turn: float) -> dict:
+    return {k: features_to_turned(f, turn) for k, f in feats.items()} if turn else feats
 
 
 def _back(pts: np.ndarray, turn: float, size: tuple[int, int]) -> np.ndarray:

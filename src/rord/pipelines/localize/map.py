@@ -111,10 +111,6 @@ class LocalizationMap:
             atomic_write_bytes(book, buf.getvalue())
         self.vectors = np.stack([vlad(self._sift[n][1], self.centres) for n in self.names])
 
-    def sift(self, name: str) -> tuple[np.ndarray, np.ndarray]:
-        """(xy (N, 2) COLMAP pixels, descriptors (N, 128)) of a database image."""
-        return self._sift[name]
-
     def points(self, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(descriptors (M, 128) float32, 3D points (M, 3), pixels (M, 2)) of a database image's SIFT keypoints
         that ``lift`` gives a 3D point: only these can serve a query, so only these are matched

@@ -30,7 +30,7 @@ from rord.pipelines.matchers.glue import missing_requirement as lightglue_missin
 from rord.pipelines.matchers.lighterglue import LighterGlueMatcher
 from rord.pipelines.matchers.lighterglue import missing_requirement as lighterglue_missing
 from rord.pipelines.stores.match import match_pair, match_to_store
-from rord.pipelines.stores.oriented import residual_rotation, store_turns, to_turned_frame
+from rord.pipelines.stores.oriented import features_to_turned, residual_rotation, store_turns
 from rord.presets import UPRIGHT_FEATURES
 from rord.types import Features, PointSet
 
@@ -72,12 +72,8 @@ class GluePairs:
         self.matcher, self.turns = matcher, turns
 
     def side(self, name: str, points: PointSet) -> dict[str, Features]:
-        f = points.features()
         turn = self.turns.get(name, (0.0, math.nan))[0]
-        xy, size = to_turned_frame(f.xy, turn, f.image_size)
-        kp = f.keypoints.copy()
-        kp[:, :2] = xy
-        return {"glue": Features(kp, f.scores, f.descriptors, size, f.group)}
+        return {"glue": features_to_turned(points.features(), turn)}
 
     def __call__(self, a: str, b: str, ea: tuple, eb: tuple, conf: dict) -> dict:
         (p0, _), (p1, _) = ea, eb

@@ -159,6 +159,15 @@ def to_turned_frame(
     return (q[:, :2] / q[:, 2:3]).astype(np.float32), canvas
 
 
+def features_to_turned(f: Features, turn: float) -> Features:
+    """Features in an original image's pixels (``f.image_size``) → in the canvas the extractor
+    saw after ``turn`` (the inverse of ``features_to_original``: what LightGlue must see)."""
+    xy, size = to_turned_frame(f.xy, turn, f.image_size)
+    kp = f.keypoints.copy()
+    kp[:, :2] = xy
+    return Features(kp, f.scores, f.descriptors, size, f.group)
+
+
 def residual_rotation(a: tuple[float, float], b: tuple[float, float]) -> float | None:
     """The rotation (counter-clockwise degrees) that image b's stored features still show
     w.r.t. image a's, from each one's (turn applied, orientation angle): a's content is upright
