@@ -50,7 +50,9 @@ def scene(tmp_path_factory):
 def errors(out, model) -> dict[str, tuple[float, float]]:
     """Query → (rotation error, centre error in units of the median frame spacing), the model
     aligned to the mocap by a similarity on its cameras' centres; rotations compared through the
-    relative rotation to every model image (no alignment needed)."""
+    relative rotation to every model image (no alignment needed), the median over them: the model's
+    first frame is itself 1.1-1.2° off its relative rotation to every other one (measured), so the
+    largest would score the model, not the query."""
     from rord.eval.collections import quat_to_R, read_models, turn_rotation
 
     gt = tum_gt()
@@ -75,16 +77,16 @@ def errors(out, model) -> dict[str, tuple[float, float]]:
         R = quat_to_R(*map(float, v[:4]))
         t = np.array(v[4:7], float)
         Rq = turn_rotation(TURNS[n]).T @ R  # the turn undone: the camera as shot
-        rot = max(angle_deg((Rq @ cams[d][0].T).T @ (gt[QUERY][0] @ gt[d][0].T)) for d in names)
+        rot = np.median([angle_deg((Rq @ cams[d][0].T).T @ (gt[QUERY][0] @ gt[d][0].T)) for d in names])
         C = s * Rs @ (-R.T @ t - mx) + my
-        out_err[n] = (rot, float(np.linalg.norm(C - gt[QUERY][1]) / spacing))
+        out_err[n] = (float(rot), float(np.linalg.norm(C - gt[QUERY][1]) / spacing))
     return out_err
 
 
 def test_sift_localizes_a_held_out_frame_as_shot_and_turned(scene, tmp_path):
     """COLMAP's SIFT is rotation invariant and so is the VLAD retrieval: the held-out frame is
-    localized as shot, turned a quarter, a half and 37°, each within 1.5° (relative rotation to
-    every model image) and half a frame spacing (6 cm) of its mocap pose."""
+    localized as shot, turned a quarter, a half and 37°, each within 1.5° (median relative rotation
+    to the model images) and half a frame spacing (6 cm) of its mocap pose."""
     from rord.pipelines.localize import localize
 
     model, queries = scene
@@ -99,7 +101,7 @@ def test_sift_localizes_a_held_out_frame_as_shot_and_turned(scene, tmp_path):
     assert res["q-090.jpg"]["camera"] == "model, turned"  # portrait: the model's, axes swapped
     assert res["q-037.jpg"]["camera"] == "estimated"  # an enlarged canvas: no camera of its size
     err = errors(out, model)
-    # measured: rotation 0.3-0.6°, centre 0.1-0.3 spacings
+    # measured: rotation 0.4° (median), centre 0.05-0.12 spacings
     for n, (rot, pos) in err.items():
         assert rot < 1.5 and pos < 0.5, (n, rot, pos, res[n])
     assert all(r["inliers"] >= 50 for r in res.values()), res
