@@ -77,7 +77,9 @@ def errors(out, model) -> dict[str, tuple[float, float]]:
         R = quat_to_R(*map(float, v[:4]))
         t = np.array(v[4:7], float)
         Rq = turn_rotation(TURNS[n]).T @ R  # the turn undone: the camera as shot
-        rot = np.median([angle_deg((Rq @ cams[d][0].T).T @ (gt[QUERY][0] @ gt[d][0].T)) for d in names])
+        rot = np.median(
+            [angle_deg((Rq @ cams[d][0].T).T @ (gt[QUERY][0] @ gt[d][0].T)) for d in names]
+        )
         C = s * Rs @ (-R.T @ t - mx) + my
         out_err[n] = (float(rot), float(np.linalg.norm(C - gt[QUERY][1]) / spacing))
     return out_err

@@ -238,9 +238,9 @@ def test_reconstruct_turned_copies_registers_and_orients(tmp_path):
 @pytest.mark.skipif(
     importlib.util.find_spec("distributed") is None, reason="Dask is in rord's 'scale' extra"
 )
-def test_reconstruct_extracts_on_dask_workers_as_in_one_process(tmp_path, capsys):
-    """--workers: the extract stage on a local Dask cluster gives the one-process store (turned
-    upright by the orientation file); how the work is spread is not a setting, so a rerun in one
+def test_reconstruct_extracts_and_matches_on_dask_workers_as_in_one_process(tmp_path, capsys):
+    """--workers: the extract and match stages on a local Dask cluster give the one-process stores
+    (turned upright by the orientation file; each pair at its residual rotation); how the work is spread is not a setting, so a rerun in one
     process resumes; a bad worker count is one line before anything is written."""
     from tests.pipelines.test_distributed import same_datasets
 
@@ -252,6 +252,7 @@ def test_reconstruct_extracts_on_dask_workers_as_in_one_process(tmp_path, capsys
     assert main([*base, "--out", str(tmp_path / "dask"), "--workers", "2"]) == 0
     capsys.readouterr()
     same_datasets(tmp_path / "one" / "features.h5", tmp_path / "dask" / "features.h5")
+    same_datasets(tmp_path / "one" / "matches.h5", tmp_path / "dask" / "matches.h5")
     one = json.loads((tmp_path / "one" / "summary.json").read_text())
     dask = json.loads((tmp_path / "dask" / "summary.json").read_text())
     assert dask["registered"] == one["registered"] >= 3

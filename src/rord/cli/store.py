@@ -18,7 +18,6 @@ from rord.cli.common import (
 from rord.cli.extract import check_h5, report_failures, store_summary
 from rord.cli.match import add_upright_args, add_verify_args, upright_frontend
 from rord.errors import RordError
-from rord.io.h5store import FeatureStore
 from rord.io.pairs import read_pairs
 from rord.pipelines.stores.distributed import match_distributed
 from rord.pipelines.stores.glue import GLUE_FEATURES
@@ -73,35 +72,17 @@ def match_store(args: argparse.Namespace) -> int:
         }
     )
     t0 = time.perf_counter()
+    how = {
+        "matcher": args.matcher if glue else None,
+        "use_orientation": not args.no_orientation,
+        "retry_failed": args.retry_failed,
+    }
     if args.scheduler is not None or args.workers is not None:
-        if glue or not args.no_orientation and _oriented(features):
-            raise RordError(
-                "--scheduler/--workers match with rord's own matcher on an upright store; for a "
-                "learned matcher or an oriented store leave them out (or give --no-orientation)"
-            )
-        res = match_distributed(
-            features, pairs, out, conf, args.scheduler, args.workers, retry_failed=args.retry_failed
-        )
+        res = match_distributed(features, pairs, out, conf, args.scheduler, args.workers, **how)
     else:
         set_threads()
-        res = match_feature_store(
-            features,
-            pairs,
-            out,
-            matcher=args.matcher if glue else None,
-            conf=conf,
-            use_orientation=not args.no_orientation,
-            retry_failed=args.retry_failed,
-        )
+        res = match_feature_store(features, pairs, out, conf=conf, **how)
     return print_match_result(res, out, time.perf_counter() - t0)
-
-
-def _oriented(features: Path) -> bool:
-    """Whether the store was extracted upright by an orientation (``rord extract --orientation``)."""
-    if not features.is_file():
-        return False
-    with FeatureStore(features) as store:
-        return "orientation" in store.meta
 
 
 def print_match_result(res: dict, out: Path, seconds: float) -> int:

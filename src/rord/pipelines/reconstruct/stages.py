@@ -27,7 +27,11 @@ from rord.pipelines.reconstruct.state import RunState, settings
 from rord.pipelines.retrieval import collection_vectors, is_ordered, retrieval_pairs
 from rord.pipelines.rotation.orient import default_conf as ORIENT_CONF
 from rord.pipelines.rotation.orient import orient_collection
-from rord.pipelines.stores.distributed import check_scheduler, extract_distributed
+from rord.pipelines.stores.distributed import (
+    check_scheduler,
+    extract_distributed,
+    match_distributed,
+)
 from rord.pipelines.stores.extract import extract_to_store, extractor_meta
 from rord.pipelines.stores.glue import match_store
 from rord.pipelines.stores.oriented import orientation_meta, read_turns
@@ -215,11 +219,17 @@ class Run:
         matches = self.out / "matches.h5"
 
         def run() -> dict:
-            glue_conf = {"device": self.device}
-            res = match_store(
-                features, pairs, matches, self.pipe["matcher"], None,
-                glue_conf if self.pipe["matcher"] else None, show_progress=self.progress,
-            )  # fmt: skip
+            glue = self.pipe["matcher"]
+            glue_conf = {"device": self.device} if glue else None
+            if self.dask:
+                res = match_distributed(
+                    features, pairs, matches, None, self.c["scheduler"], self.c["workers"],
+                    matcher=glue, glue_conf=glue_conf,
+                )  # fmt: skip
+            else:
+                res = match_store(
+                    features, pairs, matches, glue, None, glue_conf, show_progress=self.progress
+                )
             return {"failed": res["failed"], "pairs": len(pairs)}
 
         info = self.stage("match", (matches,), run)

@@ -39,6 +39,7 @@ from rord.io.h5store import (
     store_lock,
 )
 from rord.pipelines.stores.extract import extract_names, extractor_meta
+from rord.pipelines.stores.glue import pair_function, store_matcher
 from rord.pipelines.stores.match import match_conf, match_names, plan_matching, resolve_rule
 from rord.presets import build_from_spec
 
@@ -172,16 +173,22 @@ def match_task(task: dict) -> dict:
     earlier = _items_of_part(out, task["part"], "matches")
     if earlier is not None:
         done, failed = earlier
-        return {"part": task["part"], "n": len(done), "loads": 0, "failed": failed, "seconds": 0.0}
+        return {
+            "part": task["part"], "n": len(done), "loads": 0, "fixed": 0, "failed": failed,
+            "seconds": 0.0,
+        }  # fmt: skip
     torch.set_num_threads(_worker_threads())
     pairs = [tuple(p) for p in task["pairs"]]
+    fn = pair_function(task["plan"], task["features"])
     stats = match_names(
-        Path(task["features"]), pairs, out, task["meta"], task["conf"], part=task["part"]
-    )
+        Path(task["features"]), pairs, out, task["meta"], task["conf"], part=task["part"],
+        pair_fn=fn,
+    )  # fmt: skip
     return {
         "part": task["part"],
         "n": stats["pairs"],
         "loads": stats["loads"],
+        "fixed": getattr(fn, "fixed", 0),
         "failed": stats["failed"],
         "seconds": time.perf_counter() - t0,
     }
@@ -295,16 +302,23 @@ def match_distributed(
     shard: int | None = None,
     on_done: Callable[[dict, Any], None] | None = None,
     retry_failed: bool = False,
+    matcher: str | None = None,
+    glue_conf: dict | None = None,
+    use_orientation: bool = True,
 ) -> dict:
-    """Matching sharded over Dask workers; each shard reads its images' features once."""
+    """Matching sharded over Dask workers, with any store matcher (``matcher``, ``glue_conf`` and
+    ``use_orientation`` as ``rord.pipelines.stores.glue.match_store``, which gives the same store
+    in one process); each shard reads its images' features once, so a worker holds at most one
+    shard's images whatever the collection's size."""
     features, out = Path(features).absolute(), Path(out).absolute()
-    conf = resolve_rule(features, match_conf(conf))
     if client is None:
         check_scheduler(scheduler, workers)
-    if not features.is_file():
-        raise RordError(f"feature store not found: {features}")
+    plan = store_matcher(features, matcher, conf, glue_conf, use_orientation)
+    conf = resolve_rule(features, match_conf(plan["conf"]))
     with store_lock(out), contextlib.ExitStack() as stack:
-        meta, todo, skipped, old = plan_matching(features, pairs, out, conf, retry_failed)
+        meta, todo, skipped, old = plan_matching(
+            features, pairs, out, conf, retry_failed, plan["extra_meta"]
+        )
         if client is None:
             client = stack.enter_context(get_client(scheduler, workers))
         n_workers = len(client.scheduler_info()["workers"]) or 1
@@ -321,6 +335,7 @@ def match_distributed(
                     "part": part_name("matches", s, keys),
                     "meta": meta,
                     "conf": conf,
+                    "plan": plan,
                 }
             )
         t0 = time.perf_counter()
@@ -335,6 +350,11 @@ def match_distributed(
         "failed": {**old, **failed},
         "failed_now": len(failed),
         "loads": sum(r["loads"] for r in results),
+        **(
+            {"fixed_rotation_pairs": sum(r["fixed"] for r in results)}
+            if plan["kind"] == "oriented"
+            else {}
+        ),
         "seconds": seconds,
         "shards": len(tasks),
         "workers": n_workers,

@@ -17,7 +17,9 @@ layout as ``rord.pipelines.stores.match.match_to_store`` (they run its loop, wit
 
 from __future__ import annotations
 
+import json
 import math
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -115,6 +117,75 @@ class OrientedPairs:
         return res
 
 
+def store_matcher(
+    features: str | Path,
+    matcher: str | None = None,
+    conf: dict | None = None,
+    glue_conf: dict | None = None,
+    use_orientation: bool = True,
+) -> dict:
+    """What matches a feature store, checked and as plain data (one process and Dask workers build
+    the same pair function from it, ``pair_function``): ``kind`` 'plain' | 'oriented' | 'glue',
+    ``conf`` (``match_to_store``'s options), ``extra_meta`` (the matcher's settings in the match
+    store), ``matcher`` and ``glue_conf`` for 'glue'."""
+    features = Path(features)
+    if not features.is_file():
+        raise RordError(f"feature store not found: {features}")
+    with FeatureStore(features) as store:
+        model = store.meta.get("model")
+        oriented = "orientation" in store.meta
+    if matcher is None:
+        if use_orientation and oriented:
+            return {"kind": "oriented", "conf": conf, "extra_meta": {"pairing": "orientation"}}
+        return {"kind": "plain", "conf": conf, "extra_meta": None}
+    want = GLUE_FEATURES.get(matcher)
+    if want is None:
+        raise RordError(
+            f"unknown store matcher '{matcher}' (known: rord, {', '.join(GLUE_FEATURES)})"
+        )
+    if model != want:
+        raise RordError(
+            f"'{matcher}' matches stores of '{want}' features; {features} holds '{model}'"
+        )
+    glue = _glue(matcher, glue_conf)  # built here too: a missing peer fails before any work
+    settings = (
+        {"filter_threshold": glue.conf["filter_threshold"]} | GLUE_CONF | dict(glue_conf or {})
+    )
+    settings.pop("device", None)  # where it runs is not what it gives: resumable on any device
+    return {
+        "kind": "glue",
+        "conf": conf,
+        "matcher": matcher,
+        "glue_conf": dict(glue_conf or {}),
+        "extra_meta": {"matcher": matcher, "glue": settings, "frame": "turned"},
+    }
+
+
+_GLUES: dict[str, Any] = {}  # per process (a Dask worker's too): each network is built once
+
+
+def _glue(matcher: str, glue_conf: dict | None) -> Any:
+    key = json.dumps([matcher, glue_conf or {}], sort_keys=True)
+    if key not in _GLUES:
+        _GLUES[key] = build_glue(matcher, glue_conf)
+    return _GLUES[key]
+
+
+def pair_function(plan: dict, features: str | Path) -> Callable[..., dict] | None:
+    """The ``pair_fn`` of ``match_names`` for a ``store_matcher`` plan (None: the plain loop)."""
+    if plan["kind"] == "plain":
+        return None
+    turns = store_turns(features) if _oriented(features) else {}
+    if plan["kind"] == "oriented":
+        return OrientedPairs(turns)
+    return GluePairs(_glue(plan["matcher"], plan["glue_conf"]), turns)
+
+
+def _oriented(features: str | Path) -> bool:
+    with FeatureStore(features) as store:
+        return "orientation" in store.meta
+
+
 def match_store(
     features: str | Path,
     pairs: list[tuple[str, str]],
@@ -131,54 +202,20 @@ def match_store(
     ``matcher``: None for rord's own store matcher (``conf``: ``match_to_store``'s options), with
     the store's orientation used to fix each pair's rotation unless ``use_orientation`` is off;
     or a learned one of ``GLUE_FEATURES`` (``glue_conf``: device, filter_threshold), which needs
-    a store of its features. Returns ``match_to_store``'s counts."""
-    features = Path(features)
-    if not features.is_file():
-        raise RordError(f"feature store not found: {features}")
-    with FeatureStore(features) as store:
-        model = store.meta.get("model")
-        oriented = "orientation" in store.meta
-    turns = store_turns(features) if oriented else {}
-    if matcher is None:
-        if not (use_orientation and oriented):
-            return match_to_store(
-                features, pairs, out, conf, show_progress=show_progress, retry_failed=retry_failed
-            )
-        fn = OrientedPairs(turns)
-        res = match_to_store(
-            features,
-            pairs,
-            out,
-            conf,
-            show_progress=show_progress,
-            retry_failed=retry_failed,
-            pair_fn=fn,
-            extra_meta={"pairing": "orientation"},
-        )
-        res["fixed_rotation_pairs"] = fn.fixed
-        return res
-    want = GLUE_FEATURES.get(matcher)
-    if want is None:
-        raise RordError(
-            f"unknown store matcher '{matcher}' (known: rord, {', '.join(GLUE_FEATURES)})"
-        )
-    if model != want:
-        raise RordError(
-            f"'{matcher}' matches stores of '{want}' features; {features} holds '{model}'"
-        )
-    glue = build_glue(matcher, glue_conf)
-    settings = (
-        {"filter_threshold": glue.conf["filter_threshold"]} | GLUE_CONF | dict(glue_conf or {})
-    )
-    settings.pop("device", None)  # where it runs is not what it gives: resumable on any device
-    extra = {"matcher": matcher, "glue": settings, "frame": "turned"}
-    return match_to_store(
+    a store of its features. Returns ``match_to_store``'s counts; on Dask workers the same is
+    ``rord.pipelines.stores.distributed.match_distributed``."""
+    plan = store_matcher(features, matcher, conf, glue_conf, use_orientation)
+    fn = pair_function(plan, features)
+    res = match_to_store(
         features,
         pairs,
         out,
-        conf,
+        plan["conf"],
         show_progress=show_progress,
         retry_failed=retry_failed,
-        pair_fn=GluePairs(glue, turns),
-        extra_meta=extra,
+        pair_fn=fn,
+        extra_meta=plan["extra_meta"],
     )
+    if isinstance(fn, OrientedPairs):
+        res["fixed_rotation_pairs"] = fn.fixed
+    return res

@@ -44,9 +44,11 @@ class FeatureCache:
     """LRU of images' features, so matching many pairs reads each image once (``loads`` counts).
 
     ``get`` gives ``(PointSet, {head: Features})``: the stored keypoint set and the matcher's view
-    of it."""
+    of it. ``capacity`` bounds the memory whatever the collection (512 images of 2048 keypoints
+    with 128-d descriptors: about 0.5 GB); pair lists in image order (sequential, retrieval) reuse
+    each image within a few hundred pairs."""
 
-    def __init__(self, store: FeatureStore, capacity: int = 4096) -> None:
+    def __init__(self, store: FeatureStore, capacity: int = 512) -> None:
         self.store, self.capacity = store, capacity
         self.items: OrderedDict[str, tuple[PointSet, dict[str, Features]]] = OrderedDict()
         self.loads = 0
