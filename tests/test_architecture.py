@@ -136,7 +136,7 @@ def test_light_modules_do_not_import_torch():
 # inside pipelines/, one folder a concern, lowest first: matchers know no rotation or store,
 # the front-end no store, the stores and the collection pipelines sit on top
 PIPELINE_LAYERS = [
-    ["pairs", "pair", "matchers"],
+    ["pairs", "pair", "matchers", "cluster"],
     ["rotation", "rgbd", "colmap"],
     ["stores", "retrieval"],
     ["folder"],

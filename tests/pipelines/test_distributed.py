@@ -229,3 +229,38 @@ def test_dask_matches_every_store_matcher_as_one_process(client, tmp_path):
     with h5py.File(tmp_path / "g2.h5", "r") as f:
         key = names[0] + "/" + names[1]
         assert (f[key]["matches0"][()] >= 0).sum() >= 100  # consecutive frames 1 s apart
+
+
+def test_dask_orients_a_collection_as_one_process(client, tmp_path):
+    """The pairwise estimates of both passes sharded over two workers: the same pairs, angles
+    and confidences as one process, and the log a rerun resumes from (nothing estimated again)."""
+    import cv2
+    import numpy as np
+
+    from rord.io.images import read_image
+    from rord.pipelines.rotation.orient import orient_collection
+    from tests.conftest import FIXTURES, FREIBURG
+
+    src = tmp_path / "imgs"
+    src.mkdir()
+    frames = sorted((FIXTURES / "tum_fr2_desk").glob("*.jpg"))[:5]
+    for k, p in enumerate(frames):
+        img = np.rot90(read_image(p), k % 4)  # quarter turns 0, 90, 180, 270, 0
+        cv2.imwrite(str(src / p.name), np.ascontiguousarray(img[:, :, ::-1]))
+    other = sorted(FREIBURG.glob("*.png"))[0]  # another scene: its pairs go to the second pass
+    cv2.imwrite(str(src / other.name), read_image(other)[:, :, ::-1])
+    conf = {"retry": "all", "estimate": {"max_edge": 320}}
+    one = orient_collection(src, "exhaustive", conf, progress=False)
+    log = tmp_path / "estimates.jsonl"
+    dask = orient_collection(src, "exhaustive", conf, progress=False, client=client, resume=log)
+    assert one.oriented == dask.oriented == sorted(p.name for p in frames)
+    key = lambda o: [(p["name0"], p["name1"], p["pass"]) for p in o.pairs]  # noqa: E731
+    assert key(one) == key(dask) and any(p["pass"] == 2 for p in one.pairs)
+    for a, b in zip(one.pairs, dask.pairs):
+        assert a["angle"] == pytest.approx(b["angle"], abs=1e-4)
+        assert a["confidence"] == pytest.approx(b["confidence"], abs=1e-6)
+    # turned k quarters counter-clockwise: made upright by 4 - k
+    assert [dask[n.name].quarter for n in frames] == [0, 3, 2, 1, 0]
+    again = orient_collection(src, "exhaustive", conf, progress=False, client=client, resume=log)
+    assert [again[n].angle for n in again.angles] == [dask[n].angle for n in dask.angles]
+    assert again.timings["describe"] == 0.0

@@ -301,6 +301,53 @@ def test_sequential_pairs_bound_the_estimates_per_image():
     assert after_offset([o[n].angle for n in images], [-30 * k for k in range(12)]).max() < 1e-6
 
 
+def _write_coded(folder, turns: dict) -> None:
+    folder.mkdir(exist_ok=True)
+    for name, t in turns.items():
+        cv2.imwrite(str(folder / name), coded(1, t)[:, :, ::-1])
+
+
+def test_a_rerun_takes_the_logged_estimates_and_estimates_only_the_rest(tmp_path):
+    """The log of pairwise estimates: a rerun describes nothing, a run killed midway (its last line
+    cut) redoes only the pairs it lacked, a changed image only its own pairs, and other estimator
+    settings refuse in one line."""
+    src, log = tmp_path / "imgs", tmp_path / "estimates.jsonl"
+    turns = {f"{k}.png": 30.0 * k for k in range(6)}
+    _write_coded(src, turns)
+    truth = [-30.0 * k for k in range(6)]
+    names = list(turns)
+
+    def run(conf_edge: int = 480):
+        est = CodedEstimator()
+        est.conf = {"max_edge": conf_edge}
+        o = orient_collection(src, "exhaustive", progress=False, estimator=est, resume=log)
+        return o, est.described
+
+    o, described = run()
+    assert described == 6 and len(o.pairs) == 15
+    assert after_offset([o[n].angle for n in names], truth).max() < 1e-6
+    lines = log.read_text().splitlines()
+    assert len(lines) == 1 + 15  # the header, then one line per estimate
+    o2, described = run()
+    assert described == 0 and [o2[n].angle for n in names] == [o[n].angle for n in names]
+    # killed after 5 estimates, in the middle of the 6th line
+    log.write_text("\n".join(lines[:6]) + "\n" + lines[6][:20])
+    o3, described = run()
+    assert [o3[n].angle for n in names] == pytest.approx([o[n].angle for n in names])
+    assert len(log.read_text().splitlines()) == 16 and described == 5  # images 1-5
+    # one image replaced: its 5 pairs again (itself and its 5 partners described)
+    _write_coded(src, {"3.png": 200.0})
+    o4, described = run()
+    assert described == 6 and len(log.read_text().splitlines()) == 16 + 5
+    truth[3] = -200.0
+    assert after_offset([o4[n].angle for n in names], truth).max() < 1e-6
+    with pytest.raises(RordError, match="other settings .*max_edge"):
+        run(400)
+    log.write_text("not json\n")
+    with pytest.raises(RordError, match="not an orientation estimates log"):
+        run()
+
+
 # -- the real estimator -------------------------------------------------------------------------------
 GRAFFITI_TURNS = [0.0, 270.0, 117.3, 90.0, 231.8]  # frames 1–4 (quarter and arbitrary), TUM frame
 

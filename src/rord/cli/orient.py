@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from rord.cli.common import check_outputs, refuse, set_command
 from rord.errors import RordError
 from rord.io.images import write_image
 from rord.io.pairs import read_pairs, read_positions
+from rord.pipelines.cluster import check_scheduler
 from rord.pipelines.pairs import by_radius
 from rord.pipelines.retrieval import collection_vectors, retrieval_pairs
 from rord.pipelines.rotation.orient import (
@@ -64,12 +66,18 @@ def cmd_orient(args: argparse.Namespace) -> int:
         "min_confidence": args.min_confidence,
         "estimate": {"model": args.model, "max_edge": args.max_edge, "device": args.device},
     }
-    o = orient_collection(sources, _pairs(args, sources), conf, progress=not args.quiet)
+    check_scheduler(args.scheduler, args.workers)
+    log = Path(f"{args.out}.estimates.jsonl")  # a killed run resumes from it; gone when done
+    o = orient_collection(
+        sources, _pairs(args, sources), conf, progress=not args.quiet, resume=log,
+        scheduler=args.scheduler, workers=args.workers,
+    )  # fmt: skip
     for line in o.problems:
         print(f"rord: warning: {line}", file=sys.stderr)
     if not o.oriented:
         raise RordError(f"no image could be oriented ({o.summary()})")
     o.write(args.out)
+    log.unlink(missing_ok=True)
     print(o.summary())
     print(f"wrote {args.out}")
     if args.viz:
@@ -127,6 +135,17 @@ def register_cli(subparsers: argparse._SubParsersAction) -> None:
         default=default_conf["retry"],
         help="second pass at a higher resolution: for the best pairs of each image the first "
         "pass left unoriented, for every pair not used, or never",
+    )
+    p.add_argument(
+        "--scheduler",
+        default=None,
+        help="the pairwise estimates on Dask: a scheduler address (tcp://host:8786) or 'local'",
+    )
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="the pairwise estimates on a local Dask cluster of N workers (the scale extra)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     set_command(p, cmd_orient)

@@ -167,15 +167,15 @@ def register_cli(sub: argparse._SubParsersAction) -> None:
     r.add_argument(
         "--scheduler",
         default=None,
-        help="the learned extract and match stages on Dask: a scheduler address (tcp://host:8786) "
-        "or 'local'",
+        help="the orient, learned extract and match stages on Dask: a scheduler address "
+        "(tcp://host:8786) or 'local'",
     )
     r.add_argument(
         "--workers",
         type=int,
         default=None,
-        help="the learned extract and match stages on a local Dask cluster of N workers (the "
-        "scale extra)",
+        help="the orient, learned extract and match stages on a local Dask cluster of N workers "
+        "(the scale extra)",
     )
     r.add_argument("--quiet", action="store_true", help="no progress lines")
     set_command(r, cmd_reconstruct)

@@ -71,8 +71,9 @@ default_conf: dict[str, Any] = {
     "mapper": "incremental",  # COLMAP's 'incremental' or 'global' mapper
     "mapper_options": None,  # pycolmap.IncrementalPipelineOptions / GlobalPipelineOptions fields
     "map_attempts": 3,  # the mapper again (a new random start) while images are left out
-    # the extract and match stages on Dask workers (rord.pipelines.stores.distributed): a scheduler address
-    # or 'local', and/or a local cluster's worker count; how the work is spread is not a setting
+    # the orient estimates and the learned extract and match stages on Dask workers
+    # (rord.pipelines.cluster): a scheduler address or 'local', and/or a local cluster's worker
+    # count; how the work is spread is not a setting
     "scheduler": None,
     "workers": None,
 }

@@ -14,6 +14,7 @@ from rord.errors import RordError
 from rord.io.images import list_images
 from rord.io.pairs import read_pairs, write_pairs
 from rord.pipelines import colmap
+from rord.pipelines.cluster import check_scheduler
 from rord.pipelines.pairs import exhaustive, sequential
 from rord.pipelines.reconstruct.options import (
     LEARNED_STAGES,
@@ -27,11 +28,7 @@ from rord.pipelines.reconstruct.state import RunState, settings
 from rord.pipelines.retrieval import collection_vectors, is_ordered, retrieval_pairs
 from rord.pipelines.rotation.orient import default_conf as ORIENT_CONF
 from rord.pipelines.rotation.orient import orient_collection
-from rord.pipelines.stores.distributed import (
-    check_scheduler,
-    extract_distributed,
-    match_distributed,
-)
+from rord.pipelines.stores.distributed import extract_distributed, match_distributed
 from rord.pipelines.stores.extract import extract_to_store, extractor_meta
 from rord.pipelines.stores.glue import match_store
 from rord.pipelines.stores.oriented import orientation_meta, read_turns
@@ -39,6 +36,9 @@ from rord.presets import (
     extraction_conf,
     load_model,
 )
+
+# the orient stage's pairwise estimates as they come: a killed orient stage resumes from them
+ESTIMATES = "orient-estimates.jsonl"
 
 
 def say(progress: bool, text: str) -> None:
@@ -163,7 +163,8 @@ class Run:
             oc["estimate"] = dict(oc["estimate"]) | {"device": self.device}
             o = orient_collection(
                 {n: self.root / n for n in self.names if n not in self.failed},
-                pairs, oc, self.progress,
+                pairs, oc, self.progress, resume=self.out / ESTIMATES,
+                scheduler=c["scheduler"], workers=c["workers"],
             )  # fmt: skip
             o.write(orient_file)
             return {"not_oriented": o.not_oriented, "problems": o.problems}

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import math
 import os
+import sys
 import time
 from collections import Counter
 from collections.abc import Mapping, Sequence
@@ -36,7 +37,7 @@ import numpy as np
 
 from rord.conf import merge_conf
 from rord.errors import RordError
-from rord.io.images import list_images, read_image, to_rgb_uint8
+from rord.io.images import list_images
 from rord.io.orientation import write_orientation
 from rord.pipelines.pairs import exhaustive, sequential
 
@@ -47,8 +48,14 @@ from rord.pipelines.rotation.estimate import (
     better_estimate,
     wrap_deg,
 )
+from rord.pipelines.rotation.estimates import (
+    EstimateLog,
+    estimate_client,
+    estimate_pairs,
+    estimator_settings,
+    load_source,
+)
 from rord.pipelines.rotation.sync import SYNC_CONF, choose_offset, synchronise, turn_for
-from rord.progress import progress_bar
 
 default_conf: dict[str, Any] = {
     "estimate": dict(ESTIMATE_CONF),  # RotationEstimator options (model, max_edge, retry ...)
@@ -200,10 +207,6 @@ def collect_images(
     return out, problems
 
 
-def load_source(src: ImageSource) -> np.ndarray:
-    return to_rgb_uint8(src) if isinstance(src, np.ndarray) else read_image(src)
-
-
 def plan_pairs(
     names: Sequence[str], pairs: str | Sequence[tuple[str, str]] | None, conf: dict
 ) -> list[tuple[str, str]]:
@@ -227,65 +230,6 @@ def plan_pairs(
             seen.add(key)
             out.append((a, b))
     return out
-
-
-class _Features:
-    """Each image described once per pass, kept only while a planned pair still needs it."""
-
-    def __init__(self, estimator: RotationEstimator, sources: dict, pairs: list, bad: dict):
-        self.estimator, self.sources, self.bad = estimator, sources, bad
-        self.left = Counter(x for p in pairs for x in p)
-        self.feats: dict[str, dict] = {}
-        self.seconds = 0.0
-
-    def get(self, name: str) -> dict | None:
-        if name in self.bad:
-            return None
-        if name not in self.feats:
-            t0 = time.perf_counter()
-            try:
-                self.feats[name] = self.estimator.features(load_source(self.sources[name]))
-            except RordError as e:
-                msg = str(e)
-                self.bad[name] = msg if name in msg else f"{name}: {msg}"
-                return None
-            finally:
-                self.seconds += time.perf_counter() - t0
-        return self.feats[name]
-
-    def done(self, name: str) -> None:
-        self.left[name] -= 1
-        if self.left[name] <= 0:
-            self.feats.pop(name, None)
-
-
-def _estimate_all(
-    estimator: RotationEstimator,
-    pairs: list[tuple[str, str]],
-    sources: dict,
-    bad: dict,
-    desc: str,
-    progress: bool,
-) -> tuple[dict[tuple[str, str], tuple], float, float]:
-    """Estimates of ``pairs`` from features described once per image: results, seconds spent
-    describing, seconds fitting."""
-    feats = _Features(estimator, sources, pairs, bad)
-    out: dict[tuple[str, str], tuple] = {}
-    fit = 0.0
-    with progress_bar(len(pairs), desc, "pair", progress) as bar:
-        for a, b in pairs:
-            fa, fb = feats.get(a), feats.get(b)
-            if fa is not None and fb is not None:
-                t0 = time.perf_counter()
-                angle, conf, info = estimator.estimate_features(fa, fb)
-                fit += time.perf_counter() - t0
-                info = {k: info[k] for k in ("inliers", "second", "confident") if k in info}
-                info["max_edge"] = estimator.conf["max_edge"]
-                out[(a, b)] = (angle, conf, info)
-            feats.done(a)
-            feats.done(b)
-            bar.update(1)
-    return out, feats.seconds, fit
 
 
 def _accepted(res: tuple, conf: dict) -> bool:
@@ -316,6 +260,10 @@ def orient_collection(
     conf: dict | None = None,
     progress: bool = True,
     estimator: RotationEstimator | None = None,
+    resume: str | Path | None = None,
+    scheduler: str | None = None,
+    workers: int | None = None,
+    client: Any = None,
 ) -> Orientation:
     """Orient a collection (see module docstring).
 
@@ -323,6 +271,9 @@ def orient_collection(
     ``pairs``: a mode ('auto', 'exhaustive', 'sequential') or a list of (name0, name1).
     ``conf``: ``default_conf`` keys (strict). ``progress``: lines on stderr for long runs.
     ``estimator``: a built ``RotationEstimator`` to reuse (then ``conf["estimate"]`` is its own).
+    ``resume``: a log of the pairwise estimates (``rord.pipelines.rotation.estimates``), read
+    and appended to: a rerun estimates only what it lacks. ``scheduler`` / ``workers`` (or a
+    ``client``): the estimates sharded over Dask workers, the same result as one process.
     Images that cannot be read or oriented are rows with a nan angle and a ``reason``; an error
     only when no image could be read.
     """
@@ -335,27 +286,37 @@ def orient_collection(
     plan = plan_pairs(names, pairs, c)
     est = estimator if estimator is not None else RotationEstimator(c["estimate"])
     bad: dict[str, str] = {}
-    results, t_desc, t_fit = _estimate_all(
-        est, plan, sources, bad, "orient: estimating pairs", progress
-    )
-    for r in results.values():
-        r[2]["pass"] = 1
-    timings = {"describe": t_desc, "fit": t_fit}
-    retry_est = est.retry_estimator if c["retry"] != "never" else None
-    if retry_est is not None:
-        todo = (
-            _bridges(names, results, plan, c)
-            if c["retry"] == "bridges"
-            else [p for p in plan if p in results and not _accepted(results[p], c)]
-        )
-        if todo:
-            again, t_desc2, t_fit2 = _estimate_all(
-                retry_est, todo, sources, bad, "orient: second pass", progress
+    log = EstimateLog(resume, estimator_settings(est), sources) if resume is not None else None
+    if log is not None and log.done and progress:
+        print(f"orient: resuming from {resume} ({len(log.done)} estimates)", file=sys.stderr)
+    timings: dict[str, float] = {}
+    try:
+        with estimate_client(sources, scheduler, workers, client) as cl:
+            results, t_desc, t_fit = estimate_pairs(
+                est, plan, sources, bad, "orient: estimating pairs", progress, log, 1, cl
             )
-            for p, r in again.items():
-                r[2]["pass"] = 2
-                results[p] = better_estimate(results[p], r)
-            timings |= {"describe_retry": t_desc2, "fit_retry": t_fit2}
+            for r in results.values():
+                r[2]["pass"] = 1
+            timings |= {"describe": t_desc, "fit": t_fit}
+            retry_est = est.retry_estimator if c["retry"] != "never" else None
+            todo = []
+            if retry_est is not None:
+                todo = (
+                    _bridges(names, results, plan, c)
+                    if c["retry"] == "bridges"
+                    else [p for p in plan if p in results and not _accepted(results[p], c)]
+                )
+            if todo:
+                again, t_desc2, t_fit2 = estimate_pairs(
+                    retry_est, todo, sources, bad, "orient: second pass", progress, log, 2, cl
+                )
+                for p, r in again.items():
+                    r[2]["pass"] = 2
+                    results[p] = better_estimate(results[p], r)
+                timings |= {"describe_retry": t_desc2, "fit_retry": t_fit2}
+    finally:
+        if log is not None:
+            log.close()
     planned = {x for p in plan for x in p}
     for name in names:  # images no pair was planned for are still read (named when unreadable)
         if name not in bad and name not in planned:

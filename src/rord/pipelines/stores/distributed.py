@@ -16,11 +16,8 @@ from __future__ import annotations
 
 import contextlib
 import json
-import logging
-import math
-import os
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -38,6 +35,13 @@ from rord.io.h5store import (
     scan,
     store_lock,
 )
+from rord.pipelines.cluster import (
+    check_scheduler,
+    get_client,
+    run_tasks,
+    shard_size,
+    worker_threads,
+)
 from rord.pipelines.stores.extract import extract_names, extractor_meta
 from rord.pipelines.stores.glue import pair_function, store_matcher
 from rord.pipelines.stores.match import match_conf, match_names, plan_matching, resolve_rule
@@ -45,64 +49,6 @@ from rord.presets import build_from_spec
 
 _EXTRACTORS: dict[str, Any] = {}  # per worker process: models are built once, not per shard
 _METAS: dict[str, dict] = {}
-
-
-def default_workers() -> int:
-    n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    return max(1, n or 1)
-
-
-def check_scheduler(scheduler: str | None, workers: int | None) -> None:
-    """Fail on bad options before anything is started or written."""
-    if workers is not None and workers < 1:
-        raise RordError(f"--workers must be at least 1 (got {workers})")
-    schemes = ("tcp://", "tls://", "ws://", "wss://", "inproc://")
-    if scheduler not in (None, "local") and not scheduler.startswith(schemes):
-        raise RordError(
-            f"--scheduler must be 'local' or an address like tcp://host:8786: {scheduler}"
-        )
-
-
-@contextlib.contextmanager
-def get_client(scheduler: str | None = None, workers: int | None = None) -> Iterator[Any]:
-    """A client for ``scheduler`` ('tcp://host:port'), or a local cluster ('local' / None)."""
-    try:
-        from distributed import Client, LocalCluster
-    except ImportError:
-        raise RordError(
-            "--scheduler/--workers need dask: pip install 'distributed>=2024.1'"
-        ) from None
-    check_scheduler(scheduler, workers)
-    if scheduler in (None, "local"):
-        cluster = LocalCluster(
-            n_workers=workers or default_workers(),
-            threads_per_worker=1,  # one torch thread per process: no oversubscription
-            processes=True,
-            dashboard_address=None,
-            silence_logs=logging.ERROR,
-        )
-        try:
-            with Client(cluster) as client:
-                yield client
-        finally:
-            cluster.close()
-        return
-    try:
-        client = Client(scheduler, timeout="20s")
-    except (OSError, TimeoutError) as e:
-        raise RordError(f"cannot reach Dask scheduler {scheduler}: {e}") from None
-    with client:
-        yield client
-
-
-def _worker_threads() -> int:
-    try:
-        from distributed import get_worker
-
-        w = get_worker()
-        return int(getattr(getattr(w, "state", w), "nthreads", 1) or 1)
-    except (ImportError, ValueError):
-        return 1
 
 
 def _extractor(spec: dict) -> Any:
@@ -147,7 +93,7 @@ def extract_task(task: dict) -> dict:
     if earlier is not None:  # an earlier attempt finished; its worker died before it reported
         done, failed = earlier
         return {"part": task["part"], "n": len(done), "failed": failed, "seconds": 0.0}
-    torch.set_num_threads(_worker_threads())
+    torch.set_num_threads(worker_threads())
     ex = _extractor(task["spec"])
     meta = meta_task(task["spec"], task["meta"]["fp16"])
     given = {k: v for k, v in task["meta"].items() if k != "orientation"}
@@ -177,7 +123,7 @@ def match_task(task: dict) -> dict:
             "part": task["part"], "n": len(done), "loads": 0, "fixed": 0, "failed": failed,
             "seconds": 0.0,
         }  # fmt: skip
-    torch.set_num_threads(_worker_threads())
+    torch.set_num_threads(worker_threads())
     pairs = [tuple(p) for p in task["pairs"]]
     fn = pair_function(task["plan"], task["features"])
     stats = match_names(
@@ -192,34 +138,6 @@ def match_task(task: dict) -> dict:
         "failed": stats["failed"],
         "seconds": time.perf_counter() - t0,
     }
-
-
-def shard_size(n_items: int, n_workers: int, cap: int) -> int:
-    """About four shards per worker (load balance, small redo on a lost worker), at most ``cap``."""
-    return max(1, min(cap, math.ceil(n_items / (4 * max(1, n_workers)))))
-
-
-def _run(
-    client: Any,
-    fn: Callable,
-    tasks: list[dict],
-    kind: str,
-    on_done: Callable[[dict, Any], None] | None,
-) -> list[dict]:
-    from distributed import as_completed
-
-    futures = [client.submit(fn, t, key=f"rord-{kind}-{t['part']}", pure=False) for t in tasks]
-    results = []
-    try:
-        for fut in as_completed(futures):
-            res = fut.result()  # a task's exception (e.g. RordError) is raised here
-            results.append(res)
-            if on_done is not None:
-                on_done(res, client)
-    except BaseException:
-        client.cancel(futures)
-        raise
-    return results
 
 
 def extract_distributed(
@@ -275,7 +193,7 @@ def extract_distributed(
                 }
             )
         t0 = time.perf_counter()
-        results = _run(client, extract_task, tasks, "extract", on_done)
+        results = run_tasks(client, extract_task, tasks, "extract", on_done)
         seconds = time.perf_counter() - t0
         stack.close()  # a local cluster's memory back before the merge
         _check_merged(merge_parts(out, meta), results, out)
@@ -339,7 +257,7 @@ def match_distributed(
                 }
             )
         t0 = time.perf_counter()
-        results = _run(client, match_task, tasks, "match", on_done)
+        results = run_tasks(client, match_task, tasks, "match", on_done)
         seconds = time.perf_counter() - t0
         stack.close()
         _check_merged(merge_parts(out, meta), results, out)
