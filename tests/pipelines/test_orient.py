@@ -419,6 +419,7 @@ def test_cli_writes_the_file_and_the_sheet(tmp_path, capsys, coded_cli):
     assert any("bad.png" in w for w in warnings) and any("6.png" in w for w in warnings)
     pic = cv2.imread(str(sheet))
     assert pic is not None and pic.shape[0] > 100 and pic.shape[1] > 400
+    assert not (tmp_path / "o.txt.estimates.jsonl").exists()  # the resume log, gone when done
 
 
 def test_cli_bad_input_is_one_line_and_nonzero(tmp_path, capsys, coded_cli):
@@ -456,3 +457,7 @@ def test_cli_bad_input_is_one_line_and_nonzero(tmp_path, capsys, coded_cli):
     assert capsys.readouterr().err.strip() == (
         "rord: error: --window applies only with --pairs-mode sequential or auto"
     )
+    assert main(["orient", a, "--out", out, "--workers", "0"]) == 2
+    assert capsys.readouterr().err.strip() == "rord: error: --workers must be at least 1 (got 0)"
+    assert main(["orient", a, "--out", out, "--scheduler", "nowhere"]) == 2
+    assert "--scheduler must be 'local' or an address" in capsys.readouterr().err

@@ -231,6 +231,14 @@ def test_reconstruct_turned_copies_registers_and_orients(tmp_path):
     assert again["timings"]["total_this_run"] < 10.0
     with pytest.raises(RordError, match="other settings"):
         reconstruct(folder, out, conf | {"turn": "continuous"}, progress=False)
+    # the orientation lost: the orient stage again, from its log of estimates (none made again)
+    log = out / "orient-estimates.jsonl"
+    lines = log.read_text().splitlines()
+    assert len(lines) >= 1 + 6  # the header and the 6 pairs
+    (out / "orientation.txt").unlink()
+    reconstruct(folder, out, conf, progress=False)
+    assert read_orientation(out / "orientation.txt") == angles
+    assert log.read_text().splitlines() == lines
 
 
 @pytest.mark.slow
