@@ -2,7 +2,8 @@
 pairs matched, registered images and pose AUC, beside COLMAP's own pipelines in the same run.
 
 The collection (``--collection DIR``: ``images/``, ``gt.txt`` as ``benchmarks/reconstruct.py``
-reads it) is a sequence in capture order; the first N images (``--n``) are written resized to
+reads it) is a sequence in capture order, thinned to every ``--stride``-th image; the first N
+(``--n``, so the density of views is the same at every N) are written resized to
 ``--max-edge`` under names that hide the order (a hash of the name: an unordered folder, as a
 user's photos are), as shot or each turned by a seeded uniform angle on an enlarged canvas.
 Methods, each in its own process (its peak memory is its own), on the same files:
@@ -14,8 +15,9 @@ Methods, each in its own process (its peak memory is its own), on the same files
   being unordered; ``--num-matched`` ``--k``);
 * ``default-exhaustive``: the same on every pair (up to ``--exhaustive-max`` images).
 
-Per run: wall time and peak resident memory of each stage (sampled every 0.1 s), pairs matched,
-images registered (largest model and all), pose AUC@5/10/20 over all image pairs against the
+Per run: wall time and peak resident memory of each stage (sampled every 0.1 s), pairs matched
+and their recall of the truly overlapping pairs (those COLMAP's exhaustive run verifies with 30
+inliers or more as shot, where it ran), images registered (largest model and all), pose AUC@5/10/20 over all image pairs against the
 ground truth. Rows go to ``WORK/rows.jsonl`` as they finish (a rerun skips those); ``--table``
 prints the tables and the fitted exponent of time against N per stage; ``--figure PNG`` draws it.
 
@@ -78,9 +80,11 @@ def hidden_name(name: str) -> str:
     return hashlib.sha1(name.encode()).hexdigest()[:12] + ".jpg"
 
 
-def prepare(root: Path, n: int, setting: str, max_edge: int, seed: int, work: Path):
-    """(folder, ground truth under the written names, turns applied) of the first ``n`` images."""
+def prepare(root: Path, n: int, setting: str, max_edge: int, seed: int, work: Path, stride: int):
+    """(folder, ground truth under the written names, turns applied) of the first ``n`` images
+    of every ``stride``-th (a video's frames thinned to a walk's photos)."""
     images, gt = read_collection(root)
+    images = images[::stride]
     if n > len(images):
         raise SystemExit(f"{root} has {len(images)} images, fewer than {n}")
     src = {hidden_name(p.name): p for p in images[:n]}
@@ -155,12 +159,43 @@ def child_colmap(method: str, images: Path, out: Path, k: int, threads: int) -> 
         s.enter("map")
         pycolmap.incremental_mapping(db, images, sparse)
     res = s.done()
+    pairs = db_pairs(db, 0)
+    (out / "pairs.txt").write_text("".join(f"{a} {b}\n" for a, b in sorted(pairs)))
+    return res | {"sparse": str(sparse), "pairs": len(pairs)}
+
+
+def db_pairs(db: Path, min_inliers: int) -> set[tuple[str, str]]:
+    """The pairs a COLMAP database matched (sorted names), those verified with at least
+    ``min_inliers`` inliers."""
+    import pycolmap
+
     d = pycolmap.Database.open(str(db))
     try:
-        res["pairs"] = len(d.read_two_view_geometries()[0])
+        names = {im.image_id: im.name for im in d.read_all_images()}
+        ids, geoms = d.read_two_view_geometries()
     finally:
         d.close()
-    return res | {"sparse": str(sparse)}
+    out = set()
+    for pid, g in zip(ids, geoms):
+        if len(g.inlier_matches) >= min_inliers:
+            i, j = pycolmap.pair_id_to_image_pair(int(pid))
+            out.add(tuple(sorted((names[i], names[j]))))
+    return out
+
+
+def recall(work: Path, row: dict, cache: dict) -> float:
+    """The share of the truly overlapping pairs (COLMAP's exhaustive pipeline verifies them with
+    30 inliers or more, as shot) that the row's method matched; nan without that run."""
+    n = row["n"]
+    if n not in cache:
+        db = work / "runs" / f"{n}-asshot" / "colmap-exhaustive" / "database.db"
+        cache[n] = db_pairs(db, 30) if db.is_file() else None
+    truth = cache[n]
+    path = work / "runs" / f"{n}-{row['setting']}" / row["method"] / "pairs.txt"
+    if not truth or not path.is_file():
+        return math.nan
+    got = {tuple(sorted(x.split())) for x in path.read_text().splitlines() if x.strip()}
+    return len(truth & got) / len(truth)
 
 
 def build_tree(db: Path, path: Path, threads: int) -> None:
@@ -255,10 +290,11 @@ def exponent(ns: list[int], ts: list[float]) -> float:
     return float(np.polyfit(x, y, 1)[0])
 
 
-def table(rows: list[dict], figure: Path | None) -> None:
-    print("| N | setting | method | pairs | registered | largest | AUC@5 | AUC@10 | AUC@20 | "
+def table(rows: list[dict], figure: Path | None, work: Path) -> None:
+    truth: dict = {}
+    print("| N | setting | method | pairs | recall | registered | largest | AUC@5 | AUC@10 | AUC@20 | "
           "wall s | × vocabtree | peak MiB | seconds per stage |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     rows = sorted(rows, key=lambda r: (r["n"], SETTINGS.index(r["setting"]),
                                        METHODS.index(r["method"])))  # fmt: skip
     anchor = {(r["n"], r["setting"]): r for r in rows if r["method"] == "colmap-vocabtree"}
@@ -271,7 +307,8 @@ def table(rows: list[dict], figure: Path | None) -> None:
         st = ", ".join(f"{k} {v:.0f}" for k, v in r["stage_seconds"].items())
         auc = " | ".join(f"{x:.3f}" for x in r["auc"])
         peak = max(r["stage_peak_mib"].values()) if r["stage_peak_mib"] else math.nan
-        print(f"| {r['n']} | {r['setting']} | {r['method']} | {r['pairs']} | "
+        rec = recall(work, r, truth)
+        print(f"| {r['n']} | {r['setting']} | {r['method']} | {r['pairs']} | {rec:.3f} | "
               f"{r['registered']}/{r['n']} | {r['largest']} | {auc} | {r['wall']:.0f} | {ratio} | "
               f"{peak:.0f} | {st} |")  # fmt: skip
     print()
@@ -326,6 +363,7 @@ def main() -> None:
     ap.add_argument("--exhaustive-max", type=int, default=200)
     ap.add_argument("--max-edge", type=int, default=640)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--stride", type=int, default=1, help="every k-th image of the collection")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--table", action="store_true", help="print the tables of WORK/rows.jsonl")
     ap.add_argument("--figure", type=Path, default=None)
@@ -339,14 +377,14 @@ def main() -> None:
     rows_file = args.work / "rows.jsonl"
     rows = [json.loads(x) for x in rows_file.read_text().splitlines()] if rows_file.exists() else []
     if args.table:
-        return table(rows, args.figure)
+        return table(rows, args.figure, args.work)
     if args.collection is None:
         raise SystemExit("--collection DIR is needed to run (or --table to print)")
     have = {(r["n"], r["setting"], r["method"]) for r in rows}
     for n in args.n:
         for setting in args.settings:
             folder, gt, turns = prepare(args.collection, n, setting, args.max_edge, args.seed,
-                                        args.work)  # fmt: skip
+                                        args.work, args.stride)  # fmt: skip
             for m in args.methods:
                 if (n, setting, m) in have or (
                     m.endswith("exhaustive") and n > args.exhaustive_max
