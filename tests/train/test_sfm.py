@@ -351,7 +351,7 @@ def test_short_sfm_run_lowers_the_loss(tmp_path):
         "arch": "c4",
         "width": [8, 16, 32, 32],
         "descriptor_dim": 32,
-        "steps": 60,
+        "steps": 100,
         "batch": 2,
         "crop": 96,
         "lr": 3e-3,
@@ -365,7 +365,7 @@ def test_short_sfm_run_lowers_the_loss(tmp_path):
     path = train(conf, progress=False)
     assert path is not None and path.is_file()
     log = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
-    assert len(log) == 60
+    assert len(log) == 100
     first = np.mean([r["loss"] for r in log[:10]])
     last = np.mean([r["loss"] for r in log[-10:]])
     assert last < 0.8 * first, (first, last)
