@@ -40,6 +40,14 @@ def true_pairs(images: Path, work: Path, min_inliers: int) -> set[frozenset]:
             pycolmap.extract_features(tmp, images, camera_mode=pycolmap.CameraMode.AUTO)
             pycolmap.match_exhaustive(tmp)
         tmp.rename(db)
+    return verified_pairs(db, min_inliers)
+
+
+def verified_pairs(db: Path, min_inliers: int) -> set[frozenset]:
+    """The pairs of a COLMAP database verified with at least ``min_inliers`` inliers (0: every
+    pair it matched)."""
+    import pycolmap
+
     d = pycolmap.Database.open(str(db))
     try:
         names = {im.image_id: im.name for im in d.read_all_images()}

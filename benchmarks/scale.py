@@ -18,7 +18,8 @@ Methods, each in its own process (its peak memory is its own), on the same files
 Per run: wall time and peak resident memory of each stage (sampled every 0.1 s), pairs matched
 and their recall of the truly overlapping pairs (those COLMAP's exhaustive run verifies with 30
 inliers or more as shot, where it ran), images registered (largest model and all), pose AUC@5/10/20 over all image pairs against the
-ground truth. Rows go to ``WORK/rows.jsonl`` as they finish (a rerun skips those); ``--table``
+ground truth; "× vocabtree" is a row's wall time over COLMAP's vocabulary-tree run without
+building its tree (COLMAP's users take one trained elsewhere). Rows go to ``WORK/rows.jsonl`` as they finish (a rerun skips those); ``--table``
 prints the tables and the fitted exponent of time against N per stage; ``--figure PNG`` draws it.
 
     python benchmarks/scale.py --collection /work/collections/scale-tum-fr1-room --work /tmp/scale \\
@@ -46,6 +47,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import localize as lb  # noqa: E402  (writing resized and turned copies)
 import reconstruct as rb  # noqa: E402  (ground truth)
+import retrieval as rt  # noqa: E402  (the pairs a COLMAP database verified)
 
 from rord.eval.collections import collection_auc, read_models  # noqa: E402
 
@@ -159,28 +161,9 @@ def child_colmap(method: str, images: Path, out: Path, k: int, threads: int) -> 
         s.enter("map")
         pycolmap.incremental_mapping(db, images, sparse)
     res = s.done()
-    pairs = db_pairs(db, 0)
-    (out / "pairs.txt").write_text("".join(f"{a} {b}\n" for a, b in sorted(pairs)))
+    pairs = sorted(tuple(sorted(p)) for p in rt.verified_pairs(db, 0))
+    (out / "pairs.txt").write_text("".join(f"{a} {b}\n" for a, b in pairs))
     return res | {"sparse": str(sparse), "pairs": len(pairs)}
-
-
-def db_pairs(db: Path, min_inliers: int) -> set[tuple[str, str]]:
-    """The pairs a COLMAP database matched (sorted names), those verified with at least
-    ``min_inliers`` inliers."""
-    import pycolmap
-
-    d = pycolmap.Database.open(str(db))
-    try:
-        names = {im.image_id: im.name for im in d.read_all_images()}
-        ids, geoms = d.read_two_view_geometries()
-    finally:
-        d.close()
-    out = set()
-    for pid, g in zip(ids, geoms):
-        if len(g.inlier_matches) >= min_inliers:
-            i, j = pycolmap.pair_id_to_image_pair(int(pid))
-            out.add(tuple(sorted((names[i], names[j]))))
-    return out
 
 
 def recall(work: Path, row: dict, cache: dict) -> float:
@@ -189,35 +172,33 @@ def recall(work: Path, row: dict, cache: dict) -> float:
     n = row["n"]
     if n not in cache:
         db = work / "runs" / f"{n}-asshot" / "colmap-exhaustive" / "database.db"
-        cache[n] = db_pairs(db, 30) if db.is_file() else None
+        cache[n] = rt.verified_pairs(db, 30) if db.is_file() else None
     truth = cache[n]
     path = work / "runs" / f"{n}-{row['setting']}" / row["method"] / "pairs.txt"
     if not truth or not path.is_file():
         return math.nan
-    got = {tuple(sorted(x.split())) for x in path.read_text().splitlines() if x.strip()}
+    got = {frozenset(x.split()) for x in path.read_text().splitlines() if x.strip()}
     return len(truth & got) / len(truth)
 
 
 def build_tree(db: Path, path: Path, threads: int) -> None:
     """COLMAP's vocabulary tree trained on this collection's own SIFT descriptors (a sample of
-    at most 500,000), the words sized to it; no download."""
+    at most 200,000, about 100 per word, one round of 10 k-means iterations: COLMAP's defaults
+    take minutes on 75,000 descriptors here), written to ``path``; no download."""
     import pycolmap
 
     d = pycolmap.Database.open(str(db))
     try:
-        images = d.read_all_images()
-        descs = [d.read_descriptors(im.image_id) for im in images]
+        descs = [d.read_descriptors(im.image_id) for im in d.read_all_images()]
     finally:
         d.close()
-    data = [np.asarray(x.data if hasattr(x, "data") else x, np.float32) for x in descs]
-    allx = np.concatenate(data)
-    rng = np.random.default_rng(0)
-    if len(allx) > 500_000:
-        allx = allx[rng.choice(len(allx), 500_000, replace=False)]
+    allx = np.concatenate([np.asarray(getattr(x, "data", x), np.float32) for x in descs])
+    if len(allx) > 200_000:
+        allx = allx[np.random.default_rng(0).choice(len(allx), 200_000, replace=False)]
     index = pycolmap.VisualIndex.create(128, 64)
     bo = pycolmap.VisualIndex.BuildOptions()
-    bo.num_visual_words = int(min(65536, max(256, len(allx) // 50)))
-    bo.num_threads = threads
+    bo.num_visual_words = int(min(8192, max(256, len(allx) // 100)))
+    bo.num_iterations, bo.num_rounds, bo.num_threads = 10, 1, threads
     index.build(bo, pycolmap.FeatureDescriptorsFloat(pycolmap.FeatureExtractorType.SIFT, allx))
     index.write(str(path))
 
@@ -303,7 +284,9 @@ def table(rows: list[dict], figure: Path | None, work: Path) -> None:
             print(f"| {r['n']} | {r['setting']} | {r['method']} | failed: {r['error']} |")
             continue
         a = anchor.get((r["n"], r["setting"]))
-        ratio = f"{r['wall'] / a['wall']:.2f}" if a and "wall" in a else "-"
+        # COLMAP's users take a tree trained elsewhere: its wall time without building one
+        base = a["wall"] - a["stage_seconds"].get("index", 0.0) if a and "wall" in a else None
+        ratio = f"{r['wall'] / base:.2f}" if base else "-"
         st = ", ".join(f"{k} {v:.0f}" for k, v in r["stage_seconds"].items())
         auc = " | ".join(f"{x:.3f}" for x in r["auc"])
         peak = max(r["stage_peak_mib"].values()) if r["stage_peak_mib"] else math.nan
