@@ -348,6 +348,38 @@ def test_a_rerun_takes_the_logged_estimates_and_estimates_only_the_rest(tmp_path
         run()
 
 
+def test_pairs_given_by_a_model_are_not_estimated_and_set_the_frame():
+    """Cameras of a model give the pairs among its images (no estimate); the estimator runs only
+    on the pairs of the images the model lacks, and every image lands in the one frame."""
+    from rord.eval.collections import turn_rotation
+    from rord.pipelines.rotation.orient import camera_pair_angles
+
+    rng = np.random.default_rng(3)
+    turns = {f"{k}": float(t) for k, t in enumerate([0, 90, 200, 30, 0, 270])}
+    base, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    base *= np.sign(np.linalg.det(base))
+    # image k, turned counter-clockwise by turns[k], is the camera base turned about its axis
+    rotations = {k: turn_rotation(t) @ base for k, t in turns.items() if k in "0123"}
+    model = camera_pair_angles(rotations, exhaustive(list("0123")))
+    assert model[("0", "2")] == pytest.approx(200.0 - 360.0) and len(model) == 6
+    # a camera that orbits upright (about its own y axis) has no twist: angle 0
+    orbit = np.array([[0.0, 0, 1], [0, 1, 0], [-1, 0, 0]])
+    assert camera_pair_angles({"a": base, "b": orbit @ base}, [("a", "b")])[("a", "b")] == (
+        pytest.approx(0.0, abs=1e-9)
+    )
+    images = {k: coded(1, t) for k, t in turns.items()}
+    est = CodedEstimator()
+    plan = [("4", "0"), ("4", "1"), ("5", "2"), ("5", "3")]
+    o = orient_collection(images, plan, progress=False, estimator=est, given=model)
+    assert est.described == 6  # the images of the 4 pairs, once each; none between 0-3
+    assert sorted((p["name0"], p["name1"]) for p in o.pairs if p["pass"] == 0) == sorted(model)
+    assert o.not_oriented == [] and o.components == 1
+    assert after_offset([o[k].angle for k in turns], [-t for t in turns.values()]).max() < 1e-6
+    # every pair given: nothing estimated, no estimator needed
+    o = orient_collection({k: images[k] for k in "0123"}, [], progress=False, given=model)
+    assert o.not_oriented == [] and o.timings["describe"] == 0.0
+
+
 # -- the real estimator -------------------------------------------------------------------------------
 GRAFFITI_TURNS = [0.0, 270.0, 117.3, 90.0, 231.8]  # frames 1–4 (quarter and arbitrary), TUM frame
 

@@ -203,8 +203,8 @@ def test_lightglue_on_an_oriented_store(tmp_path, matcher, model):
 @needs_pycolmap
 def test_reconstruct_turned_copies_registers_and_orients(tmp_path):
     """COLMAP's SIFT and rord's own features on every pair (learned_pairs='all'): the
-    collection is oriented (quarter turns and 37°), both matchers' matches are mapped together,
-    a rerun skips every stage, other settings refuse."""
+    collection is oriented (quarter turns and 37°) by SIFT's cameras, both matchers' matches are
+    mapped together, a rerun skips every stage, other settings refuse."""
     from rord.pipelines.reconstruct import reconstruct
 
     folder = turned_copies(tmp_path / "img")
@@ -231,14 +231,12 @@ def test_reconstruct_turned_copies_registers_and_orients(tmp_path):
     assert again["timings"]["total_this_run"] < 10.0
     with pytest.raises(RordError, match="other settings"):
         reconstruct(folder, out, conf | {"turn": "continuous"}, progress=False)
-    # the orientation lost: the orient stage again, from its log of estimates (none made again)
-    log = out / "orient-estimates.jsonl"
-    lines = log.read_text().splitlines()
-    assert len(lines) >= 1 + 6  # the header and the 6 pairs
+    # SIFT registered all four: their cameras gave every pair's angle, nothing was estimated;
+    # the orientation lost, the orient stage gives it again
+    assert not (out / "orient-estimates.jsonl").exists()
     (out / "orientation.txt").unlink()
     reconstruct(folder, out, conf, progress=False)
     assert read_orientation(out / "orientation.txt") == angles
-    assert log.read_text().splitlines() == lines
 
 
 @pytest.mark.slow

@@ -242,6 +242,18 @@ def given_intrinsics(database: str | Path) -> bool:
     return bool(cams) and all(c.has_prior_focal_length for c in cams)
 
 
+def model_rotations(path: str | Path) -> dict[str, np.ndarray]:
+    """name → world-to-camera rotation (3×3) of every image a model folder registers."""
+    pycolmap = _pycolmap()
+    rec = pycolmap.Reconstruction(str(path))
+    out = {}
+    for iid in rec.reg_image_ids():
+        im = rec.images[iid]
+        T = im.cam_from_world() if callable(im.cam_from_world) else im.cam_from_world
+        out[im.name] = np.asarray(T.rotation.matrix(), np.float64)
+    return out
+
+
 def reconstruct(
     database: str | Path,
     image_dir: str | Path,

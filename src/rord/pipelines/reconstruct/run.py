@@ -8,7 +8,8 @@ Two kinds of pipeline (``conf["matcher"]``):
   invariant, so this needs no orientation, and it is the floor: the result is never below
   COLMAP's own on the same images. Only where SIFT leaves images out of its largest model (or on
   every pair, with ``learned_pairs='all'``) do the learned stages run, on the pairs that touch
-  those images: ``orient`` the collection, ``extract`` the learned features upright,
+  those images: ``orient`` the collection (the estimator on those pairs only; SIFT's cameras
+  give the relative angles of the images it registered), ``extract`` the learned features upright,
   ``match`` → ``matches.h5``, ``verify`` → ``database.db`` (SIFT's database with the learned
   keypoints appended and, per matched pair, the union of both matchers' matches, verified again
   by COLMAP), ``map`` → ``sparse_union``. The model that registers more images becomes
@@ -34,6 +35,7 @@ from rord.pipelines import colmap
 from rord.pipelines.colmap import sift as colmap_sift
 from rord.pipelines.reconstruct.options import LEARNED_PAIRS, default_conf
 from rord.pipelines.reconstruct.stages import Run, place, say
+from rord.pipelines.rotation.orient import camera_pair_angles
 from rord.pipelines.stores.oriented import MODES
 
 
@@ -168,7 +170,7 @@ def _sift_first(run: Run) -> tuple[list[dict], str]:
     chosen, models = "sift", sift_models
     if todo:
         say(run.progress, f"the learned matcher on {len(todo)} of {len(pairs)} pairs")
-        run.orient(pairs)
+        run.orient(todo, model_pair_angles(sift_models, pairs))
         used = {n for p in todo for n in p}
         features = run.extract([n for n in good if n in used])
         matches = run.match(features, todo)
@@ -187,6 +189,18 @@ def _sift_first(run: Run) -> tuple[list[dict], str]:
     run.timings["learned_pairs"] = len(todo)
     place(out / ("sparse_union" if chosen == "union" else "sparse_sift"), out / "sparse", models)
     return models, chosen
+
+
+def model_pair_angles(models: list[dict], pairs: list[tuple[str, str]]) -> dict:
+    """The relative angle of every planned pair of images in one of SIFT's models, from its
+    cameras: the orient stage estimates only the pairs of the learned matcher, and SIFT's
+    models put every image they registered in one frame at no cost."""
+    out: dict[tuple[str, str], float] = {}
+    for m in models:
+        inside = set(m["registered"])
+        mine = [(a, b) for a, b in pairs if a in inside and b in inside]
+        out |= camera_pair_angles(colmap.model_rotations(m["path"]), mine)
+    return out
 
 
 def _registered(models: list[dict] | None) -> int | None:

@@ -148,8 +148,11 @@ class Run:
             )
         return pairs, info
 
-    def orient(self, pairs: list[tuple[str, str]]) -> None:
-        """The ``orient`` stage (unless given a file or turned off): the turns of ``self.turns``."""
+    def orient(
+        self, pairs: list[tuple[str, str]], given: dict[tuple[str, str], float] | None = None
+    ) -> None:
+        """The ``orient`` stage (unless given a file or turned off): the turns of ``self.turns``;
+        ``given``: pairs whose relative angle a model's cameras tell (not estimated)."""
         c = self.c
         if self.given is not None:
             self.turns = self.given
@@ -164,7 +167,7 @@ class Run:
             o = orient_collection(
                 {n: self.root / n for n in self.names if n not in self.failed},
                 pairs, oc, self.progress, resume=self.out / ESTIMATES,
-                scheduler=c["scheduler"], workers=c["workers"],
+                scheduler=c["scheduler"], workers=c["workers"], given=given,
             )  # fmt: skip
             o.write(orient_file)
             return {"not_oriented": o.not_oriented, "problems": o.problems}

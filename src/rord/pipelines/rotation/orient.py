@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from rord.conf import merge_conf
 from rord.errors import RordError
@@ -234,17 +235,36 @@ def plan_pairs(
 
 def _accepted(res: tuple, conf: dict) -> bool:
     angle, c, info = res
+    if info.get("given"):
+        return True
     return c >= conf["min_confidence"] and info["inliers"] >= conf["min_inliers"]
 
 
+def camera_pair_angles(
+    rotations: Mapping[str, np.ndarray], pairs: Sequence[tuple[str, str]]
+) -> dict[tuple[str, str], float]:
+    """The relative in-plane angle of each pair of cameras with known rotations (world → camera
+    3×3, e.g. a COLMAP model's), as the estimator defines it (image b shows image a's content
+    turned counter-clockwise by the angle): minus the twist about the optical axis of R_b R_aᵀ
+    (its swing-twist decomposition: a camera that orbits an object upright has no twist, one that
+    rolls has its roll). Pairs with a camera not in ``rotations`` are left out."""
+    out = {}
+    for a, b in pairs:
+        if a in rotations and b in rotations:
+            R = np.asarray(rotations[b], np.float64) @ np.asarray(rotations[a], np.float64).T
+            x, y, z, w = Rotation.from_matrix(R).as_quat()  # the twist about z: 2·atan2(z, w)
+            out[(a, b)] = float(wrap_deg(-math.degrees(2.0 * math.atan2(z, w))))
+    return out
+
+
 def _bridges(
-    names: list[str], results: dict, plan: list[tuple[str, str]], c: dict
+    names: list[str], results: dict, plan: list[tuple[str, str]], known: list, c: dict
 ) -> list[tuple[str, str]]:
     """The pairs worth a second pass: those of each image the first pass left unoriented, its
     ``retry_partners`` best by first-pass confidence (bounded: each of those images is described
     again at the higher resolution). Groups left apart stay apart: the pairs between a front and
     a rear camera's images are not worth it."""
-    o = _solve(names, plan, results, {}, c)
+    o = _solve(names, plan + known, results, {}, c)
     lost = set(o.not_oriented)
     todo: set[tuple[str, str]] = set()
     for name in lost:
@@ -264,6 +284,7 @@ def orient_collection(
     scheduler: str | None = None,
     workers: int | None = None,
     client: Any = None,
+    given: Mapping[tuple[str, str], float] | None = None,
 ) -> Orientation:
     """Orient a collection (see module docstring).
 
@@ -274,6 +295,8 @@ def orient_collection(
     ``resume``: a log of the pairwise estimates (``rord.pipelines.rotation.estimates``), read
     and appended to: a rerun estimates only what it lacks. ``scheduler`` / ``workers`` (or a
     ``client``): the estimates sharded over Dask workers, the same result as one process.
+    ``given``: pairs whose relative angle is known already (``camera_pair_angles`` of a model's
+    cameras): they join the synchronisation as certain and are not estimated.
     Images that cannot be read or oriented are rows with a nan angle and a ``reason``; an error
     only when no image could be read.
     """
@@ -283,10 +306,15 @@ def orient_collection(
         raise RordError(f"unknown retry mode '{c['retry']}' (known: {', '.join(RETRY_MODES)})")
     sources, problems = collect_images(images)
     names = list(sources)
-    plan = plan_pairs(names, pairs, c)
-    est = estimator if estimator is not None else RotationEstimator(c["estimate"])
+    known = {p: float(a) for p, a in plan_given(names, given).items()}
+    plan = [p for p in plan_pairs(names, pairs, c) if p not in known and p[::-1] not in known]
+    est = estimator
+    if est is None and plan:  # nothing to estimate (every pair given): no network to load
+        est = RotationEstimator(c["estimate"])
     bad: dict[str, str] = {}
-    log = EstimateLog(resume, estimator_settings(est), sources) if resume is not None else None
+    log = None
+    if resume is not None and est is not None:
+        log = EstimateLog(resume, estimator_settings(est), sources)
     if log is not None and log.done and progress:
         print(f"orient: resuming from {resume} ({len(log.done)} estimates)", file=sys.stderr)
     timings: dict[str, float] = {}
@@ -297,12 +325,15 @@ def orient_collection(
             )
             for r in results.values():
                 r[2]["pass"] = 1
+            for p, a in known.items():
+                results[p] = (a, 1.0, {"inliers": 0, "second": 0, "confident": True,
+                                       "given": True, "pass": 0})  # fmt: skip
             timings |= {"describe": t_desc, "fit": t_fit}
-            retry_est = est.retry_estimator if c["retry"] != "never" else None
+            retry_est = est.retry_estimator if c["retry"] != "never" and est else None
             todo = []
             if retry_est is not None:
                 todo = (
-                    _bridges(names, results, plan, c)
+                    _bridges(names, results, plan, list(known), c)
                     if c["retry"] == "bridges"
                     else [p for p in plan if p in results and not _accepted(results[p], c)]
                 )
@@ -325,12 +356,21 @@ def orient_collection(
             except RordError as e:
                 bad[name] = str(e)
     t0 = time.perf_counter()
-    out = _solve(names, plan, results, bad, c)
+    out = _solve(names, plan + list(known), results, bad, c)
     timings["solve"] = time.perf_counter() - t0
     timings["total"] = time.perf_counter() - t_start
     out.problems = problems + out.problems
     out.timings, out.conf, out.sources = timings, c, sources
     return out
+
+
+def plan_given(
+    names: Sequence[str], given: Mapping[tuple[str, str], float] | None
+) -> dict[tuple[str, str], float]:
+    """``given`` checked against the collection (each unordered pair once)."""
+    if not given:
+        return {}
+    return {p: given[p] for p in plan_pairs(names, list(given), {})}
 
 
 def _solve(
