@@ -9,6 +9,13 @@ truth is the turn alone up to their small rolls. A scene "A+B" mixes two scenes 
 
     python benchmarks/orient.py --scenes fountain-P11 Herz-Jesus-P8 fountain-P11+Herz-Jesus-P8 \
         --settings uniform quarter
+
+``--model-angles``: instead, the relative angle a model's cameras give a pair
+(``camera_pair_angles`` of the LIDAR cameras, plus the turns applied: what ``rord reconstruct``
+takes from SIFT's model) against the estimator's on the turned images (640 px), for each image
+with its next two, confident estimates only (vote margin ≥ 0.3).
+
+    python benchmarks/orient.py --model-angles --scenes fountain-P11 castle-P19 --settings uniform
 """
 
 from __future__ import annotations
@@ -100,6 +107,40 @@ def run(scene: str, setting: str, seed: int, conf: dict) -> dict:
     }
 
 
+def model_angles(scene: str, setting: str, seed: int) -> str:
+    import sys
+
+    import cv2
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import reconstruct as rb  # the LIDAR cameras
+
+    from rord.pipelines.rotation.estimate import RotationEstimator
+    from rord.pipelines.rotation.orient import camera_pair_angles
+
+    gt = rb.read_gt(scene)
+    paths = sorted((shared_data() / "strecha_mvs" / "images" / scene).glob("*.jpg"))
+    angles = dict(zip((p.name for p in paths), turns(setting, len(paths), seed)))
+    est, feats = RotationEstimator({"max_edge": 480}), {}
+    for p in paths:
+        img = read_image(p)
+        f = 640 / max(img.shape[:2])
+        img = cv2.resize(img, None, fx=f, fy=f, interpolation=cv2.INTER_AREA)
+        feats[p.name] = est.features(turn_image(img, float(angles[p.name]))[0])
+    names = list(feats)
+    pairs = [(a, b) for i, a in enumerate(names) for b in names[i + 1 : i + 3]]
+    cams = camera_pair_angles({n: gt[n][0] for n in names}, pairs)
+    err = []
+    for a, b in pairs:
+        angle, conf, _ = est.estimate_features(feats[a], feats[b])
+        if conf >= 0.3:
+            err.append(abs(wrap_deg(angle - (cams[(a, b)] + angles[b] - angles[a]))))
+    twist = np.abs(list(cams.values()))
+    return (f"{scene:<14} {setting:<8} pairs {len(pairs):>3}, confident {len(err):>3}: model "
+            f"against estimator median {np.median(err):.2f}°, max {np.max(err):.2f}° (the "
+            f"cameras' own twist up to {twist.max():.1f}°)")  # fmt: skip
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenes", nargs="+", default=["fountain-P11", "Herz-Jesus-P8"])
@@ -109,7 +150,13 @@ def main() -> None:
     ap.add_argument("--window", type=int, default=5)
     ap.add_argument("--retry", default="bridges", help="bridges | all | never")
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--model-angles", action="store_true", help="see the module docstring")
     args = ap.parse_args()
+    if args.model_angles:
+        for scene in args.scenes:
+            for setting in args.settings:
+                print(model_angles(scene, setting, args.seed), flush=True)
+        return
     conf = {
         "pairs": args.pairs,
         "window": args.window,
