@@ -166,9 +166,12 @@ def child_colmap(method: str, images: Path, out: Path, k: int, threads: int) -> 
     return res | {"sparse": str(sparse), "pairs": len(pairs)}
 
 
-def recall(work: Path, row: dict, cache: dict) -> float:
-    """The share of the truly overlapping pairs (COLMAP's exhaustive pipeline verifies them with
-    30 inliers or more, as shot) that the row's method matched; nan without that run."""
+def recall(work: Path, row: dict, cache: dict, k: int) -> tuple[float, float]:
+    """(the share of the truly overlapping pairs that the row's method matched, the mean over
+    images of its true partners among its matched ones out of min(k, its true partners)); the
+    truth: the pairs COLMAP's exhaustive pipeline verifies with 30 inliers or more as shot (nan
+    without that run). In a dense walk an image overlaps more than k others, so the first is
+    bounded by k·N / true pairs; the second is what k neighbours can reach."""
     n = row["n"]
     if n not in cache:
         db = work / "runs" / f"{n}-asshot" / "colmap-exhaustive" / "database.db"
@@ -176,9 +179,14 @@ def recall(work: Path, row: dict, cache: dict) -> float:
     truth = cache[n]
     path = work / "runs" / f"{n}-{row['setting']}" / row["method"] / "pairs.txt"
     if not truth or not path.is_file():
-        return math.nan
+        return math.nan, math.nan
     got = {frozenset(x.split()) for x in path.read_text().splitlines() if x.strip()}
-    return len(truth & got) / len(truth)
+    partners: dict[str, set] = {}
+    for p in truth:
+        for x in p:
+            partners.setdefault(x, set()).add(p)
+    per = [len(ps & got) / min(k, len(ps)) for ps in partners.values()]
+    return len(truth & got) / len(truth), float(np.mean(np.minimum(per, 1.0)))
 
 
 def build_tree(db: Path, path: Path, threads: int) -> None:
@@ -271,11 +279,11 @@ def exponent(ns: list[int], ts: list[float]) -> float:
     return float(np.polyfit(x, y, 1)[0])
 
 
-def table(rows: list[dict], figure: Path | None, work: Path) -> None:
+def table(rows: list[dict], figure: Path | None, work: Path, k: int) -> None:
     truth: dict = {}
-    print("| N | setting | method | pairs | recall | registered | largest | AUC@5 | AUC@10 | AUC@20 | "
+    print(f"| N | setting | method | pairs | recall | per image@{k} | registered | largest | AUC@5 | AUC@10 | AUC@20 | "
           "wall s | × vocabtree | peak MiB | seconds per stage |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     rows = sorted(rows, key=lambda r: (r["n"], SETTINGS.index(r["setting"]),
                                        METHODS.index(r["method"])))  # fmt: skip
     anchor = {(r["n"], r["setting"]): r for r in rows if r["method"] == "colmap-vocabtree"}
@@ -290,8 +298,9 @@ def table(rows: list[dict], figure: Path | None, work: Path) -> None:
         st = ", ".join(f"{k} {v:.0f}" for k, v in r["stage_seconds"].items())
         auc = " | ".join(f"{x:.3f}" for x in r["auc"])
         peak = max(r["stage_peak_mib"].values()) if r["stage_peak_mib"] else math.nan
-        rec = recall(work, r, truth)
+        rec, per = recall(work, r, truth, k)
         print(f"| {r['n']} | {r['setting']} | {r['method']} | {r['pairs']} | {rec:.3f} | "
+              f"{per:.3f} | "
               f"{r['registered']}/{r['n']} | {r['largest']} | {auc} | {r['wall']:.0f} | {ratio} | "
               f"{peak:.0f} | {st} |")  # fmt: skip
     print()
@@ -360,7 +369,7 @@ def main() -> None:
     rows_file = args.work / "rows.jsonl"
     rows = [json.loads(x) for x in rows_file.read_text().splitlines()] if rows_file.exists() else []
     if args.table:
-        return table(rows, args.figure, args.work)
+        return table(rows, args.figure, args.work, args.k)
     if args.collection is None:
         raise SystemExit("--collection DIR is needed to run (or --table to print)")
     have = {(r["n"], r["setting"], r["method"]) for r in rows}
