@@ -70,6 +70,31 @@ def test_default_registers_real_frames_with_small_pose_error(tmp_path):
     assert rot.max() < 1.5, rot
 
 
+@needs_pycolmap
+def test_retrieval_pairs_come_from_the_sift_that_is_matched(tmp_path):
+    """Retrieval pairs in the SIFT pipeline: COLMAP extracts once, retrieval's VLAD is built on
+    those descriptors and the sift stage matches the same database (taken over, not extracted
+    again); each frame's pairs hold a neighbour in the sequence; the poses as exhaustive."""
+    from rord.pipelines.colmap.sift import database_descriptors
+    from rord.pipelines.reconstruct import reconstruct
+    from rord.pipelines.reconstruct.stages import SIFT_EXTRACTED
+
+    out = tmp_path / "out"
+    reconstruct(TUM, out, {"pairs": "retrieval", "num_matched": 2}, progress=False)
+    s = json.loads((out / "summary.json").read_text())
+    assert s["registered"] == 6 and len(s["models"]) == 1, s
+    assert not (out / SIFT_EXTRACTED).exists()  # taken over by the sift stage
+    assert len(database_descriptors(out / "sift.db", count_only=True)) == 6
+    pairs = [ln.split() for ln in (out / "pairs.txt").read_text().splitlines()]
+    names = sorted(p.name for p in TUM.glob("*.jpg"))
+    assert 6 <= len(pairs) < 15  # each frame's two nearest, fewer than every pair
+    for k, n in enumerate(names):  # a frame's pairs hold a neighbour in the sequence
+        near = {names[j] for j in (k - 1, k + 1) if 0 <= j < len(names)}
+        assert any(n in p and (set(p) - {n}) & near for p in pairs), n
+    err, rot = pose_errors(out, tum_gt())
+    assert np.median(err) < 5.0 and err.max() < 10.0 and rot.max() < 1.5, (err, rot)
+
+
 @pytest.mark.slow
 @needs_pycolmap
 @pytest.mark.skipif(

@@ -87,11 +87,22 @@ def collection_vectors(
             continue
         grey = cv2.cvtColor(to_rgb_uint8(rgb), cv2.COLOR_RGB2GRAY)
         descs[n] = sift_features(grey, max_edge, RETRIEVAL_KEYPOINTS)[1]
-    ok = [n for n in images if n in descs]
+    ok, vectors = descriptor_vectors({n: descs[n] for n in images if n in descs}, words)
+    return ok, vectors, failed
+
+
+def descriptor_vectors(
+    descriptors: Mapping[str, np.ndarray], words: int = 64
+) -> tuple[list[str], np.ndarray]:
+    """(names, VLAD vectors (N, words·D)) of images' local descriptors (name → (Ni, D), rows
+    of unit norm; e.g. those COLMAP's extraction stored, ``colmap.sift.database_descriptors``),
+    over a codebook trained on them."""
+    ok = list(descriptors)
+    dim = next((d.shape[1] for d in descriptors.values() if d.ndim == 2), 128)
     if len(ok) < 2:
-        return ok, np.zeros((len(ok), words * 128), np.float32), failed
-    centres = train_codebook([descs[n] for n in ok], words)
-    return ok, np.stack([vlad(descs[n], centres) for n in ok]), failed
+        return ok, np.zeros((len(ok), words * dim), np.float32)
+    centres = train_codebook([descriptors[n] for n in ok], words)
+    return ok, np.stack([vlad(descriptors[n], centres) for n in ok])
 
 
 def retrieval_pairs(names: list[str], vectors: np.ndarray, num_matched: int) -> list[Pair]:

@@ -5,6 +5,7 @@ both matchers' matches, verified again by COLMAP)."""
 from __future__ import annotations
 
 import functools
+import os
 import shutil
 from pathlib import Path
 from typing import Any
@@ -50,10 +51,9 @@ def _write_pair_list(path: Path, pairs: list[tuple[str, str]]) -> None:
     path.write_text("".join(f"{a} {b}\n" for a, b in pairs))
 
 
-def sift_database(
+def sift_extract(
     root: str | Path,
     names: list[str],
-    pairs: list[tuple[str, str]],
     database: str | Path,
     camera: tuple[str, list[float]] | None = None,
     single_camera: Any = "auto",
@@ -61,11 +61,9 @@ def sift_database(
     max_keypoints: int | None = None,
     device: str = "cpu",
 ) -> dict:
-    """COLMAP's own SIFT pipeline up to a verified ``database`` (replaced atomically):
-    extraction (RootSIFT, rotation invariant; cameras shared as ``camera_groups`` says, or the
-    given ``camera`` for all), matching of ``pairs`` (ratio test and cross check) and two-view
-    verification. This is the floor of ``rord reconstruct``: the result of
-    COLMAP itself on the same images. Returns counts and the names COLMAP could not read."""
+    """COLMAP's own SIFT extraction (RootSIFT, rotation invariant) into a new ``database``
+    (replaced atomically), cameras shared as ``camera_groups`` says or the given ``camera`` for
+    all. Returns the images and the names COLMAP could not read."""
     pycolmap = _pycolmap()
     database = Path(database)
     reader = pycolmap.ImageReaderOptions()
@@ -83,18 +81,63 @@ def sift_database(
     if max_keypoints:
         ex.sift.max_num_features = int(max_keypoints)
     dev = pycolmap.Device.cuda if device == "cuda" else pycolmap.Device.cpu
-    with database_in_place(database, "COLMAP's SIFT pipeline failed") as (tmp, pairs_txt):
+    with database_in_place(database, "COLMAP's SIFT extraction failed") as (tmp, _):
         for group in groups:  # one call per camera group: SINGLE gives each call its camera
             with quiet(pycolmap, 2):  # COLMAP warns about its threads' memory on every call
                 pycolmap.extract_features(
                     tmp, root, image_names=group, camera_mode=mode, reader_options=reader,
                     extraction_options=ex, device=dev,
                 )  # fmt: skip
-        db = pycolmap.Database.open(str(tmp))
-        try:
-            have = {im.name for im in db.read_all_images()}
-        finally:
-            db.close()
+        have = set(database_descriptors(tmp, count_only=True))
+    return {"images": len(have), "unread": [n for n in names if n not in have]}
+
+
+def database_descriptors(database: str | Path, count_only: bool = False) -> dict[str, Any]:
+    """name → the SIFT descriptors of a COLMAP database (N, 128) float32 rows of unit norm, in
+    the images' order (``count_only``: name → their number, nothing read)."""
+    pycolmap = _pycolmap()
+    db = pycolmap.Database.open(str(database))
+    try:
+        out: dict[str, Any] = {}
+        for im in db.read_all_images():
+            if count_only:
+                out[im.name] = db.num_descriptors_for_image(im.image_id)
+                continue
+            d = db.read_descriptors(im.image_id)
+            d = np.asarray(getattr(d, "data", d), np.float32).reshape(-1, 128)
+            out[im.name] = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+    finally:
+        db.close()
+    return out
+
+
+def sift_database(
+    root: str | Path,
+    names: list[str],
+    pairs: list[tuple[str, str]],
+    database: str | Path,
+    camera: tuple[str, list[float]] | None = None,
+    single_camera: Any = "auto",
+    max_edge: int | None = None,
+    max_keypoints: int | None = None,
+    device: str = "cpu",
+    extracted: str | Path | None = None,
+) -> dict:
+    """COLMAP's own SIFT pipeline up to a verified ``database`` (replaced atomically):
+    extraction (``sift_extract``), matching of ``pairs`` (ratio test and cross check) and
+    two-view verification. This is the floor of ``rord reconstruct``: the result of COLMAP
+    itself on the same images. ``extracted``: a database of ``sift_extract`` with the same
+    settings, taken over (moved, not copied) instead of extracting again. Returns counts and
+    the names COLMAP could not read."""
+    pycolmap = _pycolmap()
+    database = Path(database)
+    dev = pycolmap.Device.cuda if device == "cuda" else pycolmap.Device.cpu
+    with database_in_place(database, "COLMAP's SIFT pipeline failed") as (tmp, pairs_txt):
+        if extracted is not None and Path(extracted).is_file():
+            os.replace(extracted, tmp)
+        else:
+            sift_extract(root, names, tmp, camera, single_camera, max_edge, max_keypoints, device)
+        have = set(database_descriptors(tmp, count_only=True))
         unread = [n for n in names if n not in have]
         todo = [(a, b) for a, b in pairs if a in have and b in have]
         if todo:

@@ -34,7 +34,7 @@ from rord.errors import RordError
 from rord.pipelines import colmap
 from rord.pipelines.colmap import sift as colmap_sift
 from rord.pipelines.reconstruct.options import LEARNED_PAIRS, default_conf
-from rord.pipelines.reconstruct.stages import Run, place, say
+from rord.pipelines.reconstruct.stages import SIFT_EXTRACTED, Run, place, say
 from rord.pipelines.rotation.orient import camera_pair_angles
 from rord.pipelines.stores.oriented import MODES
 
@@ -148,10 +148,9 @@ def _sift_first(run: Run) -> tuple[list[dict], str]:
     sift_db = out / "sift.db"
 
     def sift() -> dict:
-        camera = colmap.parse_camera(c["camera"]) if c["camera"] else None
         return colmap_sift.sift_database(
-            run.root, run.names, pairs, sift_db, camera, c["single_camera"], c["max_edge"],
-            c["max_keypoints"], run.device,
+            run.root, run.names, pairs, sift_db, *run.sift_options(),
+            extracted=out / SIFT_EXTRACTED,
         )  # fmt: skip
 
     info = run.stage("sift", (sift_db,), sift)

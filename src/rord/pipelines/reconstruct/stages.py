@@ -15,6 +15,7 @@ from rord.io.images import list_images
 from rord.io.pairs import read_pairs, write_pairs
 from rord.pipelines import colmap
 from rord.pipelines.cluster import check_scheduler
+from rord.pipelines.colmap import sift as colmap_sift
 from rord.pipelines.pairs import exhaustive, sequential
 from rord.pipelines.reconstruct.options import (
     LEARNED_STAGES,
@@ -25,7 +26,12 @@ from rord.pipelines.reconstruct.options import (
     resolve_device,
 )
 from rord.pipelines.reconstruct.state import RunState, settings
-from rord.pipelines.retrieval import collection_vectors, is_ordered, retrieval_pairs
+from rord.pipelines.retrieval import (
+    collection_vectors,
+    descriptor_vectors,
+    is_ordered,
+    retrieval_pairs,
+)
 from rord.pipelines.rotation.orient import default_conf as ORIENT_CONF
 from rord.pipelines.rotation.orient import orient_collection
 from rord.pipelines.stores.distributed import extract_distributed, match_distributed
@@ -39,6 +45,8 @@ from rord.presets import (
 
 # the orient stage's pairwise estimates as they come: a killed orient stage resumes from them
 ESTIMATES = "orient-estimates.jsonl"
+# COLMAP's SIFT extracted by the pairs stage for retrieval, taken over by the sift stage
+SIFT_EXTRACTED = "sift-extracted.db"
 
 
 def say(progress: bool, text: str) -> None:
@@ -94,6 +102,12 @@ class Run:
         self.timings[name] = info["seconds"]
         return info
 
+    def sift_options(self) -> tuple:
+        """(camera, single_camera, max_edge, max_keypoints, device) of COLMAP's SIFT."""
+        c = self.c
+        camera = colmap.parse_camera(c["camera"]) if c["camera"] else None
+        return camera, c["single_camera"], c["max_edge"], c["max_keypoints"], self.device
+
     # -- the stages ------------------------------------------------------------------------------
     def plan(self, names: list[str]) -> list[tuple[str, str]]:
         pairs_file = self.out / "pairs.txt"
@@ -124,9 +138,15 @@ class Run:
         each other's retrieval neighbours) keeps its sequential pairs, retrieval's added as loop
         candidates."""
         k = int(self.c["num_matched"])
-        ok, vectors, _ = collection_vectors(
-            {n: self.root / n for n in names}, progress=self.progress
-        )
+        if self.pipe["sift"]:  # COLMAP's SIFT once: retrieval's, then the sift stage's to match
+            extracted = self.out / SIFT_EXTRACTED
+            say(self.progress, f"pairs: COLMAP's SIFT of {len(names)} images for retrieval")
+            colmap_sift.sift_extract(self.root, names, extracted, *self.sift_options())
+            ok, vectors = descriptor_vectors(colmap_sift.database_descriptors(extracted))
+        else:
+            ok, vectors, _ = collection_vectors(
+                {n: self.root / n for n in names}, progress=self.progress
+            )
         pairs = retrieval_pairs(ok, vectors, k)
         info = {"mode": "retrieval"}
         if mode == "auto":
