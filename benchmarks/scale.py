@@ -13,6 +13,7 @@ Methods, each in its own process (its peak memory is its own), on the same files
 * ``colmap-exhaustive``: COLMAP's SIFT on every pair (up to ``--exhaustive-max`` images);
 * ``default``: ``rord reconstruct`` as shipped (``--pairs-mode auto``: retrieval here, the folder
   being unordered; ``--num-matched`` ``--k``);
+* ``default-global``: the same with COLMAP 4's global mapper (``--mapper global``);
 * ``default-exhaustive``: the same on every pair (up to ``--exhaustive-max`` images).
 
 Per run: wall time and peak resident memory of each stage (sampled every 0.1 s), pairs matched
@@ -51,7 +52,13 @@ import retrieval as rt  # noqa: E402  (the pairs a COLMAP database verified)
 
 from rord.eval.collections import collection_auc, read_models  # noqa: E402
 
-METHODS = ("colmap-vocabtree", "colmap-exhaustive", "default", "default-exhaustive")
+METHODS = (
+    "colmap-vocabtree",
+    "colmap-exhaustive",
+    "default",
+    "default-global",
+    "default-exhaustive",
+)
 SETTINGS = ("asshot", "uniform")
 THRESHOLDS = (5.0, 10.0, 20.0)
 
@@ -225,6 +232,8 @@ def child_rord(method: str, images: Path, out: Path, k: int) -> dict:
     conf = {"matcher": "auto", "num_matched": k}
     if method == "default-exhaustive":
         conf["pairs"] = "exhaustive"
+    if method == "default-global":
+        conf["mapper"] = "global"
     sparse = reconstruct(images, out, conf, progress=False)
     res = s.done()
     summary = json.loads((out / "summary.json").read_text())
