@@ -10,6 +10,7 @@ Methods, each in its own process (its peak memory is its own), on the same files
 
 * ``colmap-vocabtree``: COLMAP's SIFT, a vocabulary tree built on the collection itself
   (``pycolmap.VisualIndex``, offline), ``match_vocabtree`` with ``--k`` neighbours, mapping;
+* ``colmap-vocabtree-global``: the same with COLMAP 4's global mapper;
 * ``colmap-exhaustive``: COLMAP's SIFT on every pair (up to ``--exhaustive-max`` images);
 * ``default``: ``rord reconstruct`` as shipped (``--pairs-mode auto``: retrieval here, the folder
   being unordered; ``--num-matched`` ``--k``);
@@ -19,8 +20,8 @@ Methods, each in its own process (its peak memory is its own), on the same files
 Per run: wall time and peak resident memory of each stage (sampled every 0.1 s), pairs matched
 and their recall of the truly overlapping pairs (those COLMAP's exhaustive run verifies with 30
 inliers or more as shot, where it ran), images registered (largest model and all), pose AUC@5/10/20 over all image pairs against the
-ground truth; "× vocabtree" is a row's wall time over COLMAP's vocabulary-tree run without
-building its tree (COLMAP's users take one trained elsewhere). Rows go to ``WORK/rows.jsonl`` as they finish (a rerun skips those); ``--table``
+ground truth; "× vocabtree" is a row's wall time over COLMAP's vocabulary-tree run with the
+same kind of mapper, without building its tree (COLMAP's users take one trained elsewhere). Rows go to ``WORK/rows.jsonl`` as they finish (a rerun skips those); ``--table``
 prints the tables and the fitted exponent of time against N per stage; ``--figure PNG`` draws it.
 
     python benchmarks/scale.py --collection /work/collections/scale-tum-fr1-room --work /tmp/scale \\
@@ -153,7 +154,7 @@ def child_colmap(method: str, images: Path, out: Path, k: int, threads: int) -> 
         pycolmap.extract_features(
             db, images, camera_mode=pycolmap.CameraMode.AUTO, device=pycolmap.Device.cpu
         )
-        if method == "colmap-vocabtree":
+        if method.startswith("colmap-vocabtree"):
             s.enter("index")
             tree = out / "tree.bin"
             build_tree(db, tree, threads)
@@ -166,7 +167,10 @@ def child_colmap(method: str, images: Path, out: Path, k: int, threads: int) -> 
             s.enter("match")
             pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
         s.enter("map")
-        pycolmap.incremental_mapping(db, images, sparse)
+        if method.endswith("-global"):
+            pycolmap.global_mapping(db, images, sparse)
+        else:
+            pycolmap.incremental_mapping(db, images, sparse)
     res = s.done()
     pairs = sorted(tuple(sorted(p)) for p in rt.verified_pairs(db, 0))
     (out / "pairs.txt").write_text("".join(f"{a} {b}\n" for a, b in pairs))
@@ -295,12 +299,13 @@ def table(rows: list[dict], figure: Path | None, work: Path, k: int) -> None:
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     rows = sorted(rows, key=lambda r: (r["n"], SETTINGS.index(r["setting"]),
                                        METHODS.index(r["method"])))  # fmt: skip
-    anchor = {(r["n"], r["setting"]): r for r in rows if r["method"] == "colmap-vocabtree"}
+    anchor = {(r["n"], r["setting"], r["method"].endswith("-global")): r for r in rows
+              if r["method"].startswith("colmap-vocabtree")}  # fmt: skip
     for r in rows:
         if "error" in r:
             print(f"| {r['n']} | {r['setting']} | {r['method']} | failed: {r['error']} |")
             continue
-        a = anchor.get((r["n"], r["setting"]))
+        a = anchor.get((r["n"], r["setting"], r["method"].endswith("-global")))
         # COLMAP's users take a tree trained elsewhere: its wall time without building one
         base = a["wall"] - a["stage_seconds"].get("index", 0.0) if a and "wall" in a else None
         ratio = f"{r['wall'] / base:.2f}" if base else "-"
