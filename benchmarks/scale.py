@@ -55,6 +55,7 @@ from rord.eval.collections import collection_auc, read_models  # noqa: E402
 
 METHODS = (
     "colmap-vocabtree",
+    "colmap-vocabtree-global",
     "colmap-exhaustive",
     "default",
     "default-global",
