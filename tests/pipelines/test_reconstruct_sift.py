@@ -75,7 +75,7 @@ def test_retrieval_pairs_come_from_the_sift_that_is_matched(tmp_path):
     """Retrieval pairs in the SIFT pipeline: COLMAP extracts once, retrieval's VLAD is built on
     those descriptors and the sift stage matches the same database (taken over, not extracted
     again); each frame's pairs hold a neighbour in the sequence; the poses as exhaustive."""
-    from rord.pipelines.colmap.sift import database_descriptors
+    from rord.pipelines.colmap.sift import database_images
     from rord.pipelines.reconstruct import reconstruct
     from rord.pipelines.reconstruct.stages import SIFT_EXTRACTED
 
@@ -84,7 +84,7 @@ def test_retrieval_pairs_come_from_the_sift_that_is_matched(tmp_path):
     s = json.loads((out / "summary.json").read_text())
     assert s["registered"] == 6 and len(s["models"]) == 1, s
     assert not (out / SIFT_EXTRACTED).exists()  # taken over by the sift stage
-    assert len(database_descriptors(out / "sift.db", count_only=True)) == 6
+    assert len(database_images(out / "sift.db")) == 6
     pairs = [ln.split() for ln in (out / "pairs.txt").read_text().splitlines()]
     names = sorted(p.name for p in TUM.glob("*.jpg"))
     assert 6 <= len(pairs) < 15  # each frame's two nearest, fewer than every pair

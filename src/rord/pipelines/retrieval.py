@@ -7,7 +7,7 @@ turned photo finds the same neighbours as the upright one; nothing is downloaded
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 
 import cv2
@@ -87,22 +87,33 @@ def collection_vectors(
             continue
         grey = cv2.cvtColor(to_rgb_uint8(rgb), cv2.COLOR_RGB2GRAY)
         descs[n] = sift_features(grey, max_edge, RETRIEVAL_KEYPOINTS)[1]
-    ok, vectors = descriptor_vectors({n: descs[n] for n in images if n in descs}, words)
+    ok, vectors = descriptor_vectors(lambda: ((n, descs[n]) for n in images if n in descs), words)
     return ok, vectors, failed
 
 
 def descriptor_vectors(
-    descriptors: Mapping[str, np.ndarray], words: int = 64
+    descriptors: Callable[[], Iterable[tuple[str, np.ndarray]]],
+    words: int = 64,
+    sample: int = 100_000,
+    seed: int = 0,
 ) -> tuple[list[str], np.ndarray]:
-    """(names, VLAD vectors (N, words·D)) of images' local descriptors (name → (Ni, D), rows
-    of unit norm; e.g. those COLMAP's extraction stored, ``colmap.sift.database_descriptors``),
-    over a codebook trained on them."""
-    ok = list(descriptors)
-    dim = next((d.shape[1] for d in descriptors.values() if d.ndim == 2), 128)
+    """(names, VLAD vectors (N, words·D)) of images' local descriptors: ``descriptors()`` gives
+    (name, (Ni, D) rows of unit norm) one image at a time, and is read twice (a sample of about
+    ``sample`` rows trains the codebook, then each image's VLAD), so memory holds one image's
+    descriptors and the vectors, whatever the collection's size (e.g. those COLMAP's extraction
+    stored, ``colmap.sift.database_descriptors``)."""
+    counts = {n: len(d) for n, d in descriptors()}
+    ok = list(counts)
     if len(ok) < 2:
-        return ok, np.zeros((len(ok), words * dim), np.float32)
-    centres = train_codebook([descriptors[n] for n in ok], words)
-    return ok, np.stack([vlad(descriptors[n], centres) for n in ok])
+        return ok, np.zeros((len(ok), words * 128), np.float32)
+    rng = np.random.default_rng(seed)
+    share = min(1.0, sample / max(1, sum(counts.values())))
+    parts = []
+    for _, d in descriptors():
+        keep = rng.random(len(d)) < share
+        parts.append(d[keep])
+    centres = train_codebook(parts, words, sample, seed)
+    return ok, np.stack([vlad(d, centres) for _, d in descriptors()])
 
 
 def retrieval_pairs(names: list[str], vectors: np.ndarray, num_matched: int) -> list[Pair]:

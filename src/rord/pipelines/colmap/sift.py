@@ -7,6 +7,7 @@ from __future__ import annotations
 import functools
 import os
 import shutil
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -88,27 +89,32 @@ def sift_extract(
                     tmp, root, image_names=group, camera_mode=mode, reader_options=reader,
                     extraction_options=ex, device=dev,
                 )  # fmt: skip
-        have = set(database_descriptors(tmp, count_only=True))
+        have = set(database_images(tmp))
     return {"images": len(have), "unread": [n for n in names if n not in have]}
 
 
-def database_descriptors(database: str | Path, count_only: bool = False) -> dict[str, Any]:
-    """name → the SIFT descriptors of a COLMAP database (N, 128) float32 rows of unit norm, in
-    the images' order (``count_only``: name → their number, nothing read)."""
+def database_images(database: str | Path) -> dict[str, int]:
+    """name → the number of SIFT descriptors of each image of a COLMAP database."""
     pycolmap = _pycolmap()
     db = pycolmap.Database.open(str(database))
     try:
-        out: dict[str, Any] = {}
-        for im in db.read_all_images():
-            if count_only:
-                out[im.name] = db.num_descriptors_for_image(im.image_id)
-                continue
-            d = db.read_descriptors(im.image_id)
-            d = np.asarray(getattr(d, "data", d), np.float32).reshape(-1, 128)
-            out[im.name] = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+        return {im.name: db.num_descriptors_for_image(im.image_id) for im in db.read_all_images()}
     finally:
         db.close()
-    return out
+
+
+def database_descriptors(database: str | Path) -> Iterator[tuple[str, np.ndarray]]:
+    """(name, its SIFT descriptors (N, 128) float32 rows of unit norm) of each image of a COLMAP
+    database, one image at a time (a collection's descriptors do not fit in memory at once)."""
+    pycolmap = _pycolmap()
+    db = pycolmap.Database.open(str(database))
+    try:
+        for im in db.read_all_images():
+            d = db.read_descriptors(im.image_id)
+            d = np.asarray(getattr(d, "data", d), np.float32).reshape(-1, 128)
+            yield im.name, d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+    finally:
+        db.close()
 
 
 def sift_database(
@@ -137,7 +143,7 @@ def sift_database(
             os.replace(extracted, tmp)
         else:
             sift_extract(root, names, tmp, camera, single_camera, max_edge, max_keypoints, device)
-        have = set(database_descriptors(tmp, count_only=True))
+        have = set(database_images(tmp))
         unread = [n for n in names if n not in have]
         todo = [(a, b) for a, b in pairs if a in have and b in have]
         if todo:

@@ -142,7 +142,7 @@ class Run:
             extracted = self.out / SIFT_EXTRACTED
             say(self.progress, f"pairs: COLMAP's SIFT of {len(names)} images for retrieval")
             colmap_sift.sift_extract(self.root, names, extracted, *self.sift_options())
-            ok, vectors = descriptor_vectors(colmap_sift.database_descriptors(extracted))
+            ok, vectors = descriptor_vectors(lambda: colmap_sift.database_descriptors(extracted))
         else:
             ok, vectors, _ = collection_vectors(
                 {n: self.root / n for n in names}, progress=self.progress
