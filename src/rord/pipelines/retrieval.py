@@ -96,24 +96,27 @@ def descriptor_vectors(
     words: int = 64,
     sample: int = 100_000,
     seed: int = 0,
+    counts: Mapping[str, int] | None = None,
 ) -> tuple[list[str], np.ndarray]:
     """(names, VLAD vectors (N, words·D)) of images' local descriptors: ``descriptors()`` gives
     (name, (Ni, D) rows of unit norm) one image at a time, and is read twice (a sample of about
     ``sample`` rows trains the codebook, then each image's VLAD), so memory holds one image's
     descriptors and the vectors, whatever the collection's size (e.g. those COLMAP's extraction
-    stored, ``colmap.sift.database_descriptors``)."""
-    counts = {n: len(d) for n, d in descriptors()}
-    ok = list(counts)
-    if len(ok) < 2:
-        return ok, np.zeros((len(ok), words * 128), np.float32)
+    stored, ``colmap.sift.database_descriptors``). ``counts`` (name → rows, e.g.
+    ``colmap.sift.database_images``) spares a third read that counts them."""
+    if counts is None:
+        counts = {n: len(d) for n, d in descriptors()}
+    if len(counts) < 2:
+        return list(counts), np.zeros((len(counts), words * 128), np.float32)
     rng = np.random.default_rng(seed)
     share = min(1.0, sample / max(1, sum(counts.values())))
-    parts = []
-    for _, d in descriptors():
-        keep = rng.random(len(d)) < share
-        parts.append(d[keep])
+    parts = [d[rng.random(len(d)) < share] for _, d in descriptors()]
     centres = train_codebook(parts, words, sample, seed)
-    return ok, np.stack([vlad(d, centres) for _, d in descriptors()])
+    names, vectors = [], []
+    for n, d in descriptors():
+        names.append(n)
+        vectors.append(vlad(d, centres))
+    return names, np.stack(vectors)
 
 
 def retrieval_pairs(names: list[str], vectors: np.ndarray, num_matched: int) -> list[Pair]:

@@ -142,7 +142,10 @@ class Run:
             extracted = self.out / SIFT_EXTRACTED
             say(self.progress, f"pairs: COLMAP's SIFT of {len(names)} images for retrieval")
             colmap_sift.sift_extract(self.root, names, extracted, *self.sift_options())
-            ok, vectors = descriptor_vectors(lambda: colmap_sift.database_descriptors(extracted))
+            ok, vectors = descriptor_vectors(
+                lambda: colmap_sift.database_descriptors(extracted),
+                counts=colmap_sift.database_images(extracted),
+            )
         else:
             ok, vectors, _ = collection_vectors(
                 {n: self.root / n for n in names}, progress=self.progress
