@@ -302,3 +302,42 @@ def test_the_mapper_runs_again_while_images_are_left_out(tmp_path, monkeypatch):
     assert (tmp_path / "sparse" / "images.bin").read_text() == "5"
     assert models[0]["path"] == str(tmp_path / "sparse")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["reconstruct.json", "sparse"]
+
+
+@needs_pycolmap
+def test_a_cut_file_a_copy_and_a_pair_list_naming_missing_images(tmp_path, capsys):
+    """A JPEG cut short midway (COLMAP decodes what is there; the learned extractor refuses it),
+    a byte-identical copy and a pair list naming an image that is not there: each named in one
+    line, the rest registered as without them. The cut file once stopped the default pipeline
+    ('not in the feature store') after SIFT left it out and the learned stages took it up."""
+    from rord.cli import main
+
+    folder = tmp_path / "img"
+    shutil.copytree(TUM, folder, ignore=shutil.ignore_patterns("*.txt"))
+    names = sorted(p.name for p in TUM.glob("*.jpg"))
+    shutil.copy(folder / names[1], folder / "copy.jpg")
+    (folder / "cut.jpg").write_bytes((folder / names[3]).read_bytes()[:1500])
+    out = tmp_path / "out"
+    assert main(["reconstruct", str(folder), "--out", str(out), "--quiet"]) == 0
+    text = capsys.readouterr().out
+    s = json.loads((out / "summary.json").read_text())
+    assert s["images"] == 7 and s["copies"] == {"copy.jpg": names[1]}, s
+    assert s["unreadable"] == ["cut.jpg"] and s["registered"] == 6, s
+    assert f"left out as copies: copy.jpg (= {names[1]})" in text and "unreadable: cut.jpg" in text
+    err, rot = pose_errors(out, tum_gt())
+    assert np.median(err) < 5.0 and err.max() < 10.0 and rot.max() < 1.5, (err, rot)
+
+    listed = tmp_path / "pairs.txt"
+    chain = [f"{a} {b}" for a, b in zip(names, names[1:])]
+    listed.write_text("\n".join([*chain, f"{names[0]} gone.jpg", f"{names[1]} {names[0]}"]) + "\n")
+    out2 = tmp_path / "out2"
+    args = ["reconstruct", str(folder), "--out", str(out2), "--matcher", "sift", "--quiet"]
+    assert main([*args, "--pairs", str(listed)]) == 0
+    text = capsys.readouterr().out
+    assert "1 pair(s) skipped: they name images not in the collection (gone.jpg)" in text
+    assert len((out2 / "pairs.txt").read_text().splitlines()) == 5  # the reversed pair: once
+    assert json.loads((out2 / "summary.json").read_text())["registered"] == 6
+    listed.write_text("a.jpg b.jpg\n")
+    assert main([*args[:3], str(tmp_path / "out3"), *args[4:], "--pairs", str(listed)]) == 2
+    err = capsys.readouterr().err
+    assert "names two images of the collection" in err and len(err.strip().splitlines()) == 1

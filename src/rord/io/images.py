@@ -11,6 +11,7 @@ use the stored pixel grid); ``image_header`` reports it.
 
 from __future__ import annotations
 
+import hashlib
 import os
 import re
 import threading
@@ -353,3 +354,31 @@ def _first_duplicate(items: Iterable[str]) -> str | None:
             return x
         seen.add(x)
     return None
+
+
+def identical_files(root: Path, names: Sequence[str]) -> dict[str, str]:
+    """Byte-identical copies among ``names``: copy → the first name (in order) with its bytes.
+
+    Only files of equal size are hashed, so a collection of distinct photos costs one ``stat``
+    each; an unreadable file is never anyone's copy (reading it is left to the decoder)."""
+    by_size: dict[int, list[str]] = {}
+    for n in names:
+        try:
+            by_size.setdefault((root / n).stat().st_size, []).append(n)
+        except OSError:
+            continue
+    copies: dict[str, str] = {}
+    for group in by_size.values():
+        if len(group) < 2:
+            continue
+        first: dict[bytes, str] = {}
+        for n in group:
+            try:
+                digest = hashlib.sha256((root / n).read_bytes()).digest()
+            except OSError:
+                continue
+            if digest in first:
+                copies[n] = first[digest]
+            else:
+                first[digest] = n
+    return copies

@@ -172,6 +172,9 @@ def _sift_first(run: Run) -> tuple[list[dict], str]:
         run.orient(todo, model_pair_angles(sift_models, pairs))
         used = {n for p in todo for n in p}
         features = run.extract([n for n in good if n in used])
+        # a file COLMAP decoded but the learned extractor could not (a JPEG cut short) is out
+        todo = [(a, b) for a, b in todo if a not in run.failed and b not in run.failed]
+    if todo:
         matches = run.match(features, todo)
         database = out / "database.db"
 
@@ -238,7 +241,8 @@ def _summary(run: Run, models: list[dict], problems: list[str], chosen: str) -> 
         "mean_reprojection_error": best["mean_reprojection_error"] if best else math.nan,
         "not_registered": [n for n in names if n not in registered and n not in failed],
         "unreadable": sorted(failed),
-        "not_oriented": list(run.not_oriented),
+        "copies": dict(run.copies),  # copy → the file it repeats (left out)
+        "not_oriented": [n for n in run.not_oriented if n not in failed],
         "turned": {n: t for n, (t, _) in run.turns.items() if t},
         "timings": run.timings,
         "problems": problems,
@@ -271,6 +275,17 @@ def summary_text(s: dict) -> str:
         if s[key]:
             more = f" … ({len(s[key])})" if len(s[key]) > 8 else ""
             lines.append(f"  {label}: {', '.join(s[key][:8])}{more}")
+    if s.get("copies"):
+        lines.append(
+            "  left out as copies: "
+            + ", ".join(f"{a} (= {b})" for a, b in list(s["copies"].items())[:8])
+        )
+    shown = set(s["unreadable"]) | set(s.get("copies", {})) | set(s["not_oriented"])
+    notes = [p for p in s["problems"] if not any(n in p for n in shown)]  # the rest: listed
+    for line in notes[:8]:
+        lines.append(f"  note: {line}")
+    if len(notes) > 8:
+        lines.append(f"  … {len(notes) - 8} more notes in summary.json")
     t = s["timings"]
     lines.append(
         "  time: "

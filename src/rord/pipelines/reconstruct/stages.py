@@ -11,7 +11,7 @@ from pathlib import Path
 
 from rord.conf import merge_conf
 from rord.errors import RordError
-from rord.io.images import list_images
+from rord.io.images import identical_files, list_images
 from rord.io.pairs import read_pairs, write_pairs
 from rord.pipelines import colmap
 from rord.pipelines.cluster import check_scheduler
@@ -64,7 +64,10 @@ class Run:
         self.dask = c["scheduler"] is not None or c["workers"] is not None
         if self.dask:
             check_scheduler(c["scheduler"], c["workers"])
-        self.root, self.names = list_images(images)
+        self.root, names = list_images(images)
+        # a byte-identical copy adds a pair of zero baseline and a retrieval neighbour of no use
+        self.copies = identical_files(self.root, names)
+        self.names = [n for n in names if n not in self.copies]
         if len(self.names) < 2:
             raise RordError(f"fewer than two readable images in {images}: nothing to reconstruct")
         self.given = (
@@ -76,7 +79,9 @@ class Run:
         order = SIFT_STAGES if self.pipe["sift"] else LEARNED_STAGES
         self.state = RunState(out, settings(c, self.names, self.root), order)
         self.timings: dict[str, float] = {}
-        self.problems: list[str] = []
+        self.problems: list[str] = [
+            f"{n}: the same file as {first}; left out" for n, first in self.copies.items()
+        ]
         self.failed: dict[str, str] = {}
         self.not_oriented: list[str] = []
         self.turns: dict[str, tuple[float, float]] = {}
@@ -115,8 +120,7 @@ class Run:
         def run() -> dict:
             mode, info = self.c["pairs"], {}
             if mode not in PAIR_MODES:
-                keep = set(names)
-                pairs = [(a, b) for a, b in read_pairs(mode) if a in keep and b in keep]
+                pairs, info = self._listed_pairs(mode, names)
             else:
                 if mode == "auto" and len(names) <= self.c["exhaustive_max"]:
                     mode = "exhaustive"
@@ -130,8 +134,32 @@ class Run:
             write_pairs(pairs_file, pairs)
             return {"pairs": len(pairs), **info}
 
-        self.stage("pairs", (pairs_file,), run)
+        info = self.stage("pairs", (pairs_file,), run)
+        if info.get("skipped"):
+            missing = info["missing"]
+            self.problems.append(
+                f"{self.c['pairs']}: {info['skipped']} pair(s) skipped: they name images not in "
+                f"the collection ({', '.join(missing[:5])}{' …' if len(missing) > 5 else ''})"
+            )
         return read_pairs(pairs_file)
+
+    def _listed_pairs(self, path: str, names: list[str]) -> tuple[list, dict]:
+        """A pair list's pairs of two images of the collection, each once; the rest are counted
+        and their unknown names kept for the summary (a list for a larger folder is fine)."""
+        keep, seen, pairs, missing, skipped = set(names), set(), [], {}, 0
+        for a, b in read_pairs(path):
+            key = frozenset((a, b))
+            if a == b or key in seen:
+                continue
+            seen.add(key)
+            if a in keep and b in keep:
+                pairs.append((a, b))
+            else:
+                skipped += 1
+                missing |= {n: None for n in (a, b) if n not in keep}
+        if not pairs:
+            raise RordError(f"no pair of {path} names two images of the collection")
+        return pairs, {"mode": "list", "skipped": skipped, "missing": list(missing)}
 
     def _retrieval(self, names: list[str], mode: str) -> tuple[list, dict]:
         """Retrieval pairs; 'auto': a collection in sequence order (most consecutive images are
