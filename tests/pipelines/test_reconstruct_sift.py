@@ -242,11 +242,38 @@ def test_the_learned_matcher_goes_where_sift_failed():
         frozenset(("i5", "i0")): 40,
         frozenset(("i1", "i2")): 500,
     }
-    assert learned_partners(pairs, set(names), keep, counts, 2) == [("i0", "i5"), ("i2", "i5")]
-    assert len(learned_partners(pairs, set(names), keep, counts, 10)) == 5
-    assert learned_partners(pairs, set(names), set(names), counts, 10) == []
+    assert learned_partners(pairs, set(names), keep, counts, 2) == {
+        "i5": [("i2", "i5"), ("i0", "i5")]  # best first
+    }
+    assert len(learned_partners(pairs, set(names), keep, counts, 10)["i5"]) == 5
+    assert learned_partners(pairs, set(names), set(names), counts, 10) == {}
     unreadable = set(names) - {"i2"}
-    assert ("i2", "i5") not in learned_partners(pairs, unreadable, keep, counts, 2)
+    assert ("i2", "i5") not in learned_partners(pairs, unreadable, keep, counts, 2)["i5"]
+
+
+def test_the_second_round_goes_only_to_images_the_first_did_not_tie_in():
+    """An image with two first-round pairs of ≥ `strong` learned matches gets no more pairs;
+    one with fewer gets the rest of its partners; a pair of two such images counts for both."""
+    from rord.pipelines.reconstruct.stages import second_round
+
+    ranked = {
+        "a": [("a", "k1"), ("a", "k2"), ("a", "k3"), ("a", "k4")],
+        "b": [("b", "k1"), ("a", "b"), ("b", "k3"), ("b", "k4")],
+        "c": [("c", "k1"), ("c", "k2"), ("c", "k3")],
+    }
+    counts = {
+        frozenset(("a", "k1")): 400,
+        frozenset(("a", "k2")): 20,
+        frozenset(("b", "k1")): 150,
+        frozenset(("a", "b")): 120,
+        frozenset(("c", "k1")): 99,
+        frozenset(("c", "k2")): 500,
+    }
+    more = second_round(ranked, 2, counts, 100)
+    assert more == {("c", "k3")}  # a: k1 + b; b: k1 + a; c: only k2 is strong
+    assert second_round(ranked, 2, counts, 1000) == {
+        ("a", "k3"), ("a", "k4"), ("b", "k3"), ("b", "k4"), ("c", "k3")
+    }  # fmt: skip
 
 
 @needs_pycolmap

@@ -272,6 +272,23 @@ def read_matches(path: str | Path, name0: str, name1: str) -> tuple[np.ndarray, 
     return (m[:, ::-1] if rev else m), sc[idx]
 
 
+def match_counts(path: str | Path, pairs: Sequence[tuple[str, str]]) -> dict[frozenset, int]:
+    """{name0, name1} → how many matches the store holds for each of ``pairs`` it has (its
+    ``num_matches``; pairs not in it are left out)."""
+    out: dict[frozenset, int] = {}
+    with h5py.File(path, "r") as f:
+        for a, b in pairs:
+            for key in (names_to_pair(a, b), names_to_pair(b, a)):
+                if key in f and "matches0" in f[key]:
+                    g = f[key]
+                    n = g.attrs.get("num_matches")
+                    out[frozenset((a, b))] = (
+                        int((g["matches0"][()] >= 0).sum()) if n is None else int(n)
+                    )
+                    break
+    return out
+
+
 # -- parts and merging -------------------------------------------------------------------------
 def list_items(f: h5py.Group, kind: str) -> list[str]:
     """Names of the image (or pair) groups in a file: groups holding the kind's leaf dataset."""

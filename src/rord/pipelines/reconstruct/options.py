@@ -46,6 +46,10 @@ default_conf: dict[str, Any] = {
     # out ('failed'), or on every planned pair ('all': slower, for accuracy)
     "learned_pairs": "failed",
     "learned_partners": 10,  # 'failed': each such image with its k best partners by SIFT matches
+    # … matched in two rounds: first each image's `learned_first` best partners; the rest only
+    # for an image with fewer than 2 pairs of ≥ `learned_strong` learned matches (None: one round)
+    "learned_first": 3,
+    "learned_strong": 100,
     "orient": True,  # False: the learned features see the images as shot
     # 'auto': the nearest quarter turn (lossless) when it leaves ≤ keep_deg, else the angle on an
     # enlarged canvas; 'quarter' | 'continuous' (rord.pipelines.stores.oriented.image_turns)

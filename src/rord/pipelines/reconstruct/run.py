@@ -69,6 +69,11 @@ def reconstruct(
         raise RordError(f"map_attempts must be at least 1 (got {c['map_attempts']!r})")
     if not isinstance(c["learned_partners"], int) or c["learned_partners"] < 1:
         raise RordError(f"learned_partners must be at least 1 (got {c['learned_partners']!r})")
+    first = c["learned_first"]
+    if first is not None and (not isinstance(first, int) or first < 1):
+        raise RordError(f"learned_first must be None or at least 1 (got {first!r})")
+    if not isinstance(c["learned_strong"], int) or c["learned_strong"] < 0:
+        raise RordError(f"learned_strong must be a count of matches (got {c['learned_strong']!r})")
     if c["learned_pairs"] not in LEARNED_PAIRS:
         raise RordError(
             f"unknown learned_pairs '{c['learned_pairs']}' ({', '.join(LEARNED_PAIRS)})"
@@ -93,10 +98,10 @@ def learned_partners(
     keep: set[str],
     counts: dict[frozenset, int],
     k: int,
-) -> list[tuple[str, str]]:
+) -> dict[str, list[tuple[str, str]]]:
     """The pairs for the learned matcher where SIFT failed: each image outside SIFT's largest
-    model (``keep``) with its ``k`` planned partners that share the most SIFT matches (so the
-    cost follows the images that failed, not the collection). In plan order."""
+    model (``keep``) → its ``k`` planned pairs that share the most SIFT matches, best first (so
+    the cost follows the images that failed, not the collection)."""
     partners: dict[str, list[tuple[int, int]]] = {}
     for idx, (a, b) in enumerate(pairs):
         if a in good and b in good:
@@ -104,8 +109,13 @@ def learned_partners(
             for x in (a, b):
                 if x not in keep:
                     partners.setdefault(x, []).append((-n, idx))
-    chosen = {idx for lst in partners.values() for _, idx in sorted(lst)[:k]}
-    return [pairs[i] for i in sorted(chosen)]
+    return {x: [pairs[i] for _, i in sorted(lst)[:k]] for x, lst in partners.items()}
+
+
+def in_plan_order(pairs: list[tuple[str, str]], chosen) -> list[tuple[str, str]]:
+    """The pairs of ``chosen`` (any iterable of planned pairs), once each, in plan order."""
+    want = set(chosen)
+    return [p for p in pairs if p in want]
 
 
 def _readable(run: Run, images) -> list[str]:
@@ -126,7 +136,7 @@ def _learned_only(run: Run) -> tuple[list[dict], str]:
     run.orient(pairs)
     features = run.extract(run.names)
     good = set(_readable(run, run.root))
-    matches = run.match(features, [(a, b) for a, b in pairs if a in good and b in good])
+    matches, _ = run.match(features, [(a, b) for a, b in pairs if a in good and b in good])
     database = out / "database.db"
 
     def verify() -> dict:
@@ -159,23 +169,25 @@ def _sift_first(run: Run) -> tuple[list[dict], str]:
     readable = set(good)
     sift_models = run.map("sift_map", sift_db, out / "sparse_sift", len(good))
     keep = _largest(sift_models)
+    ranked = None
     if run.pipe["extractor"] is None:
         todo = []
     elif c["learned_pairs"] == "all":
         todo = [(a, b) for a, b in pairs if a in readable and b in readable]
     else:
         counts = colmap_sift.pair_match_counts(sift_db)
-        todo = learned_partners(pairs, readable, keep, counts, c["learned_partners"])
+        ranked = learned_partners(pairs, readable, keep, counts, c["learned_partners"])
+        todo = in_plan_order(pairs, (p for lst in ranked.values() for p in lst))
     chosen, models = "sift", sift_models
     if todo:
-        say(run.progress, f"the learned matcher on {len(todo)} of {len(pairs)} pairs")
+        say(run.progress, f"the learned matcher on up to {len(todo)} of {len(pairs)} pairs")
         run.orient(todo, model_pair_angles(sift_models, pairs))
         used = {n for p in todo for n in p}
         features = run.extract([n for n in good if n in used])
         # a file COLMAP decoded but the learned extractor could not (a JPEG cut short) is out
         todo = [(a, b) for a, b in todo if a not in run.failed and b not in run.failed]
     if todo:
-        matches = run.match(features, todo)
+        matches, todo = run.match(features, todo, ranked)
         database = out / "database.db"
 
         def verify() -> dict:

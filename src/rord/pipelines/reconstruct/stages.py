@@ -11,6 +11,7 @@ from pathlib import Path
 
 from rord.conf import merge_conf
 from rord.errors import RordError
+from rord.io.h5store import match_counts
 from rord.io.images import identical_files, list_images
 from rord.io.pairs import read_pairs, write_pairs
 from rord.pipelines import colmap
@@ -270,26 +271,52 @@ class Run:
         self.failed.update(info["failed"])
         return features
 
-    def match(self, features: Path, pairs: list[tuple[str, str]]) -> Path:
-        matches = self.out / "matches.h5"
+    def match(
+        self,
+        features: Path,
+        pairs: list[tuple[str, str]],
+        ranked: dict[str, list[tuple[str, str]]] | None = None,
+    ) -> tuple[Path, list[tuple[str, str]]]:
+        """The ``match`` stage → (matches.h5, the pairs matched). With ``ranked`` (each image SIFT
+        left out → its partners, best first) in two rounds: each image's ``learned_first`` best,
+        then the rest of its partners only for an image with fewer than two pairs of at least
+        ``learned_strong`` matches, so an image the first round ties in costs no more pairs."""
+        c, matches = self.c, self.out / "matches.h5"
+        first = c["learned_first"] if ranked is not None else None
+        allowed = set(pairs)
 
-        def run() -> dict:
+        def match(todo: list[tuple[str, str]]) -> dict:
             glue = self.pipe["matcher"]
             glue_conf = {"device": self.device} if glue else None
             if self.dask:
-                res = match_distributed(
-                    features, pairs, matches, None, self.c["scheduler"], self.c["workers"],
+                return match_distributed(
+                    features, todo, matches, None, c["scheduler"], c["workers"],
                     matcher=glue, glue_conf=glue_conf,
                 )  # fmt: skip
-            else:
-                res = match_store(
-                    features, pairs, matches, glue, None, glue_conf, show_progress=self.progress
-                )
-            return {"failed": res["failed"], "pairs": len(pairs)}
+            return match_store(
+                features, todo, matches, glue, None, glue_conf, show_progress=self.progress
+            )
+
+        def run() -> dict:
+            if first is None:
+                res = match(pairs)
+                return {"failed": res["failed"], "pairs": len(pairs), "matched": pairs}
+            one = {p for lst in ranked.values() for p in lst[:first]} & allowed
+            todo = [p for p in pairs if p in one]
+            res = match(todo)
+            counts = match_counts(matches, todo)
+            more = second_round(ranked, first, counts, c["learned_strong"]) & allowed
+            rounds = [len(todo)]
+            if more - one:
+                todo = [p for p in pairs if p in one or p in more]
+                rounds.append(len(todo) - rounds[0])
+                say(self.progress, f"match: a second round of {rounds[1]} pairs")
+                res = match(todo)
+            return {"failed": res["failed"], "pairs": len(todo), "rounds": rounds, "matched": todo}
 
         info = self.stage("match", (matches,), run)
         self.problems += list(info["failed"].values())
-        return matches
+        return matches, [tuple(p) for p in info["matched"]]
 
     def map(self, stage: str, database: Path, sparse: Path, expected: int) -> list[dict]:
         """COLMAP's mapper; while its largest model holds fewer than ``expected`` images it runs
@@ -323,6 +350,20 @@ class Run:
             return {"models": models, "attempts": tries}
 
         return self.stage(stage, (sparse,), run)["models"]
+
+
+def second_round(
+    ranked: dict[str, list[tuple[str, str]]], first: int, counts: dict[frozenset, int], strong: int
+) -> set[tuple[str, str]]:
+    """The learned matcher's second round: the partners after the ``first`` of each image
+    (``ranked``: image → its partners, best first) with fewer than two first-round pairs of at
+    least ``strong`` matches (``counts``: {a, b} → matches of each pair matched so far)."""
+    held: dict[str, int] = {}
+    for key, n in counts.items():
+        if n >= strong:
+            for x in key:
+                held[x] = held.get(x, 0) + 1
+    return {p for x, lst in ranked.items() if held.get(x, 0) < 2 for p in lst[first:]}
 
 
 def place(src: Path, dst: Path, models: list[dict]) -> None:
