@@ -305,8 +305,9 @@ def test_one_image_and_a_folder_where_nothing_overlaps(tmp_path, capsys):
 
 
 def test_the_mapper_runs_again_while_images_are_left_out(tmp_path, monkeypatch):
-    """A mapper start that leaves images out is tried again and the better attempt kept (COLMAP's
-    random start decides forward-motion sequences); a complete first attempt is not repeated."""
+    """A mapper start that leaves most images out is tried again and the better attempt kept
+    (COLMAP's random start decides forward-motion sequences); a first attempt that holds two
+    thirds of the images is not repeated."""
     from rord.pipelines.reconstruct import stages
     from rord.pipelines.reconstruct.options import default_conf
 
@@ -329,6 +330,11 @@ def test_the_mapper_runs_again_while_images_are_left_out(tmp_path, monkeypatch):
     assert (tmp_path / "sparse" / "images.bin").read_text() == "5"
     assert models[0]["path"] == str(tmp_path / "sparse")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["reconstruct.json", "sparse"]
+    # a model that holds most images is kept at once: a few left out do not triple the mapping
+    calls.clear()
+    run.state = stages.RunState(tmp_path / "b", {"x": 1}, ("map",))
+    models = run.map("map", tmp_path / "db", tmp_path / "b" / "sparse", expected=3)
+    assert len(calls) == 1 and len(models[0]["registered"]) == 2
 
 
 @needs_pycolmap

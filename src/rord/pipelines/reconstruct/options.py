@@ -74,7 +74,7 @@ default_conf: dict[str, Any] = {
     "min_matches": 15,
     "mapper": "incremental",  # COLMAP's 'incremental' or 'global' mapper
     "mapper_options": None,  # pycolmap.IncrementalPipelineOptions / GlobalPipelineOptions fields
-    "map_attempts": 3,  # the mapper again (a new random start) while images are left out
+    "map_attempts": 3,  # the mapper again (a new random start) while most images are left out
     # the orient estimates and the learned extract and match stages on Dask workers
     # (rord.pipelines.cluster): a scheduler address or 'local', and/or a local cluster's worker
     # count; how the work is spread is not a setting

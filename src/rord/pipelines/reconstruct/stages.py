@@ -319,10 +319,11 @@ class Run:
         return matches, [tuple(p) for p in info["matched"]]
 
     def map(self, stage: str, database: Path, sparse: Path, expected: int) -> list[dict]:
-        """COLMAP's mapper; while its largest model holds fewer than ``expected`` images it runs
-        again, up to ``map_attempts`` times, and the best attempt is kept. The mapper's random
-        start decides whole collections: KITTI 01 (forward motion, 26 frames) gave 26 and 2
-        images in two runs of the same database (91 s and 3.7 s)."""
+        """COLMAP's mapper; while its largest model holds less than ``RETRY_BELOW`` of the
+        ``expected`` images it runs again, up to ``map_attempts`` times, and the best attempt is
+        kept. The mapper's random start decides whole collections: KITTI 01 (forward motion, 26
+        frames) gave 26 and 2 images in two runs of the same database (91 s and 3.7 s). A few
+        images left out are the learned matcher's to bring in, not a reason to map again."""
 
         def run() -> dict:
             best, tries = None, 0
@@ -339,7 +340,7 @@ class Run:
                     best = (score, tmp, models)
                 else:
                     shutil.rmtree(tmp, ignore_errors=True)
-                if score >= expected:
+                if score >= RETRY_BELOW * expected:
                     break
             _, tmp, models = best
             if sparse.exists():
@@ -350,6 +351,12 @@ class Run:
             return {"models": models, "attempts": tries}
 
         return self.stage(stage, (sparse,), run)["models"]
+
+
+# a bad mapper start leaves most images out (KITTI 01: 2–4 of 26); a model missing a few (an
+# image of another scene, a view SIFT cannot match: duck-queen's 10 of 14, KITTI's 25 of 26) is
+# what a new start rarely changes, and one more mapping costs 315 s at 500 images
+RETRY_BELOW = 2 / 3
 
 
 def second_round(
