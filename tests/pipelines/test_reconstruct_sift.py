@@ -305,36 +305,44 @@ def test_one_image_and_a_folder_where_nothing_overlaps(tmp_path, capsys):
 
 
 def test_the_mapper_runs_again_while_images_are_left_out(tmp_path, monkeypatch):
-    """A mapper start that leaves most images out is tried again and the better attempt kept
-    (COLMAP's random start decides forward-motion sequences); a first attempt that holds two
-    thirds of the images is not repeated."""
+    """A mapper start that leaves images out is tried again with the next seed and the better
+    attempt kept (COLMAP's random start decides forward-motion sequences); a complete attempt
+    is not repeated, nor a slow one that holds two thirds of the images; among equal counts the
+    one with more points wins."""
     from rord.pipelines.reconstruct import stages
     from rord.pipelines.reconstruct.options import default_conf
 
-    calls = []
+    calls, counts = [], []
 
     def fake_map(database, root, sparse, kind, options, refine):
-        calls.append(sparse)
+        calls.append(options["random_seed"])
         sparse.mkdir(parents=True)
-        n = [2, 5, 3][len(calls) - 1]
-        (sparse / "images.bin").write_text(str(n))
-        return [{"registered": [f"i{k}" for k in range(n)], "path": str(sparse)}]
+        n, points = counts[len(calls) - 1]
+        (sparse / "images.bin").write_text(f"{n} {points}")
+        names = [f"i{k}" for k in range(n)]
+        return [{"registered": names, "points3D": points, "path": str(sparse)}]
+
+    def mapped(expected, attempts, slow=False):
+        calls.clear()
+        counts[:] = attempts
+        monkeypatch.setattr(stages, "CHEAP_MAP_S", 0.0 if slow else 1e9)
+        folder = tmp_path / f"run{len(list(tmp_path.iterdir()))}"
+        run.state = stages.RunState(folder, {"x": 1}, ("map",))
+        models = run.map("map", tmp_path / "db", folder / "sparse", expected=expected)
+        assert sorted(p.name for p in folder.iterdir()) == ["reconstruct.json", "sparse"]
+        assert models[0]["path"] == str(folder / "sparse")
+        return (folder / "sparse" / "images.bin").read_text()
 
     monkeypatch.setattr(stages, "map_models", fake_map)
     run = stages.Run.__new__(stages.Run)
     run.c = dict(default_conf) | {"map_attempts": 3}
-    run.out, run.root, run.progress, run.timings = tmp_path, tmp_path, False, {}
-    run.state = stages.RunState(tmp_path, {"x": 1}, ("map",))
-    models = run.map("map", tmp_path / "db", tmp_path / "sparse", expected=5)
-    assert len(calls) == 2 and len(models[0]["registered"]) == 5
-    assert (tmp_path / "sparse" / "images.bin").read_text() == "5"
-    assert models[0]["path"] == str(tmp_path / "sparse")
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["reconstruct.json", "sparse"]
-    # a model that holds most images is kept at once: a few left out do not triple the mapping
-    calls.clear()
-    run.state = stages.RunState(tmp_path / "b", {"x": 1}, ("map",))
-    models = run.map("map", tmp_path / "db", tmp_path / "b" / "sparse", expected=3)
-    assert len(calls) == 1 and len(models[0]["registered"]) == 2
+    run.root, run.progress, run.timings = tmp_path, False, {}
+    assert mapped(5, [(2, 10), (5, 50), (3, 10)]) == "5 50" and calls == [0, 1]
+    # slow and most images in: kept at once (a few left out are the learned matcher's)
+    assert mapped(3, [(2, 10), (3, 10)], slow=True) == "2 10" and calls == [0]
+    assert mapped(6, [(2, 10), (6, 10)], slow=True) == "6 10" and calls == [0, 1]  # a bad start
+    # quick: every attempt while images are left out, the most points among equal counts
+    assert mapped(4, [(3, 10), (3, 30), (3, 20)]) == "3 30" and calls == [0, 1, 2]
 
 
 @needs_pycolmap

@@ -319,28 +319,41 @@ class Run:
         return matches, [tuple(p) for p in info["matched"]]
 
     def map(self, stage: str, database: Path, sparse: Path, expected: int) -> list[dict]:
-        """COLMAP's mapper; while its largest model holds less than ``RETRY_BELOW`` of the
-        ``expected`` images it runs again, up to ``map_attempts`` times, and the best attempt is
-        kept. The mapper's random start decides whole collections: KITTI 01 (forward motion, 26
-        frames) gave 26 and 2 images in two runs of the same database (91 s and 3.7 s). A few
-        images left out are the learned matcher's to bring in, not a reason to map again."""
+        """COLMAP's mapper, attempt k with random seed k − 1 (a rerun maps alike). While images
+        are left out it runs again, up to ``map_attempts`` times, if the attempt was cheap
+        (under ``CHEAP_MAP_S``) or its largest model holds less than ``RETRY_BELOW`` of the
+        ``expected`` images (a bad start), and the best attempt is kept: most images in the
+        largest model, then in all, then the most points. The mapper's random start decides
+        whole collections: KITTI 01 (forward motion, 26 frames) gave 26 and 2 images in two runs
+        of the same database (91 s and 3.7 s); one duck-queen database gave AUC@10 0.19–0.58 over
+        8 seeds, and seeds 0–2 ranked this way keep the 0.58."""
 
         def run() -> dict:
             best, tries = None, 0
             for tries in range(1, self.c["map_attempts"] + 1):
                 tmp = sparse.with_name(f"{sparse.name}.try{tries}")
+                options = {"random_seed": tries - 1} | dict(self.c["mapper_options"] or {})
+                t0 = time.perf_counter()
                 models = map_models(
-                    database, self.root, tmp, self.c["mapper"], self.c["mapper_options"],
+                    database, self.root, tmp, self.c["mapper"], options,
                     refine=self.c["camera"] is None,
                 )  # fmt: skip
-                score = len(models[0]["registered"]) if models else 0  # the largest model
+                took = time.perf_counter() - t0
+                largest = len(models[0]["registered"]) if models else 0
+                score = (
+                    largest,
+                    len({n for m in models for n in m["registered"]}),
+                    models[0]["points3D"] if models else 0,
+                )
                 if best is None or score > best[0]:
                     if best is not None:
                         shutil.rmtree(best[1], ignore_errors=True)
                     best = (score, tmp, models)
                 else:
                     shutil.rmtree(tmp, ignore_errors=True)
-                if score >= RETRY_BELOW * expected:
+                if largest >= expected or (
+                    largest >= RETRY_BELOW * expected and took >= CHEAP_MAP_S
+                ):
                     break
             _, tmp, models = best
             if sparse.exists():
@@ -357,6 +370,7 @@ class Run:
 # image of another scene, a view SIFT cannot match: duck-queen's 10 of 14, KITTI's 25 of 26) is
 # what a new start rarely changes, and one more mapping costs 315 s at 500 images
 RETRY_BELOW = 2 / 3
+CHEAP_MAP_S = 30.0  # a mapping this quick is worth another start whenever images are left out
 
 
 def second_round(
