@@ -376,6 +376,7 @@ def test_a_cut_file_a_copy_and_a_pair_list_naming_missing_images(tmp_path, capsy
     assert main([*args, "--pairs", str(listed)]) == 0
     text = capsys.readouterr().out
     assert "1 pair(s) skipped: they name images not in the collection (gone.jpg)" in text
+    assert "note: 1 image(s) in no pair, never matched: cut.jpg" in text  # the list left it out
     assert len((out2 / "pairs.txt").read_text().splitlines()) == 5  # the reversed pair: once
     assert json.loads((out2 / "summary.json").read_text())["registered"] == 6
     listed.write_text("a.jpg b.jpg\n")

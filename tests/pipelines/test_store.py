@@ -23,7 +23,7 @@ from rord.io.images import list_images, read_image
 from rord.io.pairs import read_pairs, read_positions, write_pairs
 from rord.matching import match_heads
 from rord.nets.compact import CompactNet
-from rord.pipelines.pairs import by_radius, exhaustive, sequential
+from rord.pipelines.pairs import by_radius, exhaustive, graph_problems, pair_graph, sequential
 from rord.pipelines.stores.extract import extract_to_store, extractor_meta, iter_extract
 from rord.pipelines.stores.match import match_to_store
 from rord.presets import load_model
@@ -370,6 +370,21 @@ def test_pair_lists(tmp_path):
     out.write_text("a.jpg\n")
     with pytest.raises(RordError, match="expected"):
         read_pairs(out)
+
+
+def test_the_pair_graph_says_when_a_plan_is_split():
+    """Components largest first, images no pair holds, degrees; a connected plan has nothing to
+    say, a split one and a lone image one line each."""
+    names = [f"{i:02d}.png" for i in range(7)]
+    full = pair_graph(names[:6], sequential(names[:6], 2))
+    assert full == {"components": [6], "isolated": [], "degree": [2, 3.0, 4]}
+    assert graph_problems(full) == []
+    split = sequential(names[:3], 2) + [("03.png", "04.png")]
+    g = pair_graph(names, split)
+    assert g["components"] == [3, 2] and g["isolated"] == ["05.png", "06.png"]
+    lines = graph_problems(g)
+    assert len(lines) == 2 and "split into 2 groups of images (3, 2)" in lines[0]
+    assert "2 image(s) in no pair, never matched: 05.png, 06.png" in lines[1]
 
 
 @pytest.mark.shared_data("kitti_odometry_00")

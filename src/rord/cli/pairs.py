@@ -11,7 +11,7 @@ from rord.io.h5store import FeatureStore
 from rord.io.images import list_images
 from rord.io.pairs import read_positions, write_pairs
 from rord.pipelines.folder import PAIRS_MODES
-from rord.pipelines.pairs import by_radius, exhaustive, sequential
+from rord.pipelines.pairs import by_radius, exhaustive, graph_problems, pair_graph, sequential
 from rord.pipelines.retrieval import collection_vectors, retrieval_pairs
 
 RADIUS_ONLY = ("positions", "gps", "radius", "max_neighbours")
@@ -59,7 +59,13 @@ def cmd_pairs(args: argparse.Namespace) -> int:
         pos = read_positions(args.positions, gps=args.gps)
         pairs = by_radius(names, pos, args.radius, args.max_neighbours)
     write_pairs(args.out, pairs)
-    print(f"wrote {len(pairs)} pairs of {len(names)} images to {args.out}")
+    graph = pair_graph(names, pairs)
+    print(
+        f"wrote {len(pairs)} pairs of {len(names)} images to {args.out}"
+        + (f" ({graph['degree'][1]:g} per image, min {graph['degree'][0]})" if names else "")
+    )
+    for line in graph_problems(graph):
+        print(f"rord: warning: {line}", file=sys.stderr)
     return 0
 
 

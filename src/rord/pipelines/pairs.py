@@ -68,3 +68,44 @@ def by_radius(
                 if np.isfinite(d) and j != i and j < len(names):
                     keep.add((min(i, int(j)), max(i, int(j))))
     return [(names[i], names[j]) for i, j in sorted(keep)]
+
+
+def pair_graph(names: Sequence[str], pairs: Sequence[Pair]) -> dict:
+    """What a pair plan connects: ``components`` (their sizes, largest first: a plan split in
+    two can only give two models), ``isolated`` (names in no pair: never matched) and the
+    ``degree`` (min, median, max pairs per image)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    index = {n: k for k, n in enumerate(names)}
+    ij = np.array([(index[a], index[b]) for a, b in pairs if a in index and b in index], np.int64)
+    n = len(names)
+    ij = ij.reshape(-1, 2)
+    graph = coo_matrix((np.ones(len(ij)), (ij[:, 0], ij[:, 1])), shape=(n, n))
+    degree = np.bincount(ij.ravel(), minlength=n)
+    _, label = connected_components(graph, directed=False)
+    sizes = np.bincount(label[degree > 0]) if (degree > 0).any() else np.zeros(0, np.int64)
+    return {
+        "components": sorted((int(s) for s in sizes if s), reverse=True),
+        "isolated": [names[k] for k in np.flatnonzero(degree == 0)],
+        "degree": [int(degree.min()), float(np.median(degree)), int(degree.max())] if n else [],
+    }
+
+
+def graph_problems(graph: dict) -> list[str]:
+    """One line each for a split plan and for images no pair holds (empty when connected)."""
+    out = []
+    if len(graph["components"]) > 1:
+        sizes = ", ".join(map(str, graph["components"][:6]))
+        more = " …" if len(graph["components"]) > 6 else ""
+        out.append(
+            f"the pair plan is split into {len(graph['components'])} groups of images "
+            f"({sizes}{more}): they can only give separate models"
+        )
+    if graph["isolated"]:
+        iso = graph["isolated"]
+        out.append(
+            f"{len(iso)} image(s) in no pair, never matched: {', '.join(iso[:5])}"
+            + (" …" if len(iso) > 5 else "")
+        )
+    return out

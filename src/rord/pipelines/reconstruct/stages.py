@@ -17,7 +17,7 @@ from rord.io.pairs import read_pairs, write_pairs
 from rord.pipelines import colmap
 from rord.pipelines.cluster import check_scheduler
 from rord.pipelines.colmap import sift as colmap_sift
-from rord.pipelines.pairs import exhaustive, sequential
+from rord.pipelines.pairs import exhaustive, graph_problems, pair_graph, sequential
 from rord.pipelines.reconstruct.options import (
     LEARNED_STAGES,
     OUTPUTS,
@@ -133,9 +133,13 @@ class Run:
                     pairs = sequential(names, self.c["window"])
                 info["mode"] = info.get("mode", mode)
             write_pairs(pairs_file, pairs)
-            return {"pairs": len(pairs), **info}
+            return {"pairs": len(pairs), **info, "graph": pair_graph(names, pairs)}
 
         info = self.stage("pairs", (pairs_file,), run)
+        graph = info.get("graph") or pair_graph(names, read_pairs(pairs_file))
+        lo, mid, hi = graph["degree"]
+        say(self.progress, f"pairs: {info['pairs']}, {mid:g} per image (min {lo}, max {hi})")
+        self.problems += graph_problems(graph)
         if info.get("skipped"):
             missing = info["missing"]
             self.problems.append(
