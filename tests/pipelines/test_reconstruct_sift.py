@@ -345,6 +345,46 @@ def test_the_mapper_runs_again_while_images_are_left_out(tmp_path, monkeypatch):
     assert mapped(4, [(3, 10), (3, 30), (3, 20)]) == "3 30" and calls == [0, 1, 2]
 
 
+def test_the_match_stage_runs_its_two_rounds_and_resumes(tmp_path, monkeypatch):
+    """The match stage with ranked partners: each left-out image's first partners, then the rest
+    for the image the first round did not tie in, each round in plan order over the same store;
+    a rerun takes the finished stage's pairs without matching again."""
+    from rord.pipelines.reconstruct import stages
+    from rord.pipelines.reconstruct.options import default_conf
+
+    calls = []
+    learned = {
+        frozenset(p): n for p, n in {("a", "k1"): 300, ("a", "k2"): 200, ("b", "k1"): 20}.items()
+    }
+
+    def fake_match(features, todo, matches, *args, **kwargs):
+        calls.append(list(todo))
+        matches.touch()
+        return {"failed": {}}
+
+    def fake_counts(matches, todo):
+        return {frozenset(p): learned.get(frozenset(p), 0) for p in todo}
+
+    monkeypatch.setattr(stages, "match_store", fake_match)
+    monkeypatch.setattr(stages, "match_counts", fake_counts)
+    run = stages.Run.__new__(stages.Run)
+    run.c = dict(default_conf) | {"learned_first": 2, "learned_strong": 100}
+    run.out, run.root, run.progress, run.timings, run.problems = tmp_path, tmp_path, False, {}, []
+    run.pipe, run.device, run.dask = {"matcher": "aliked+lightglue"}, "cpu", False
+    run.state = stages.RunState(tmp_path, {"x": 1}, ("match",))
+    plan = [("a", "k1"), ("b", "k1"), ("a", "k2"), ("b", "k2"), ("a", "k3"), ("b", "k3")]
+    ranked = {
+        "a": [("a", "k1"), ("a", "k2"), ("a", "k3")],
+        "b": [("b", "k1"), ("b", "k2"), ("b", "k3")],
+    }
+    _, matched = run.match(tmp_path / "f.h5", plan, ranked)
+    assert calls[0] == [("a", "k1"), ("b", "k1"), ("a", "k2"), ("b", "k2")]
+    assert calls[1] == [*calls[0], ("b", "k3")] and matched == calls[1]  # a: two strong pairs
+    assert run.state.info("match")["rounds"] == [4, 1]
+    calls.clear()
+    assert run.match(tmp_path / "f.h5", plan, ranked)[1] == matched and calls == []
+
+
 @needs_pycolmap
 def test_a_cut_file_a_copy_and_a_pair_list_naming_missing_images(tmp_path, capsys):
     """A JPEG cut short midway (COLMAP decodes what is there; the learned extractor refuses it),
