@@ -305,17 +305,18 @@ def test_one_image_and_a_folder_where_nothing_overlaps(tmp_path, capsys):
 
 
 def test_the_mapper_runs_again_while_images_are_left_out(tmp_path, monkeypatch):
-    """A mapper start that leaves images out is tried again with the next seed and the better
-    attempt kept (COLMAP's random start decides forward-motion sequences); a complete attempt
-    is not repeated, nor a slow one that holds two thirds of the images; among equal counts the
-    one with more points wins."""
+    """A mapper start that leaves most images out is followed by the other mapper (COLMAP's
+    incremental start fails on forward motion, its global mapper does not); the better attempt
+    is kept and said; a complete attempt is not repeated, nor a slow one that holds two thirds
+    of the images; quick ones go on with the next seed, and among equal counts the one with
+    more points wins."""
     from rord.pipelines.reconstruct import stages
     from rord.pipelines.reconstruct.options import default_conf
 
     calls, counts = [], []
 
     def fake_map(database, root, sparse, kind, options, refine):
-        calls.append(options["random_seed"])
+        calls.append((kind[0], options["random_seed"]))
         sparse.mkdir(parents=True)
         n, points = counts[len(calls) - 1]
         (sparse / "images.bin").write_text(f"{n} {points}")
@@ -324,6 +325,7 @@ def test_the_mapper_runs_again_while_images_are_left_out(tmp_path, monkeypatch):
 
     def mapped(expected, attempts, slow=False):
         calls.clear()
+        run.problems = []
         counts[:] = attempts
         monkeypatch.setattr(stages, "CHEAP_MAP_S", 0.0 if slow else 1e9)
         folder = tmp_path / f"run{len(list(tmp_path.iterdir()))}"
@@ -337,12 +339,17 @@ def test_the_mapper_runs_again_while_images_are_left_out(tmp_path, monkeypatch):
     run = stages.Run.__new__(stages.Run)
     run.c = dict(default_conf) | {"map_attempts": 3}
     run.root, run.progress, run.timings = tmp_path, False, {}
-    assert mapped(5, [(2, 10), (5, 50), (3, 10)]) == "5 50" and calls == [0, 1]
+    assert mapped(5, [(2, 10), (5, 50)]) == "5 50" and calls == [("i", 0), ("g", 0)]
+    assert run.problems == [
+        "map: COLMAP's incremental mapper started badly; the model of its global mapper was kept"
+    ]
     # slow and most images in: kept at once (a few left out are the learned matcher's)
-    assert mapped(3, [(2, 10), (3, 10)], slow=True) == "2 10" and calls == [0]
-    assert mapped(6, [(2, 10), (6, 10)], slow=True) == "6 10" and calls == [0, 1]  # a bad start
+    assert mapped(3, [(2, 10)], slow=True) == "2 10" and calls == [("i", 0)]
+    assert mapped(6, [(2, 10), (3, 10), (6, 10)], slow=True) == "6 10"  # both started badly
+    assert calls == [("i", 0), ("g", 0), ("i", 1)] and run.problems == []
     # quick: every attempt while images are left out, the most points among equal counts
-    assert mapped(4, [(3, 10), (3, 30), (3, 20)]) == "3 30" and calls == [0, 1, 2]
+    assert mapped(4, [(3, 10), (3, 30), (3, 20)]) == "3 30"
+    assert calls == [("i", 0), ("i", 1), ("i", 2)]
 
 
 def test_the_match_stage_runs_its_two_rounds_and_resumes(tmp_path, monkeypatch):

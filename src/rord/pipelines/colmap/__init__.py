@@ -50,6 +50,10 @@ FIXED_INTRINSICS_GLOBAL: dict[str, Any] = {
     }
 }
 MAPPERS = ("incremental", "global")
+# the incremental mapper's global bundle adjustment after 40 % growth, not 10 %: on 200 frames of
+# 7-Scenes 28–67 % less mapping time over 5 seeds and settings at the same AUC@10 (−0.005 to
+# +0.006); duck-queen's mean AUC@10 over 5 seeds 0.551 against 0.525 (docs/results.md)
+INCREMENTAL_CONF: dict[str, Any] = {"ba_global_frames_ratio": 1.4, "ba_global_points_ratio": 1.4}
 
 
 def _pycolmap() -> Any:
@@ -277,7 +281,9 @@ def reconstruct(
     if kind not in MAPPERS:
         raise RordError(f"unknown mapper '{kind}' (known: {', '.join(MAPPERS)})")
     fixed = FIXED_INTRINSICS if kind == "incremental" else FIXED_INTRINSICS_GLOBAL
-    conf = merge_conf({} if refine_intrinsics else fixed, options, strict=False)
+    base = INCREMENTAL_CONF if kind == "incremental" else {}
+    conf = merge_conf(base, {} if refine_intrinsics else fixed, strict=False)
+    conf = merge_conf(conf, options, strict=False)
     output = Path(output)
     tmp = output.with_name(f".{output.name}.{uuid.uuid4().hex[:8]}.tmp")
     tmp.mkdir(parents=True)

@@ -323,25 +323,30 @@ class Run:
         return matches, [tuple(p) for p in info["matched"]]
 
     def map(self, stage: str, database: Path, sparse: Path, expected: int) -> list[dict]:
-        """COLMAP's mapper, attempt k with random seed k − 1 (a rerun maps alike). While images
-        are left out it runs again, up to ``map_attempts`` times, if the attempt was cheap
-        (under ``CHEAP_MAP_S``) or its largest model holds less than ``RETRY_BELOW`` of the
-        ``expected`` images (a bad start), and the best attempt is kept: most images in the
-        largest model, then in all, then the most points. The mapper's random start decides
-        whole collections: KITTI 01 (forward motion, 26 frames) gave 26 and 2 images in two runs
-        of the same database (91 s and 3.7 s); one duck-queen database gave AUC@10 0.19–0.58 over
-        8 seeds, and seeds 0–2 ranked this way keep the 0.58."""
+        """COLMAP's mapper, each attempt with its own random seed (a rerun maps alike). While
+        images are left out it runs again, up to ``map_attempts`` times, if the attempt was
+        cheap (under ``CHEAP_MAP_S``) or its largest model holds less than ``RETRY_BELOW`` of
+        the ``expected`` images (a bad start); after a bad start the next attempt is the other
+        mapper (incremental ↔ global). The best attempt is kept: most images in the largest
+        model, then in all, then the most points. The start decides whole collections: on KITTI
+        01 (forward motion, 26 frames) 3 of 5 incremental seeds registered 0–4 images (one
+        database), where the global mapper registered all 26 with every seed (AUC@10 0.83,
+        against 0.84 for the incremental runs that worked); one duck-queen database gave AUC@10
+        0.19–0.58 over 8 seeds, and seeds 0–2 ranked this way keep the 0.58."""
+        other = {"incremental": "global", "global": "incremental"}
 
         def run() -> dict:
-            best, tries = None, 0
+            best, tries, kind, seeds = None, 0, self.c["mapper"], {}
             for tries in range(1, self.c["map_attempts"] + 1):
                 tmp = sparse.with_name(f"{sparse.name}.try{tries}")
-                options = {"random_seed": tries - 1} | dict(self.c["mapper_options"] or {})
+                seed = seeds[kind] = seeds.get(kind, -1) + 1
+                options = {"random_seed": seed} | dict(self.c["mapper_options"] or {})
+                if kind != self.c["mapper"]:
+                    options = {"random_seed": seed}  # the user's options are the other's
                 t0 = time.perf_counter()
                 models = map_models(
-                    database, self.root, tmp, self.c["mapper"], options,
-                    refine=self.c["camera"] is None,
-                )  # fmt: skip
+                    database, self.root, tmp, kind, options, refine=self.c["camera"] is None
+                )
                 took = time.perf_counter() - t0
                 largest = len(models[0]["registered"]) if models else 0
                 score = (
@@ -352,22 +357,31 @@ class Run:
                 if best is None or score > best[0]:
                     if best is not None:
                         shutil.rmtree(best[1], ignore_errors=True)
-                    best = (score, tmp, models)
+                    best = (score, tmp, models, kind)
                 else:
                     shutil.rmtree(tmp, ignore_errors=True)
-                if largest >= expected or (
-                    largest >= RETRY_BELOW * expected and took >= CHEAP_MAP_S
-                ):
+                bad = largest < RETRY_BELOW * expected
+                if largest >= expected or (not bad and took >= CHEAP_MAP_S):
                     break
-            _, tmp, models = best
+                if bad and other[kind] not in seeds:
+                    kind = other[kind]
+                elif kind != self.c["mapper"]:
+                    kind = self.c["mapper"]
+            _, tmp, models, used = best
             if sparse.exists():
                 shutil.rmtree(sparse)
             os.replace(tmp, sparse)
             for m in models:
                 m["path"] = m["path"].replace(str(tmp), str(sparse), 1)
-            return {"models": models, "attempts": tries}
+            return {"models": models, "attempts": tries, "mapper": used}
 
-        return self.stage(stage, (sparse,), run)["models"]
+        info = self.stage(stage, (sparse,), run)
+        if info.get("mapper", self.c["mapper"]) != self.c["mapper"]:
+            self.problems.append(
+                f"{stage}: COLMAP's {self.c['mapper']} mapper started badly; the model of its "
+                f"{info['mapper']} mapper was kept"
+            )
+        return info["models"]
 
 
 # a bad mapper start leaves most images out (KITTI 01: 2–4 of 26); a model missing a few (an
