@@ -323,14 +323,14 @@ def test_the_mapper_runs_again_while_images_are_left_out(tmp_path, monkeypatch):
         names = [f"i{k}" for k in range(n)]
         return [{"registered": names, "points3D": points, "path": str(sparse)}]
 
-    def mapped(expected, attempts, slow=False):
+    def mapped(expected, attempts, slow=False, fallback=True):
         calls.clear()
         run.problems = []
         counts[:] = attempts
         monkeypatch.setattr(stages, "CHEAP_MAP_S", 0.0 if slow else 1e9)
         folder = tmp_path / f"run{len(list(tmp_path.iterdir()))}"
         run.state = stages.RunState(folder, {"x": 1}, ("map",))
-        models = run.map("map", tmp_path / "db", folder / "sparse", expected=expected)
+        models = run.map("map", tmp_path / "db", folder / "sparse", expected, fallback)
         assert sorted(p.name for p in folder.iterdir()) == ["reconstruct.json", "sparse"]
         assert models[0]["path"] == str(folder / "sparse")
         return (folder / "sparse" / "images.bin").read_text()
@@ -347,6 +347,10 @@ def test_the_mapper_runs_again_while_images_are_left_out(tmp_path, monkeypatch):
     assert mapped(3, [(2, 10)], slow=True) == "2 10" and calls == [("i", 0)]
     assert mapped(6, [(2, 10), (3, 10), (6, 10)], slow=True) == "6 10"  # both started badly
     assert calls == [("i", 0), ("g", 0), ("i", 1)] and run.problems == []
+    # SIFT's mapping under a learned matcher keeps COLMAP's own mapper (its model says where the
+    # learned matcher runs)
+    assert mapped(6, [(2, 10), (3, 10), (6, 10)], slow=True, fallback=False) == "6 10"
+    assert calls == [("i", 0), ("i", 1), ("i", 2)]
     # quick: every attempt while images are left out, the most points among equal counts
     assert mapped(4, [(3, 10), (3, 30), (3, 20)]) == "3 30"
     assert calls == [("i", 0), ("i", 1), ("i", 2)]

@@ -167,7 +167,11 @@ def _sift_first(run: Run) -> tuple[list[dict], str]:
     run.failed.update({n: f"{n}: COLMAP cannot read it" for n in info["unread"]})
     good = _readable(run, run.root)
     readable = set(good)
-    sift_models = run.map("sift_map", sift_db, out / "sparse_sift", len(good))
+    # SIFT's model decides where the learned matcher runs: only COLMAP's own mapper here (the
+    # global one, after a bad start, registered duck-queen's hard views at wrong poses and so
+    # kept the learned matcher from them: AUC@10 0.474 against 0.563); the last mapping has it
+    final = run.pipe["extractor"] is None
+    sift_models = run.map("sift_map", sift_db, out / "sparse_sift", len(good), fallback=final)
     keep = _largest(sift_models)
     ranked = None
     if run.pipe["extractor"] is None:

@@ -322,12 +322,14 @@ class Run:
         self.problems += list(info["failed"].values())
         return matches, [tuple(p) for p in info["matched"]]
 
-    def map(self, stage: str, database: Path, sparse: Path, expected: int) -> list[dict]:
+    def map(
+        self, stage: str, database: Path, sparse: Path, expected: int, fallback: bool = True
+    ) -> list[dict]:
         """COLMAP's mapper, each attempt with its own random seed (a rerun maps alike). While
         images are left out it runs again, up to ``map_attempts`` times, if the attempt was
         cheap (under ``CHEAP_MAP_S``) or its largest model holds less than ``RETRY_BELOW`` of
         the ``expected`` images (a bad start); after a bad start the next attempt is the other
-        mapper (incremental ↔ global). The best attempt is kept: most images in the largest
+        mapper (incremental ↔ global) unless ``fallback`` is off. The best attempt is kept: most images in the largest
         model, then in all, then the most points. The start decides whole collections: on KITTI
         01 (forward motion, 26 frames) 3 of 5 incremental seeds registered 0–4 images (one
         database), where the global mapper registered all 26 with every seed (AUC@10 0.83,
@@ -363,7 +365,7 @@ class Run:
                 bad = largest < RETRY_BELOW * expected
                 if largest >= expected or (not bad and took >= CHEAP_MAP_S):
                     break
-                if bad and other[kind] not in seeds:
+                if bad and fallback and other[kind] not in seeds:
                     kind = other[kind]
                 elif kind != self.c["mapper"]:
                     kind = self.c["mapper"]
