@@ -313,10 +313,11 @@ def test_the_mapper_runs_again_while_images_are_left_out(tmp_path, monkeypatch):
     from rord.pipelines.reconstruct import stages
     from rord.pipelines.reconstruct.options import default_conf
 
-    calls, counts = [], []
+    calls, counts, seen = [], [], []
 
     def fake_map(database, root, sparse, kind, options, refine):
         calls.append((kind[0], options["random_seed"]))
+        seen.append(options)
         sparse.mkdir(parents=True)
         n, points = counts[len(calls) - 1]
         (sparse / "images.bin").write_text(f"{n} {points}")
@@ -351,6 +352,13 @@ def test_the_mapper_runs_again_while_images_are_left_out(tmp_path, monkeypatch):
     # learned matcher runs)
     assert mapped(6, [(2, 10), (3, 10), (6, 10)], slow=True, fallback=False) == "6 10"
     assert calls == [("i", 0), ("i", 1), ("i", 2)]
+    # from LARGE_COLLECTION images the incremental mapper's global bundle adjustment runs less
+    # often (COLMAP's options below); the user's mapper options go over both
+    assert "ba_global_frames_ratio" not in seen[-1]
+    assert mapped(120, [(120, 1)]) == "120 1" and seen[-1]["ba_global_frames_ratio"] == 1.4
+    run.c["mapper_options"] = {"ba_global_frames_ratio": 1.2}
+    assert mapped(120, [(120, 1)]) == "120 1" and seen[-1]["ba_global_frames_ratio"] == 1.2
+    run.c["mapper_options"] = None
     # quick: every attempt while images are left out, the most points among equal counts
     assert mapped(4, [(3, 10), (3, 30), (3, 20)]) == "3 30"
     assert calls == [("i", 0), ("i", 1), ("i", 2)]

@@ -50,10 +50,13 @@ FIXED_INTRINSICS_GLOBAL: dict[str, Any] = {
     }
 }
 MAPPERS = ("incremental", "global")
-# the incremental mapper's global bundle adjustment after 40 % growth, not 10 %: on 200 frames of
-# 7-Scenes 28–67 % less mapping time over 5 seeds and settings at the same AUC@10 (−0.005 to
-# +0.006); duck-queen's mean AUC@10 over 5 seeds 0.551 against 0.525 (docs/results.md)
+# the incremental mapper's global bundle adjustment after 40 % growth, not 10 %, for large
+# collections (``rord reconstruct`` from LARGE_COLLECTION images): on 200 frames of 7-Scenes 28–67 %
+# less mapping time over 5 seeds and settings at the same AUC@10 (−0.006 to +0.006); on the
+# 11–14 images of duck-queen neutral (mean AUC@10 over 10 seeds 0.533 against 0.539) and the
+# mapping takes seconds either way, so small collections keep COLMAP's options (docs/results.md)
 INCREMENTAL_CONF: dict[str, Any] = {"ba_global_frames_ratio": 1.4, "ba_global_points_ratio": 1.4}
+LARGE_COLLECTION = 100
 
 
 def _pycolmap() -> Any:
@@ -281,9 +284,7 @@ def reconstruct(
     if kind not in MAPPERS:
         raise RordError(f"unknown mapper '{kind}' (known: {', '.join(MAPPERS)})")
     fixed = FIXED_INTRINSICS if kind == "incremental" else FIXED_INTRINSICS_GLOBAL
-    base = INCREMENTAL_CONF if kind == "incremental" else {}
-    conf = merge_conf(base, {} if refine_intrinsics else fixed, strict=False)
-    conf = merge_conf(conf, options, strict=False)
+    conf = merge_conf({} if refine_intrinsics else fixed, options, strict=False)
     output = Path(output)
     tmp = output.with_name(f".{output.name}.{uuid.uuid4().hex[:8]}.tmp")
     tmp.mkdir(parents=True)

@@ -342,9 +342,11 @@ class Run:
             for tries in range(1, self.c["map_attempts"] + 1):
                 tmp = sparse.with_name(f"{sparse.name}.try{tries}")
                 seed = seeds[kind] = seeds.get(kind, -1) + 1
-                options = {"random_seed": seed} | dict(self.c["mapper_options"] or {})
-                if kind != self.c["mapper"]:
-                    options = {"random_seed": seed}  # the user's options are the other's
+                options = {"random_seed": seed}
+                if kind == "incremental" and expected >= colmap.LARGE_COLLECTION:
+                    options |= colmap.INCREMENTAL_CONF
+                if kind == self.c["mapper"]:  # the user's options are for the mapper named
+                    options |= dict(self.c["mapper_options"] or {})
                 t0 = time.perf_counter()
                 models = map_models(
                     database, self.root, tmp, kind, options, refine=self.c["camera"] is None
