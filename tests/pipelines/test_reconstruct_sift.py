@@ -310,7 +310,7 @@ def test_the_mapper_runs_again_while_images_are_left_out(tmp_path, monkeypatch):
     is kept and said; a complete attempt is not repeated, nor a slow one that holds two thirds
     of the images; quick ones go on with the next seed, and among equal counts the one with
     more points wins."""
-    from rord.pipelines.reconstruct import stages
+    from rord.pipelines.reconstruct import mapping, stages
     from rord.pipelines.reconstruct.options import default_conf
 
     calls, counts, seen = [], [], []
@@ -328,7 +328,7 @@ def test_the_mapper_runs_again_while_images_are_left_out(tmp_path, monkeypatch):
         calls.clear()
         run.problems = []
         counts[:] = attempts
-        monkeypatch.setattr(stages, "CHEAP_MAP_S", 0.0 if slow else 1e9)
+        monkeypatch.setattr(mapping, "CHEAP_MAP_S", 0.0 if slow else 1e9)
         folder = tmp_path / f"run{len(list(tmp_path.iterdir()))}"
         run.state = stages.RunState(folder, {"x": 1}, ("map",))
         models = run.map("map", tmp_path / "db", folder / "sparse", expected, fallback)
@@ -336,7 +336,7 @@ def test_the_mapper_runs_again_while_images_are_left_out(tmp_path, monkeypatch):
         assert models[0]["path"] == str(folder / "sparse")
         return (folder / "sparse" / "images.bin").read_text()
 
-    monkeypatch.setattr(stages, "map_models", fake_map)
+    monkeypatch.setattr(mapping, "map_models", fake_map)
     run = stages.Run.__new__(stages.Run)
     run.c = dict(default_conf) | {"map_attempts": 3}
     run.root, run.progress, run.timings = tmp_path, False, {}

@@ -33,8 +33,9 @@ from rord.conf import atomic_write_bytes, atomic_write_json, merge_conf
 from rord.errors import RordError
 from rord.pipelines import colmap
 from rord.pipelines.colmap import sift as colmap_sift
+from rord.pipelines.reconstruct.mapping import place
 from rord.pipelines.reconstruct.options import LEARNED_PAIRS, default_conf
-from rord.pipelines.reconstruct.stages import SIFT_EXTRACTED, Run, place, say
+from rord.pipelines.reconstruct.stages import SIFT_EXTRACTED, Run, say
 from rord.pipelines.rotation.orient import camera_pair_angles
 from rord.pipelines.stores.oriented import MODES
 

@@ -1,12 +1,10 @@
-"""The stages of one ``reconstruct`` call (``Run``), and COLMAP's mapper into a model folder."""
+"""The stages of one ``reconstruct`` call (``Run``)."""
 
 from __future__ import annotations
 
-import os
 import shutil
 import sys
 import time
-import uuid
 from pathlib import Path
 
 from rord.conf import merge_conf
@@ -18,6 +16,7 @@ from rord.pipelines import colmap
 from rord.pipelines.cluster import check_scheduler
 from rord.pipelines.colmap import sift as colmap_sift
 from rord.pipelines.pairs import exhaustive, graph_problems, pair_graph, sequential
+from rord.pipelines.reconstruct.mapping import map_attempts
 from rord.pipelines.reconstruct.options import (
     LEARNED_STAGES,
     OUTPUTS,
@@ -325,74 +324,23 @@ class Run:
     def map(
         self, stage: str, database: Path, sparse: Path, expected: int, fallback: bool = True
     ) -> list[dict]:
-        """COLMAP's mapper, each attempt with its own random seed (a rerun maps alike). While
-        images are left out it runs again, up to ``map_attempts`` times, if the attempt was
-        cheap (under ``CHEAP_MAP_S``) or its largest model holds less than ``RETRY_BELOW`` of
-        the ``expected`` images (a bad start); after a bad start the next attempt is the other
-        mapper (incremental ↔ global) unless ``fallback`` is off. The best attempt is kept: most images in the largest
-        model, then in all, then the most points. The start decides whole collections: on KITTI
-        01 (forward motion, 26 frames) 3 of 5 incremental seeds registered 0–4 images (one
-        database), where the global mapper registered all 26 with every seed (AUC@10 0.83,
-        against 0.84 for the incremental runs that worked); one duck-queen database gave AUC@10
-        0.19–0.58 over 8 seeds, and seeds 0–2 ranked this way keep the 0.58."""
-        other = {"incremental": "global", "global": "incremental"}
+        """The ``stage`` of COLMAP's mapper into ``sparse`` (``mapping.map_attempts``: seeded
+        attempts, the other mapper after a bad start unless ``fallback`` is off)."""
+        c = self.c
 
         def run() -> dict:
-            best, tries, kind, seeds = None, 0, self.c["mapper"], {}
-            for tries in range(1, self.c["map_attempts"] + 1):
-                tmp = sparse.with_name(f"{sparse.name}.try{tries}")
-                seed = seeds[kind] = seeds.get(kind, -1) + 1
-                options = {"random_seed": seed}
-                if kind == "incremental" and expected >= colmap.LARGE_COLLECTION:
-                    options |= colmap.INCREMENTAL_CONF
-                if kind == self.c["mapper"]:  # the user's options are for the mapper named
-                    options |= dict(self.c["mapper_options"] or {})
-                t0 = time.perf_counter()
-                models = map_models(
-                    database, self.root, tmp, kind, options, refine=self.c["camera"] is None
-                )
-                took = time.perf_counter() - t0
-                largest = len(models[0]["registered"]) if models else 0
-                score = (
-                    largest,
-                    len({n for m in models for n in m["registered"]}),
-                    models[0]["points3D"] if models else 0,
-                )
-                if best is None or score > best[0]:
-                    if best is not None:
-                        shutil.rmtree(best[1], ignore_errors=True)
-                    best = (score, tmp, models, kind)
-                else:
-                    shutil.rmtree(tmp, ignore_errors=True)
-                bad = largest < RETRY_BELOW * expected
-                if largest >= expected or (not bad and took >= CHEAP_MAP_S):
-                    break
-                if bad and fallback and other[kind] not in seeds:
-                    kind = other[kind]
-                elif kind != self.c["mapper"]:
-                    kind = self.c["mapper"]
-            _, tmp, models, used = best
-            if sparse.exists():
-                shutil.rmtree(sparse)
-            os.replace(tmp, sparse)
-            for m in models:
-                m["path"] = m["path"].replace(str(tmp), str(sparse), 1)
-            return {"models": models, "attempts": tries, "mapper": used}
+            return map_attempts(
+                database, self.root, sparse, expected, c["mapper"], c["mapper_options"],
+                c["map_attempts"], refine=c["camera"] is None, fallback=fallback,
+            )  # fmt: skip
 
         info = self.stage(stage, (sparse,), run)
-        if info.get("mapper", self.c["mapper"]) != self.c["mapper"]:
+        if info.get("mapper", c["mapper"]) != c["mapper"]:
             self.problems.append(
-                f"{stage}: COLMAP's {self.c['mapper']} mapper started badly; the model of its "
+                f"{stage}: COLMAP's {c['mapper']} mapper started badly; the model of its "
                 f"{info['mapper']} mapper was kept"
             )
         return info["models"]
-
-
-# a bad mapper start leaves most images out (KITTI 01: 2–4 of 26); a model missing a few (an
-# image of another scene, a view SIFT cannot match: duck-queen's 10 of 14, KITTI's 25 of 26) is
-# what a new start rarely changes, and one more mapping costs 315 s at 500 images
-RETRY_BELOW = 2 / 3
-CHEAP_MAP_S = 30.0  # a mapping this quick is worth another start whenever images are left out
 
 
 def second_round(
@@ -407,59 +355,3 @@ def second_round(
             for x in key:
                 held[x] = held.get(x, 0) + 1
     return {p for x, lst in ranked.items() if held.get(x, 0) < 2 for p in lst[first:]}
-
-
-def place(src: Path, dst: Path, models: list[dict]) -> None:
-    """The chosen model folder as ``dst`` (a copy, replaced atomically); ``models``' paths too."""
-    tmp = dst.with_name(f".{dst.name}.{uuid.uuid4().hex[:8]}.tmp")
-    try:
-        shutil.copytree(src, tmp)
-        if dst.exists():
-            shutil.rmtree(dst)
-        os.replace(tmp, dst)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-    for m in models:
-        m["path"] = (
-            str(dst / Path(m["path"]).relative_to(src)) if m["path"] != str(src) else str(dst)
-        )
-
-
-def map_models(
-    database: Path, root: Path, sparse: Path, kind: str, options: dict | None, refine: bool
-) -> list[dict]:
-    """COLMAP's mapper into a temporary folder; one model's files go straight into ``sparse``,
-    several into ``sparse/0``, ``sparse/1`` … (largest first); then moved into place. Intrinsics
-    are refined (``refine``) unless they were given: EXIF focal lengths are a prior. A model
-    whose images all lie in a larger one (COLMAP keeps such a failed start) is dropped."""
-    tmp = sparse.with_name(f".{sparse.name}.{uuid.uuid4().hex[:8]}.tmp")
-    try:
-        rows, seen = [], set()
-        for r in colmap.reconstruct(database, root, tmp, options or None, refine, kind):
-            if set(r["registered"]) <= seen:
-                shutil.rmtree(tmp / str(r["model"]))
-                continue
-            seen |= set(r["registered"])
-            rows.append(r)
-        if len(rows) == 1:
-            only = tmp / str(rows[0]["model"])
-            for p in only.iterdir():
-                os.replace(p, tmp / p.name)
-            only.rmdir()
-            rows[0]["path"] = str(sparse)
-        else:
-            staging = tmp / ".order"
-            staging.mkdir()
-            for k, r in enumerate(rows):  # renumber largest first
-                os.replace(tmp / str(r["model"]), staging / str(k))
-            for p in staging.iterdir():
-                os.replace(p, tmp / p.name)
-            staging.rmdir()
-            for k, r in enumerate(rows):
-                r["model"], r["path"] = k, str(sparse / str(k))
-        if sparse.exists():
-            shutil.rmtree(sparse)
-        os.replace(tmp, sparse)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-    return rows
