@@ -251,6 +251,19 @@ def test_the_learned_matcher_goes_where_sift_failed():
     assert ("i2", "i5") not in learned_partners(pairs, unreadable, keep, counts, 2)["i5"]
 
 
+def test_the_partners_of_a_left_out_image_are_matched_among_themselves():
+    """The planned pairs among each left-out image's first partners (their learned keypoints
+    then make 3D points to register it on), once each, in plan order; unplanned ones are not
+    added."""
+    from rord.pipelines.reconstruct.run import partner_links
+
+    plan = [("a", "b"), ("b", "c"), ("c", "x"), ("a", "x"), ("b", "x"), ("d", "x"), ("a", "c")]
+    ranked = {"x": [("a", "x"), ("c", "x"), ("b", "x"), ("d", "x")]}
+    assert partner_links(plan, ranked, 2) == [("a", "c")]
+    assert partner_links(plan, ranked, 3) == [("a", "b"), ("b", "c"), ("a", "c")]
+    assert partner_links(plan, ranked, None) == [("a", "b"), ("b", "c"), ("a", "c")]  # no (d, ·)
+
+
 def test_the_second_round_goes_only_to_images_the_first_did_not_tie_in():
     """An image with two first-round pairs of ≥ `strong` learned matches gets no more pairs;
     one with fewer gets the rest of its partners; a pair of two such images counts for both."""

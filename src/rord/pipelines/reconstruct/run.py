@@ -113,6 +113,23 @@ def learned_partners(
     return {x: [pairs[i] for _, i in sorted(lst)[:k]] for x, lst in partners.items()}
 
 
+def partner_links(
+    pairs: list[tuple[str, str]], ranked: dict[str, list[tuple[str, str]]], first: int | None
+) -> list[tuple[str, str]]:
+    """The planned pairs among each left-out image's ``first`` partners (all of them: None). A
+    learned keypoint of a partner matched only to the left-out image is in no 3D point, and the
+    mapper registers an image on 3D points: matched among themselves too, the partners' learned
+    keypoints are triangulated, and the left-out image can be registered on them."""
+    planned = set(pairs)
+    links = set()
+    for x, lst in ranked.items():
+        tops = [b if a == x else a for a, b in lst[:first]]
+        for i, u in enumerate(tops):
+            for v in tops[i + 1 :]:
+                links |= {p for p in ((u, v), (v, u)) if p in planned}
+    return in_plan_order(pairs, links)
+
+
 def in_plan_order(pairs: list[tuple[str, str]], chosen) -> list[tuple[str, str]]:
     """The pairs of ``chosen`` (any iterable of planned pairs), once each, in plan order."""
     want = set(chosen)
@@ -174,7 +191,7 @@ def _sift_first(run: Run) -> tuple[list[dict], str]:
     final = run.pipe["extractor"] is None
     sift_models = run.map("sift_map", sift_db, out / "sparse_sift", len(good), fallback=final)
     keep = _largest(sift_models)
-    ranked = None
+    ranked, links = None, []
     if run.pipe["extractor"] is None:
         todo = []
     elif c["learned_pairs"] == "all":
@@ -182,7 +199,8 @@ def _sift_first(run: Run) -> tuple[list[dict], str]:
     else:
         counts = colmap_sift.pair_match_counts(sift_db)
         ranked = learned_partners(pairs, readable, keep, counts, c["learned_partners"])
-        todo = in_plan_order(pairs, (p for lst in ranked.values() for p in lst))
+        links = partner_links(pairs, ranked, c["learned_first"])
+        todo = in_plan_order(pairs, [*(p for lst in ranked.values() for p in lst), *links])
     chosen, models = "sift", sift_models
     if todo:
         say(run.progress, f"the learned matcher on up to {len(todo)} of {len(pairs)} pairs")
@@ -192,7 +210,7 @@ def _sift_first(run: Run) -> tuple[list[dict], str]:
         # a file COLMAP decoded but the learned extractor could not (a JPEG cut short) is out
         todo = [(a, b) for a, b in todo if a not in run.failed and b not in run.failed]
     if todo:
-        matches, todo = run.match(features, todo, ranked)
+        matches, todo = run.match(features, todo, ranked, links)
         database = out / "database.db"
 
         def verify() -> dict:

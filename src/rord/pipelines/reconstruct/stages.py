@@ -279,11 +279,13 @@ class Run:
         features: Path,
         pairs: list[tuple[str, str]],
         ranked: dict[str, list[tuple[str, str]]] | None = None,
+        links: list[tuple[str, str]] = (),
     ) -> tuple[Path, list[tuple[str, str]]]:
         """The ``match`` stage → (matches.h5, the pairs matched). With ``ranked`` (each image SIFT
-        left out → its partners, best first) in two rounds: each image's ``learned_first`` best,
-        then the rest of its partners only for an image with fewer than two pairs of at least
-        ``learned_strong`` matches, so an image the first round ties in costs no more pairs."""
+        left out → its partners, best first) in two rounds: each image's ``learned_first`` best
+        and the ``links`` among them, then the rest of its partners only for an image with fewer
+        than two pairs of at least ``learned_strong`` matches, so an image the first round ties
+        in costs no more pairs."""
         c, matches = self.c, self.out / "matches.h5"
         first = c["learned_first"] if ranked is not None else None
         allowed = set(pairs)
@@ -304,7 +306,7 @@ class Run:
             if first is None:
                 res = match(pairs)
                 return {"failed": res["failed"], "pairs": len(pairs), "matched": pairs}
-            one = {p for lst in ranked.values() for p in lst[:first]} & allowed
+            one = ({p for lst in ranked.values() for p in lst[:first]} | set(links)) & allowed
             todo = [p for p in pairs if p in one]
             res = match(todo)
             counts = match_counts(matches, todo)
