@@ -377,6 +377,37 @@ def test_the_mapper_runs_again_while_images_are_left_out(tmp_path, monkeypatch):
     assert calls == [("i", 0), ("i", 1), ("i", 2)]
 
 
+def test_a_scene_the_mapping_left_out_is_mapped_alone(tmp_path, monkeypatch):
+    """A folder of several scenes: a group of verified pairs (a scene) that the models leave
+    mostly out is mapped on its own images (then with the other mapper if that fails), and its
+    model joins the others, renumbered largest first; a small group or one already in a model
+    is left alone."""
+    from rord.pipelines.reconstruct import mapping
+
+    calls = []
+
+    def fake_map(database, root, sparse, kind, options, refine):
+        names = options.get("image_names")
+        calls.append((kind, len(names) if names else None))
+        sparse.mkdir(parents=True)
+        got = {None: 30, 20: 0 if kind == "incremental" else 18}[len(names) if names else None]
+        reg = [f"s{k}" for k in range(got)] if names is None else names[:got]
+        (sparse / "images.bin").write_text(kind)
+        return [{"model": 0, "registered": reg, "points3D": 1, "path": str(sparse)}] if got else []
+
+    groups = [[f"s{k}" for k in range(30)], [f"t{k}" for k in range(20)], ["u0", "u1", "u2"]]
+    monkeypatch.setattr(mapping, "map_models", fake_map)
+    monkeypatch.setattr(mapping, "verified_groups", lambda db: groups)
+    info = mapping.map_attempts(
+        tmp_path / "db", tmp_path, tmp_path / "sparse", 53, "incremental", None, 1, True
+    )
+    assert calls == [("incremental", None), ("incremental", 20), ("global", 20)]
+    assert info["groups_mapped"] == 1
+    assert [(m["model"], len(m["registered"])) for m in info["models"]] == [(0, 30), (1, 18)]
+    assert (tmp_path / "sparse" / "1" / "images.bin").read_text() == "global"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["sparse"]
+
+
 def test_the_match_stage_runs_its_two_rounds_and_resumes(tmp_path, monkeypatch):
     """The match stage with ranked partners: each left-out image's first partners, then the rest
     for the image the first round did not tie in, each round in plan order over the same store;

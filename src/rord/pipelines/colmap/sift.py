@@ -247,6 +247,23 @@ def pair_match_counts(database: str | Path) -> dict[frozenset, int]:
     return out
 
 
+def verified_counts(database: str | Path) -> dict[frozenset, int]:
+    """{image name a, b} → the inlier matches of the pair's verified two-view geometry."""
+    pycolmap = _pycolmap()
+    db = pycolmap.Database.open(str(database))
+    try:
+        names = {im.image_id: im.name for im in db.read_all_images()}
+        pair_ids, counts = db.read_two_view_geometry_num_inliers()
+    finally:
+        db.close()
+    out = {}
+    for pid, n in zip(pair_ids, counts):
+        i, j = pycolmap.pair_id_to_image_pair(int(pid))
+        if i in names and j in names and n > 0:
+            out[frozenset((names[i], names[j]))] = int(n)
+    return out
+
+
 COLMAP_MAX_EDGE = 3200  # FeatureExtractionOptions.max_image_size: COLMAP's own default
 
 

@@ -9,13 +9,20 @@ import time
 import uuid
 from pathlib import Path
 
+import numpy as np
+
 from rord.pipelines import colmap
 
 # a bad mapper start leaves most images out (KITTI 01: 2–4 of 26); a model missing a few (an
 # image of another scene, a view SIFT cannot match: duck-queen's 10 of 14, KITTI's 25 of 26) is
 # what a new start rarely changes, and one more mapping costs 315 s at 500 images
 RETRY_BELOW = 2 / 3
+MIN_GROUP = 10  # COLMAP's min_model_size: a smaller group gives no model of its own anyway
 CHEAP_MAP_S = 30.0  # a mapping this quick is worth another start whenever images are left out
+
+
+def other_mapper(kind: str) -> str:
+    return "global" if kind == "incremental" else "incremental"
 
 
 def map_attempts(
@@ -73,12 +80,101 @@ def map_attempts(
         elif kind != mapper:
             kind = mapper
     _, tmp, models, used = best
+    models, rescued = _map_groups(
+        database, root, tmp, models, mapper, mapper_options, expected, refine, fallback
+    )
     if sparse.exists():
         shutil.rmtree(sparse)
     os.replace(tmp, sparse)
     for m in models:
         m["path"] = m["path"].replace(str(tmp), str(sparse), 1)
-    return {"models": models, "attempts": tries, "mapper": used}
+    return {"models": models, "attempts": tries, "mapper": used, "groups_mapped": rescued}
+
+
+def verified_groups(database: Path, min_inliers: int = 15) -> list[list[str]]:
+    """The images of each connected group of verified pairs (≥ ``min_inliers``), largest first:
+    the scenes of a folder that holds several."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    from rord.pipelines.colmap.sift import verified_counts
+
+    edges = [tuple(k) for k, n in verified_counts(database).items() if n >= min_inliers]
+    names = sorted({n for e in edges for n in e})
+    if not names:
+        return []
+    index = {n: k for k, n in enumerate(names)}
+    ij = np.array([(index[a], index[b]) for a, b in edges], np.int64).reshape(-1, 2)
+    graph = coo_matrix((np.ones(len(ij)), (ij[:, 0], ij[:, 1])), shape=(len(names),) * 2)
+    _, label = connected_components(graph, directed=False)
+    groups: dict[int, list[str]] = {}
+    for n, g in zip(names, label):
+        groups.setdefault(int(g), []).append(n)
+    return sorted(groups.values(), key=len, reverse=True)
+
+
+def _map_groups(
+    database: Path,
+    root: Path,
+    folder: Path,
+    models: list[dict],
+    mapper: str,
+    mapper_options: dict | None,
+    expected: int,
+    refine: bool,
+    fallback: bool,
+) -> tuple[list[dict], int]:
+    """Each group of verified pairs (a scene of the folder) of at least ``MIN_GROUP`` images
+    that the models leave mostly out, mapped alone: COLMAP maps a second scene only after the
+    first, and one failed start there loses it whole (KITTI 01's 26 frames beside 100 of
+    7-Scenes and duck-queen's 14: 0 of 26 registered). Its models join ``models`` in
+    ``folder`` (renumbered largest first). Returns (models, groups mapped)."""
+    done = {n for m in models for n in m["registered"]}
+    todo = [
+        g
+        for g in verified_groups(database)
+        if len(g) >= MIN_GROUP and len(done & set(g)) < RETRY_BELOW * len(g)
+    ]
+    if not todo:
+        return models, 0
+    parts = [(folder, models)]
+    for k, group in enumerate(todo):
+        kinds = [mapper, other_mapper(mapper)] if fallback else [mapper]
+        best = None
+        for kind in kinds:
+            sub = folder.with_name(f"{folder.name}.group{k}.{kind}")
+            options = {"random_seed": 0, "image_names": list(group)}
+            if kind == mapper:
+                options |= dict(mapper_options or {})
+            got = map_models(database, root, sub, kind, options, refine=refine)
+            largest = len(got[0]["registered"]) if got else 0
+            if best is None or largest > best[0]:
+                if best is not None:
+                    shutil.rmtree(best[1], ignore_errors=True)
+                best = (largest, sub, got)
+            else:
+                shutil.rmtree(sub, ignore_errors=True)
+            if largest >= RETRY_BELOW * len(group):
+                break
+        if best[2]:
+            parts.append((best[1], best[2]))
+        else:
+            shutil.rmtree(best[1], ignore_errors=True)
+    return _gather(parts, folder), len(todo)
+
+
+def _gather(parts: list[tuple[Path, list[dict]]], folder: Path) -> list[dict]:
+    """The models of several mapper outputs as one folder's ``0``, ``1`` … (largest first)."""
+    staging = folder.with_name(f".{folder.name}.{uuid.uuid4().hex[:8]}.gather")
+    staging.mkdir()
+    rows = sorted((m for _, ms in parts for m in ms), key=lambda m: -len(m["registered"]))
+    for k, m in enumerate(rows):
+        os.replace(m["path"], staging / str(k))
+        m["model"], m["path"] = k, str(folder / str(k))
+    for p, _ in parts:
+        shutil.rmtree(p, ignore_errors=True)
+    os.replace(staging, folder)
+    return rows
 
 
 def place(src: Path, dst: Path, models: list[dict]) -> None:
