@@ -91,9 +91,11 @@ def map_attempts(
     return {"models": models, "attempts": tries, "mapper": used, "groups_mapped": rescued}
 
 
-def verified_groups(database: Path, min_inliers: int = 15) -> list[list[str]]:
-    """The images of each connected group of verified pairs (≥ ``min_inliers``), largest first:
-    the scenes of a folder that holds several."""
+def verified_groups(database: Path, min_inliers: int = 30) -> list[list[str]]:
+    """The images of each connected group of verified pairs (≥ ``min_inliers``, the inliers
+    COLMAP needs to register an image), largest first: the scenes of a folder that holds
+    several. At 15, two false learned pairs (15 and 16 inliers) joined KITTI 01's 26 frames to
+    7-Scenes and duck-queen in one group."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
