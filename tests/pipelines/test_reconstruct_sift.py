@@ -350,6 +350,7 @@ def test_the_mapper_runs_again_while_images_are_left_out(tmp_path, monkeypatch):
         return (folder / "sparse" / "images.bin").read_text()
 
     monkeypatch.setattr(mapping, "map_models", fake_map)
+    monkeypatch.setattr(mapping, "verified_groups", lambda db: [])  # one scene: nothing to add
     run = stages.Run.__new__(stages.Run)
     run.c = dict(default_conf) | {"map_attempts": 3}
     run.root, run.progress, run.timings = tmp_path, False, {}
