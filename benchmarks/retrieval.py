@@ -46,20 +46,9 @@ def true_pairs(images: Path, work: Path, min_inliers: int) -> set[frozenset]:
 def verified_pairs(db: Path, min_inliers: int) -> set[frozenset]:
     """The pairs of a COLMAP database verified with at least ``min_inliers`` inliers (0: every
     pair it matched)."""
-    import pycolmap
+    from rord.pipelines.colmap.sift import verified_counts
 
-    d = pycolmap.Database.open(str(db))
-    try:
-        names = {im.image_id: im.name for im in d.read_all_images()}
-        pair_ids, geoms = d.read_two_view_geometries()
-    finally:
-        d.close()
-    out = set()
-    for pid, g in zip(pair_ids, geoms):
-        if len(g.inlier_matches) >= min_inliers:
-            i, j = pycolmap.pair_id_to_image_pair(int(pid))
-            out.add(frozenset((names[i], names[j])))
-    return out
+    return {k for k, n in verified_counts(db).items() if n >= min_inliers}
 
 
 def main() -> None:

@@ -70,25 +70,42 @@ def by_radius(
     return [(names[i], names[j]) for i, j in sorted(keep)]
 
 
-def pair_graph(names: Sequence[str], pairs: Sequence[Pair]) -> dict:
-    """What a pair plan connects: ``components`` (their sizes, largest first: a plan split in
-    two can only give two models), ``isolated`` (names in no pair: never matched) and the
-    ``degree`` (min, median, max pairs per image)."""
+def connected_groups(names: Sequence[str], pairs: Sequence[Pair]) -> list[list[str]]:
+    """The images of each connected group of ``pairs`` over ``names`` (an image in no pair is a
+    group of its own), largest first, each in ``names`` order."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
     index = {n: k for k, n in enumerate(names)}
     ij = np.array([(index[a], index[b]) for a, b in pairs if a in index and b in index], np.int64)
-    n = len(names)
     ij = ij.reshape(-1, 2)
+    n = len(names)
     graph = coo_matrix((np.ones(len(ij)), (ij[:, 0], ij[:, 1])), shape=(n, n))
-    degree = np.bincount(ij.ravel(), minlength=n)
     _, label = connected_components(graph, directed=False)
-    sizes = np.bincount(label[degree > 0]) if (degree > 0).any() else np.zeros(0, np.int64)
+    groups: dict[int, list[str]] = {}
+    for name, g in zip(names, label):
+        groups.setdefault(int(g), []).append(name)
+    return sorted(groups.values(), key=len, reverse=True)
+
+
+def pair_graph(names: Sequence[str], pairs: Sequence[Pair]) -> dict:
+    """What a pair plan connects: ``components`` (their sizes, largest first: a plan split in
+    two can only give two models), ``isolated`` (names in no pair: never matched) and the
+    ``degree`` (min, median, max pairs per image)."""
+    index = {n: k for k, n in enumerate(names)}
+    kept = [(a, b) for a, b in pairs if a in index and b in index]
+    degree = np.bincount(
+        np.array([index[x] for p in kept for x in p], np.int64), minlength=len(names)
+    )
+    isolated = [names[k] for k in np.flatnonzero(degree == 0)]
+    alone = set(isolated)
+    groups = [g for g in connected_groups(names, kept) if not (len(g) == 1 and g[0] in alone)]
     return {
-        "components": sorted((int(s) for s in sizes if s), reverse=True),
-        "isolated": [names[k] for k in np.flatnonzero(degree == 0)],
-        "degree": [int(degree.min()), float(np.median(degree)), int(degree.max())] if n else [],
+        "components": [len(g) for g in groups],
+        "isolated": isolated,
+        "degree": [int(degree.min()), float(np.median(degree)), int(degree.max())]
+        if len(names)
+        else [],
     }
 
 

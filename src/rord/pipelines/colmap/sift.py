@@ -232,34 +232,28 @@ def add_store_matches(
 def pair_match_counts(database: str | Path) -> dict[frozenset, int]:
     """{image name a, b} → SIFT's match count for the pair (before verification): how much two
     images seem to share, the ranking of partners for the learned matcher."""
+    return _pair_counts(database, "read_num_matches")
+
+
+def verified_counts(database: str | Path) -> dict[frozenset, int]:
+    """{image name a, b} → the inlier matches of each pair's verified two-view geometry (0 for
+    a pair verification rejected)."""
+    return _pair_counts(database, "read_two_view_geometry_num_inliers")
+
+
+def _pair_counts(database: str | Path, reader: str) -> dict[frozenset, int]:
+    """{image name a, b} → the per-pair count of the ``pycolmap.Database`` method ``reader``."""
     pycolmap = _pycolmap()
     db = pycolmap.Database.open(str(database))
     try:
         names = {im.image_id: im.name for im in db.read_all_images()}
-        pair_ids, counts = db.read_num_matches()
+        pair_ids, counts = getattr(db, reader)()
     finally:
         db.close()
     out = {}
     for pid, n in zip(pair_ids, counts):
         i, j = pycolmap.pair_id_to_image_pair(int(pid))
         if i in names and j in names:
-            out[frozenset((names[i], names[j]))] = int(n)
-    return out
-
-
-def verified_counts(database: str | Path) -> dict[frozenset, int]:
-    """{image name a, b} → the inlier matches of the pair's verified two-view geometry."""
-    pycolmap = _pycolmap()
-    db = pycolmap.Database.open(str(database))
-    try:
-        names = {im.image_id: im.name for im in db.read_all_images()}
-        pair_ids, counts = db.read_two_view_geometry_num_inliers()
-    finally:
-        db.close()
-    out = {}
-    for pid, n in zip(pair_ids, counts):
-        i, j = pycolmap.pair_id_to_image_pair(int(pid))
-        if i in names and j in names and n > 0:
             out[frozenset((names[i], names[j]))] = int(n)
     return out
 

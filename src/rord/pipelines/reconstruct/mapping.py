@@ -9,9 +9,8 @@ import time
 import uuid
 from pathlib import Path
 
-import numpy as np
-
 from rord.pipelines import colmap
+from rord.pipelines.pairs import connected_groups
 
 # a bad mapper start leaves most images out (KITTI 01: 2–4 of 26); a model missing a few (an
 # image of another scene, a view SIFT cannot match: duck-queen's 10 of 14, KITTI's 25 of 26) is
@@ -22,6 +21,7 @@ CHEAP_MAP_S = 30.0  # a mapping this quick is worth another start whenever image
 
 
 def other_mapper(kind: str) -> str:
+    """incremental ↔ global."""
     return "global" if kind == "incremental" else "incremental"
 
 
@@ -47,7 +47,6 @@ def map_attempts(
     mapper registered all 26 with every seed (AUC@10 0.83, against 0.84 for the incremental runs
     that worked). ``mapper_options`` are the named mapper's; from ``colmap.LARGE_COLLECTION``
     images the incremental one also takes ``colmap.INCREMENTAL_CONF``."""
-    other = {"incremental": "global", "global": "incremental"}
     best, tries, kind, seeds = None, 0, mapper, {}
     for tries in range(1, attempts + 1):
         tmp = sparse.with_name(f"{sparse.name}.try{tries}")
@@ -75,8 +74,8 @@ def map_attempts(
         bad = largest < RETRY_BELOW * expected
         if largest >= expected or (not bad and took >= CHEAP_MAP_S):
             break
-        if bad and fallback and other[kind] not in seeds:
-            kind = other[kind]
+        if bad and fallback and other_mapper(kind) not in seeds:
+            kind = other_mapper(kind)
         elif kind != mapper:
             kind = mapper
     _, tmp, models, used = best
@@ -96,23 +95,10 @@ def verified_groups(database: Path, min_inliers: int = 30) -> list[list[str]]:
     COLMAP needs to register an image), largest first: the scenes of a folder that holds
     several. At 15, two false learned pairs (15 and 16 inliers) joined KITTI 01's 26 frames to
     7-Scenes and duck-queen in one group."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
     from rord.pipelines.colmap.sift import verified_counts
 
     edges = [tuple(k) for k, n in verified_counts(database).items() if n >= min_inliers]
-    names = sorted({n for e in edges for n in e})
-    if not names:
-        return []
-    index = {n: k for k, n in enumerate(names)}
-    ij = np.array([(index[a], index[b]) for a, b in edges], np.int64).reshape(-1, 2)
-    graph = coo_matrix((np.ones(len(ij)), (ij[:, 0], ij[:, 1])), shape=(len(names),) * 2)
-    _, label = connected_components(graph, directed=False)
-    groups: dict[int, list[str]] = {}
-    for n, g in zip(names, label):
-        groups.setdefault(int(g), []).append(n)
-    return sorted(groups.values(), key=len, reverse=True)
+    return connected_groups(sorted({n for e in edges for n in e}), edges)
 
 
 def _map_groups(

@@ -135,7 +135,8 @@ class Run:
             return {"pairs": len(pairs), **info, "graph": pair_graph(names, pairs)}
 
         info = self.stage("pairs", (pairs_file,), run)
-        graph = info.get("graph") or pair_graph(names, read_pairs(pairs_file))
+        pairs = read_pairs(pairs_file)
+        graph = info.get("graph") or pair_graph(names, pairs)
         lo, mid, hi = graph["degree"]
         say(self.progress, f"pairs: {info['pairs']}, {mid:g} per image (min {lo}, max {hi})")
         self.problems += graph_problems(graph)
@@ -145,7 +146,7 @@ class Run:
                 f"{self.c['pairs']}: {info['skipped']} pair(s) skipped: they name images not in "
                 f"the collection ({', '.join(missing[:5])}{' …' if len(missing) > 5 else ''})"
             )
-        return read_pairs(pairs_file)
+        return pairs
 
     def _listed_pairs(self, path: str, names: list[str]) -> tuple[list, dict]:
         """A pair list's pairs of two images of the collection, each once; the rest are counted
