@@ -61,6 +61,7 @@ METHODS = {
         "learned_pairs": "all",
         "orient": True,
     },
+    "sift+xfeat-lg": {"matcher": "sift+xfeat+lighterglue", "orient": True},
     "aliked-lg": {"matcher": "aliked+lightglue", "orient": False},
     "orient-aliked-lg": {"matcher": "aliked+lightglue", "orient": True},
     "orient-rord": {"matcher": "rord", "orient": True},
