@@ -23,6 +23,7 @@ from rord.pipelines.stores.extract import extract_to_store, extractor_meta
 from rord.pipelines.stores.glue import match_store
 from rord.pipelines.stores.oriented import (
     features_to_original,
+    turn_for_extraction,
     image_turns,
     orientation_meta,
     residual_rotation,
@@ -82,6 +83,27 @@ def test_features_back_in_original_pixels():
         np.testing.assert_allclose(again, f.xy[:50], atol=2e-3)
         if turn % 90 == 0:
             assert size == ((w, h) if turn % 180 == 0 else (h, w))
+
+
+def test_a_photo_turned_before_is_turned_back_without_its_black_margins():
+    """A photo that was itself turned on a canvas, turned back upright for extraction: the
+    extractor sees the photo and little more (not twice its area of black), and a point of the
+    photo maps back to its pixel."""
+    rng = np.random.default_rng(1)
+    coarse = rng.integers(30, 255, (15, 20, 3)).astype(np.float32)  # smooth: survives two warps
+    photo = np.kron(coarse, np.ones((20, 20, 1))).astype(np.uint8)
+    shot, H_shot = turn_image(photo, 37.0)  # as the user has it: black corners
+    seen, H = turn_for_extraction(shot, -37.0)
+    full, _ = turn_image(shot, -37.0)
+    assert seen.shape[0] * seen.shape[1] < 1.1 * 300 * 400 < 0.5 * full.shape[0] * full.shape[1]
+    xy = np.array([[210.0, 150.0], [30.0, 30.0], [370.0, 270.0]])  # photo pixels
+    in_shot = np.c_[xy, np.ones(3)] @ H_shot.T
+    in_seen = in_shot @ H.T
+    in_seen = in_seen[:, :2] / in_seen[:, 2:]
+    for (x, y), (u, v) in zip(xy, in_seen):
+        got = seen[int(round(v)), int(round(u))].astype(int)
+        assert np.abs(got - photo[int(y), int(x)]).max() < 10
+    assert turn_for_extraction(shot, 0.0) == (shot, None)
 
 
 def test_turns_follow_the_never_worse_rule_and_name_checks():

@@ -31,7 +31,7 @@ import numpy as np
 from rord.errors import RordError
 from rord.io.orientation import read_orientation
 from rord.pipelines.rotation.estimate import wrap_deg
-from rord.pipelines.rotation.frontend import turn_homography, turn_image
+from rord.pipelines.rotation.frontend import trim_black, turn_homography, turn_image
 from rord.pipelines.rotation.orient import default_conf
 from rord.pipelines.rotation.sync import TURN_MODES, turn_for
 from rord.types import Features
@@ -92,10 +92,13 @@ CANVAS_BORDER_PX = 8.0  # keypoints this close to a continuously turned photo's 
 
 
 def turn_for_extraction(image: np.ndarray, turn: float) -> tuple[np.ndarray, np.ndarray | None]:
-    """The image as the extractor sees it, and H (original pixels → turned) or None (no turn)."""
+    """The image as the extractor sees it, and H (original pixels → turned) or None (no turn).
+    The turned canvas loses its all-black margins (``trim_black``): a photo that was itself
+    turned on a canvas comes back upright inside twice its area of black, which the extractor
+    would pay for (on duck-queen's uniform turns, 2.5x the pixels of the photo)."""
     if not turn:
         return image, None
-    return turn_image(image, turn)
+    return trim_black(*turn_image(image, turn))
 
 
 def features_to_original(
