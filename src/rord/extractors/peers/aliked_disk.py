@@ -68,7 +68,7 @@ class ALIKEDExtractor(PeerExtractor):
                 detection_threshold=self.threshold,
                 nms_radius=2,
             )
-        self.net = self.net.eval().to(self.device)
+        self.net = self._placed(self.net)
 
     def _detect(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         out = self.net({"image": self._tensor(rgb)})  # native resolution: no 1024 resize
@@ -97,7 +97,7 @@ class DISKExtractor(PeerExtractor):
                 nms_window_size=5,
                 pad_if_not_divisible=True,
             )
-        self.net = self.net.eval().to(self.device)
+        self.net = self._placed(self.net)
 
     def _detect(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         out = self.net({"image": self._tensor(rgb)})

@@ -98,7 +98,19 @@ class PeerExtractor:
         return {self.name: feats}
 
     # helpers for subclasses
+    def _placed(self, net: torch.nn.Module) -> torch.nn.Module:
+        """``net`` in eval mode on the extractor's device; on the CPU in channels-last layout,
+        where oneDNN's convolutions run faster for the same output (at 1024×768 on an AVX2 CPU:
+        ALIKED 1.51 → 1.02 s, DISK −9 %, XFeat −28 %)."""
+        net = net.eval().to(self.device)
+        return net.to(memory_format=torch.channels_last) if self._on_cpu() else net
+
+    def _on_cpu(self) -> bool:
+        return torch.device(self.device).type == "cpu"
+
     def _tensor(self, rgb: np.ndarray) -> torch.Tensor:
-        """uint8 H×W×3 → 1×3×H×W float in [0, 1] on the extractor's device."""
+        """uint8 H×W×3 → 1×3×H×W float in [0, 1] on the extractor's device (channels-last on
+        the CPU, as ``_placed`` lays out the net)."""
         t = torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1)[None]
-        return t.to(self.device).float().div_(255.0)
+        t = t.to(self.device).float().div_(255.0)
+        return t.contiguous(memory_format=torch.channels_last) if self._on_cpu() else t

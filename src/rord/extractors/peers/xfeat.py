@@ -45,7 +45,7 @@ class XFeatExtractor(PeerExtractor):
             )
         # XFeat picks CUDA by itself whenever it is present; follow the user's --device instead
         self.net.dev = self.device
-        self.net.net = self.net.net.to(self.device).eval()
+        self.net.net = self._placed(self.net.net)
 
     def _detect(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         out = self.net.detectAndCompute(self._tensor(rgb))[0]
