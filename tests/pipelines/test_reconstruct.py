@@ -23,12 +23,12 @@ from rord.pipelines.stores.extract import extract_to_store, extractor_meta
 from rord.pipelines.stores.glue import match_store
 from rord.pipelines.stores.oriented import (
     features_to_original,
-    turn_for_extraction,
     image_turns,
     orientation_meta,
     residual_rotation,
     store_turns,
     to_turned_frame,
+    turn_for_extraction,
 )
 from rord.presets import load_model
 from rord.types import Features
