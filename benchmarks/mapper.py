@@ -45,6 +45,12 @@ VARIANTS = {
     },
     "tri8": {"mapper": {"init_min_tri_angle": 8.0}},
     "fwd0.99": {"mapper": {"init_max_forward_motion": 0.99}},
+    "pose15": {"mapper": {"abs_pose_min_num_inliers": 15}},
+    "structless": {"structure_less_registration_fallback": True},
+    "pose15+structless": {
+        "structure_less_registration_fallback": True,
+        "mapper": {"abs_pose_min_num_inliers": 15},
+    },
     "global": None,
 }
 

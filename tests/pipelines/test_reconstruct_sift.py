@@ -266,7 +266,8 @@ def test_the_partners_of_a_left_out_image_are_matched_among_themselves():
 
 def test_the_second_round_goes_only_to_images_the_first_did_not_tie_in():
     """An image with two first-round pairs of ≥ `strong` learned matches gets no more pairs;
-    one with fewer gets the rest of its partners; a pair of two such images counts for both."""
+    one with fewer gets the rest of its partners; a pair of two such images counts for both
+    when they are tied to the model, and not when they see only each other."""
     from rord.pipelines.reconstruct.stages import second_round
 
     ranked = {
@@ -287,6 +288,18 @@ def test_the_second_round_goes_only_to_images_the_first_did_not_tie_in():
     assert second_round(ranked, 2, counts, 1000) == {
         ("a", "k3"), ("a", "k4"), ("b", "k3"), ("b", "k4"), ("c", "k3")
     }  # fmt: skip
+    # d, e, f: left out, strong among themselves, nothing strong to the model
+    clique = {
+        "d": [("d", "e"), ("d", "f"), ("d", "k1"), ("d", "k2")],
+        "e": [("d", "e"), ("e", "f"), ("e", "k1"), ("e", "k2")],
+        "f": [("d", "f"), ("e", "f"), ("f", "k1"), ("f", "k2")],
+    }
+    among = {frozenset(p): 300 for p in (("d", "e"), ("d", "f"), ("e", "f"))}
+    among |= {frozenset(("d", "k1")): 15, frozenset(("e", "k1")): 17}
+    assert second_round(clique, 3, among, 100) == {("d", "k2"), ("e", "k2"), ("f", "k2")}
+    # one of them tied to the model: the other two through it, and every pair counts
+    tied = among | {frozenset(("d", "k1")): 150}
+    assert second_round(clique, 3, tied, 100) == set()
 
 
 @needs_pycolmap

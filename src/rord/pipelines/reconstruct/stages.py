@@ -351,10 +351,24 @@ def second_round(
 ) -> set[tuple[str, str]]:
     """The learned matcher's second round: the partners after the ``first`` of each image
     (``ranked``: image → its partners, best first) with fewer than two first-round pairs of at
-    least ``strong`` matches (``counts``: {a, b} → matches of each pair matched so far)."""
+    least ``strong`` matches (``counts``: {a, b} → matches of each pair matched so far). A pair
+    with another left-out image counts only when that one is tied to an image SIFT registered
+    by strong pairs (directly or through other such images): left-out images that see one side of the scene match each other well and still
+    tie nothing to the model (duck-queen as shot: three such images, 114–316 inliers among
+    themselves, 15–17 to the rest)."""
+    pairs = [tuple(key) for key, n in counts.items() if n >= strong and len(key) == 2]
+    anchored: set[str] = set()
+    while True:
+        more = {
+            x for p in pairs for x, o in (p, p[::-1])
+            if x in ranked and x not in anchored and (o not in ranked or o in anchored)
+        }  # fmt: skip
+        if not more:
+            break
+        anchored |= more
     held: dict[str, int] = {}
-    for key, n in counts.items():
-        if n >= strong:
-            for x in key:
+    for p in pairs:
+        for x, o in (p, p[::-1]):
+            if o not in ranked or o in anchored:
                 held[x] = held.get(x, 0) + 1
     return {p for x, lst in ranked.items() if held.get(x, 0) < 2 for p in lst[first:]}
