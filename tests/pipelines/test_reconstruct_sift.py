@@ -330,6 +330,71 @@ def test_one_image_and_a_folder_where_nothing_overlaps(tmp_path, capsys):
     assert not [p.name for p in out.iterdir() if p.name.startswith(".")]  # no temporary left
 
 
+def test_a_model_that_bends_sifts_poses_ranks_below_one_that_agrees(tmp_path, monkeypatch):
+    """The learned matches may register more images and bend the poses SIFT had (weak links):
+    an attempt whose model disagrees with SIFT's on the images both hold counts as a bad start,
+    ranks below any that agrees, and the result says whether the kept one agrees."""
+    from scipy.spatial.transform import Rotation
+
+    from rord.pipelines.reconstruct import mapping
+
+    rng = np.random.default_rng(0)
+    sift = {f"i{k}": Rotation.random(random_state=k).as_matrix() for k in range(4)}
+    world = Rotation.random(random_state=9).as_matrix()  # another model frame: no disagreement
+    same = {n: R @ world for n, R in sift.items()}
+    assert mapping.disagreement_deg(same, sift) < 1e-3
+    assert mapping.disagreement_deg({"i0": sift["i0"], "i1": sift["i1"]}, sift) is None
+    bent = {
+        n: Rotation.from_rotvec(rng.normal(size=3) * 0.15).as_matrix() @ R for n, R in same.items()
+    }
+    assert mapping.disagreement_deg(bent, sift) > mapping.AGREE_DEG
+
+    plans, calls = [], []
+
+    def fake_map(database, root, sparse, kind, options, refine):
+        calls.append(kind[0])
+        n, rot = plans[len(calls) - 1]
+        sparse.mkdir(parents=True)
+        (sparse / "tag").write_text(f"{n}")
+        return [{"registered": list(rot)[:n] + [f"x{k}" for k in range(n - len(rot))],
+                 "points3D": 10, "path": str(sparse), "rot": rot}]  # fmt: skip
+
+    monkeypatch.setattr(mapping, "map_models", fake_map)
+    monkeypatch.setattr(mapping, "verified_groups", lambda db: [])
+    rotations_of = {}
+    monkeypatch.setattr(mapping.colmap, "model_rotations", lambda path: rotations_of[path])
+
+    def attempts(plan):
+        calls.clear()
+        plans[:] = plan
+        out = tmp_path / f"m{len(list(tmp_path.iterdir()))}" / "sparse"
+
+        def remember(database, root, sparse, kind, options, refine):
+            got = fake_map(database, root, sparse, kind, options, refine)
+            rotations_of[got[0]["path"]] = got[0]["rot"]
+            return got
+
+        monkeypatch.setattr(mapping, "map_models", remember)
+        info = mapping.map_attempts(
+            tmp_path / "db", tmp_path, out, 6, "incremental", None, 3, True, reference=sift
+        )
+        return (out / "tag").read_text(), info
+
+    # six registered but bent: the global mapper next; five that agree are kept over six
+    tag, info = attempts([(6, bent), (5, same), (4, same)])
+    assert tag == "5" and calls == ["i", "g", "i"] and info["agrees"] is True
+    assert info["disagreement_deg"] < 1e-3
+    # nothing agrees: the most images are kept, and said to disagree
+    tag, info = attempts([(6, bent), (5, bent), (4, bent)])
+    assert tag == "6" and calls == ["i", "g", "i"] and info["agrees"] is False
+    # no reference (SIFT alone): no verdict
+    calls.clear()
+    plans[:] = [(6, same)]
+    info = mapping.map_attempts(tmp_path / "db", tmp_path, tmp_path / "r" / "sparse", 6,
+                                "incremental", None, 1, True)  # fmt: skip
+    assert "agrees" not in info
+
+
 def test_the_mapper_runs_again_while_images_are_left_out(tmp_path, monkeypatch):
     """A mapper start that leaves most images out is followed by the other mapper (COLMAP's
     incremental start fails on forward motion, its global mapper does not); the better attempt

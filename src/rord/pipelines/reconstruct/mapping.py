@@ -9,6 +9,9 @@ import time
 import uuid
 from pathlib import Path
 
+import numpy as np
+
+from rord.geometry.pose import rotation_error_deg
 from rord.pipelines import colmap
 from rord.pipelines.pairs import connected_groups
 
@@ -18,6 +21,27 @@ from rord.pipelines.pairs import connected_groups
 RETRY_BELOW = 2 / 3
 MIN_GROUP = 10  # COLMAP's min_model_size: a smaller group gives no model of its own anyway
 CHEAP_MAP_S = 30.0  # a mapping this quick is worth another start whenever images are left out
+# a model with the learned matches may disagree with SIFT's own on the images both register by
+# this much (median relative rotation) at most: runs that kept SIFT's poses agreed to 0.01–0.9°;
+# one whose weak learned links (15–19 inliers) bent it, 14/14 registered at AUC@10 0.232
+# against SIFT's 10/14 at 0.442 (duck-queen as shot), by 5.2°
+AGREE_DEG = 2.0
+
+
+def disagreement_deg(
+    rotations: dict[str, np.ndarray], reference: dict[str, np.ndarray]
+) -> float | None:
+    """The median angle between two models' relative rotations over every pair of images both
+    register (name → world-to-camera rotation each); None under three shared images."""
+    common = sorted(set(rotations) & set(reference))
+    if len(common) < 3:
+        return None
+    errs = [
+        rotation_error_deg(rotations[b] @ rotations[a].T, reference[b] @ reference[a].T)
+        for i, a in enumerate(common)
+        for b in common[i + 1 :]
+    ]
+    return float(np.median(errs))
 
 
 def other_mapper(kind: str) -> str:
@@ -35,6 +59,7 @@ def map_attempts(
     attempts: int,
     refine: bool,
     fallback: bool = True,
+    reference: dict[str, np.ndarray] | None = None,
 ) -> dict:
     """COLMAP's ``mapper`` on ``database`` into ``sparse``, each attempt with its own random
     seed (a rerun maps alike) → {models, attempts, mapper used}. While images are left out it
@@ -46,7 +71,10 @@ def map_attempts(
     26 frames) 3 of 5 incremental seeds registered 0–4 images (one database), where the global
     mapper registered all 26 with every seed (AUC@10 0.83, against 0.84 for the incremental runs
     that worked). ``mapper_options`` are the named mapper's; from ``colmap.LARGE_COLLECTION``
-    images the incremental one also takes ``colmap.INCREMENTAL_CONF``."""
+    images the incremental one also takes ``colmap.INCREMENTAL_CONF``. ``reference`` (the
+    rotations of SIFT's own model): an attempt whose largest model disagrees with it by more
+    than ``AGREE_DEG`` ranks below every one that agrees and counts as a bad start; the result
+    says whether the kept one agrees (``agrees``)."""
     best, tries, kind, seeds = None, 0, mapper, {}
     for tries in range(1, attempts + 1):
         tmp = sparse.with_name(f"{sparse.name}.try{tries}")
@@ -60,7 +88,12 @@ def map_attempts(
         models = map_models(database, root, tmp, kind, options, refine=refine)
         took = time.perf_counter() - t0
         largest = len(models[0]["registered"]) if models else 0
+        off = None
+        if reference is not None and models:
+            off = disagreement_deg(colmap.model_rotations(models[0]["path"]), reference)
+        agrees = off is None or off <= AGREE_DEG
         score = (
+            agrees,
             largest,
             len({n for m in models for n in m["registered"]}),
             models[0]["points3D"] if models else 0,
@@ -68,17 +101,17 @@ def map_attempts(
         if best is None or score > best[0]:
             if best is not None:
                 shutil.rmtree(best[1], ignore_errors=True)
-            best = (score, tmp, models, kind)
+            best = (score, tmp, models, kind, off)
         else:
             shutil.rmtree(tmp, ignore_errors=True)
-        bad = largest < RETRY_BELOW * expected
-        if largest >= expected or (not bad and took >= CHEAP_MAP_S):
+        bad = largest < RETRY_BELOW * expected or not agrees
+        if (largest >= expected and agrees) or (not bad and took >= CHEAP_MAP_S):
             break
         if bad and fallback and other_mapper(kind) not in seeds:
             kind = other_mapper(kind)
         elif kind != mapper:
             kind = mapper
-    _, tmp, models, used = best
+    (agrees, *_), tmp, models, used, off = best
     models, rescued = _map_groups(
         database, root, tmp, models, mapper, mapper_options, expected, refine, fallback
     )
@@ -87,7 +120,10 @@ def map_attempts(
     os.replace(tmp, sparse)
     for m in models:
         m["path"] = m["path"].replace(str(tmp), str(sparse), 1)
-    return {"models": models, "attempts": tries, "mapper": used, "groups_mapped": rescued}
+    info = {"models": models, "attempts": tries, "mapper": used, "groups_mapped": rescued}
+    if reference is not None:
+        info |= {"agrees": agrees, "disagreement_deg": off}
+    return info
 
 
 def verified_groups(database: Path, min_inliers: int = 30) -> list[list[str]]:

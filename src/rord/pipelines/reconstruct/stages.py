@@ -325,16 +325,25 @@ class Run:
         return matches, [tuple(p) for p in info["matched"]]
 
     def map(
-        self, stage: str, database: Path, sparse: Path, expected: int, fallback: bool = True
+        self,
+        stage: str,
+        database: Path,
+        sparse: Path,
+        expected: int,
+        fallback: bool = True,
+        reference: list[dict] | None = None,
     ) -> list[dict]:
         """The ``stage`` of COLMAP's mapper into ``sparse`` (``mapping.map_attempts``: seeded
-        attempts, the other mapper after a bad start unless ``fallback`` is off)."""
+        attempts, the other mapper after a bad start unless ``fallback`` is off; ``reference``:
+        SIFT's models, whose largest the attempts should agree with)."""
         c = self.c
 
         def run() -> dict:
+            rotations = colmap.model_rotations(reference[0]["path"]) if reference else None
             return map_attempts(
                 database, self.root, sparse, expected, c["mapper"], c["mapper_options"],
                 c["map_attempts"], refine=c["camera"] is None, fallback=fallback,
+                reference=rotations,
             )  # fmt: skip
 
         info = self.stage(stage, (sparse,), run)
