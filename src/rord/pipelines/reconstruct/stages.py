@@ -362,9 +362,9 @@ def second_round(
     (``ranked``: image → its partners, best first) with fewer than two first-round pairs of at
     least ``strong`` matches (``counts``: {a, b} → matches of each pair matched so far). A pair
     with another left-out image counts only when that one is tied to an image SIFT registered
-    by strong pairs (directly or through other such images): left-out images that see one side of the scene match each other well and still
-    tie nothing to the model (duck-queen as shot: three such images, 114–316 inliers among
-    themselves, 15–17 to the rest)."""
+    by strong pairs (directly or through other such images): left-out views of one side of a
+    scene match each other well and still tie nothing to the model (duck-queen as shot: three
+    such images, 114–316 inliers among themselves, 15–17 to the rest)."""
     pairs = [tuple(key) for key, n in counts.items() if n >= strong and len(key) == 2]
     anchored: set[str] = set()
     while True:

@@ -95,7 +95,7 @@ def turn_for_extraction(image: np.ndarray, turn: float) -> tuple[np.ndarray, np.
     """The image as the extractor sees it, and H (original pixels → turned) or None (no turn).
     The turned canvas loses its all-black margins (``trim_black``): a photo that was itself
     turned on a canvas comes back upright inside twice its area of black, which the extractor
-    would pay for (on duck-queen's uniform turns, 2.5x the pixels of the photo)."""
+    would pay for (on one of duck-queen's uniform turns, 2.4× the pixels of the trimmed canvas)."""
     if not turn:
         return image, None
     return trim_black(*turn_image(image, turn))
