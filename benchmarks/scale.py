@@ -15,6 +15,8 @@ Methods, each in its own process (its peak memory is its own), on the same files
 * ``default``: ``rord reconstruct`` as shipped (``--pairs-mode auto``: retrieval here, the folder
   being unordered; ``--num-matched`` ``--k``);
 * ``default-global``: the same with COLMAP 4's global mapper (``--mapper global``);
+* ``default-incremental``: the same with COLMAP's incremental mapper (``--mapper incremental``;
+  the default's ``auto`` takes the global one from ``colmap.GLOBAL_FROM`` images);
 * ``default-exhaustive``: the same on every pair (up to ``--exhaustive-max`` images).
 
 Per run: wall time and peak resident memory of each stage (sampled every 0.1 s), pairs matched
@@ -59,6 +61,7 @@ METHODS = (
     "colmap-exhaustive",
     "default",
     "default-global",
+    "default-incremental",
     "default-exhaustive",
 )
 SETTINGS = ("asshot", "uniform")
@@ -239,6 +242,8 @@ def child_rord(method: str, images: Path, out: Path, k: int) -> dict:
         conf["pairs"] = "exhaustive"
     if method == "default-global":
         conf["mapper"] = "global"
+    if method == "default-incremental":
+        conf["mapper"] = "incremental"
     sparse = reconstruct(images, out, conf, progress=False)
     res = s.done()
     summary = json.loads((out / "summary.json").read_text())

@@ -12,6 +12,7 @@ import shutil
 import numpy as np
 import pytest
 
+from rord.errors import RordError
 from rord.eval.pairs import angle_deg
 from tests.conftest import FIXTURES
 
@@ -328,6 +329,44 @@ def test_one_image_and_a_folder_where_nothing_overlaps(tmp_path, capsys):
     s = json.loads((out / "summary.json").read_text())
     assert s["registered"] == 0 and s["models"] == [] and s["not_registered"] == ["a.png", "b.png"]
     assert not [p.name for p in out.iterdir() if p.name.startswith(".")]  # no temporary left
+
+
+def test_the_auto_mapper_is_the_global_one_for_large_collections(tmp_path, monkeypatch):
+    """'auto' maps a large collection with COLMAP's global mapper (the incremental one's time
+    grows faster than N) and a small one incrementally; the map stage runs what it chose and
+    says so; mapper options with 'auto' are an error (whose fields would they be?)."""
+    from rord.pipelines import colmap
+    from rord.pipelines.reconstruct import mapping, reconstruct, stages
+    from rord.pipelines.reconstruct.options import default_conf
+
+    big = colmap.GLOBAL_FROM
+    assert default_conf["mapper"] == "auto"
+    assert stages.mapper_for("auto", big) == "global"
+    assert stages.mapper_for("auto", big - 1) == "incremental"
+    assert stages.mapper_for("incremental", 10 * big) == "incremental"
+    kinds = []
+
+    def fake_map(database, root, sparse, kind, options, refine):
+        kinds.append(kind)
+        sparse.mkdir(parents=True)
+        n = expected[0]
+        return [{"registered": [f"i{k}" for k in range(n)], "points3D": 1, "path": str(sparse)}]
+
+    monkeypatch.setattr(mapping, "map_models", fake_map)
+    monkeypatch.setattr(mapping, "verified_groups", lambda db: [])
+    run = stages.Run.__new__(stages.Run)
+    run.c = dict(default_conf)
+    run.root, run.progress, run.timings, run.problems = tmp_path, False, {}, []
+    for n, want in ((big, "global"), (12, "incremental")):
+        expected = [n]
+        folder = tmp_path / f"r{n}"
+        run.state = stages.RunState(folder, {"x": n}, ("map",))
+        run.map("map", tmp_path / "db", folder / "sparse", n)
+        assert kinds[-1] == want and run.problems == []
+    with pytest.raises(RordError, match="name the mapper"):
+        reconstruct(tmp_path, tmp_path / "o", {"mapper_options": {"ba_global_frames_ratio": 2}})
+    with pytest.raises(RordError, match="unknown mapper 'fast'"):
+        reconstruct(tmp_path, tmp_path / "o", {"mapper": "fast"})
 
 
 def test_a_model_that_bends_sifts_poses_ranks_below_one_that_agrees(tmp_path, monkeypatch):

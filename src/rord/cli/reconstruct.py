@@ -9,6 +9,7 @@ from pathlib import Path
 
 from rord.cli.common import check_outputs, refuse, set_command
 from rord.errors import RordError
+from rord.pipelines.colmap import GLOBAL_FROM
 from rord.pipelines.reconstruct import PIPELINES, pipeline, reconstruct, summary_text
 from rord.pipelines.stores.match import set_threads
 
@@ -132,9 +133,10 @@ def register_cli(sub: argparse._SubParsersAction) -> None:
     )
     r.add_argument(
         "--mapper",
-        choices=("incremental", "global"),
-        default="incremental",
-        help="COLMAP's incremental mapper (default) or its global one (GLOMAP)",
+        choices=("auto", "incremental", "global"),
+        default="auto",
+        help="COLMAP's incremental mapper or its global one (GLOMAP); auto: the global one from "
+        f"{GLOBAL_FROM} images (the incremental one's time grows faster than the collection)",
     )
     r.add_argument("--camera", default=None, help="'MODEL p1 p2 …' or a camera file (fx fy cx cy)")
     r.add_argument(

@@ -72,8 +72,11 @@ default_conf: dict[str, Any] = {
     # and EXIF camera; True one for all; False one per image (rord.pipelines.colmap.camera_groups)
     "single_camera": "colmap",
     "min_matches": 15,
-    "mapper": "incremental",  # COLMAP's 'incremental' or 'global' mapper
-    "mapper_options": None,  # pycolmap.IncrementalPipelineOptions / GlobalPipelineOptions fields
+    # COLMAP's 'incremental' or 'global' mapper; 'auto': the global one from
+    # colmap.GLOBAL_FROM images (the incremental mapper's time grows faster than N)
+    "mapper": "auto",
+    # pycolmap.IncrementalPipelineOptions / GlobalPipelineOptions fields (of the mapper named)
+    "mapper_options": None,
     "map_attempts": 3,  # the mapper again (a new random start) while most images are left out
     # the orient estimates and the learned extract and match stages on Dask workers
     # (rord.pipelines.cluster): a scheduler address or 'local', and/or a local cluster's worker

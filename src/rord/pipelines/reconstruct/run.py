@@ -62,8 +62,12 @@ def reconstruct(
     c = merge_conf(default_conf, conf)
     if c["turn"] not in MODES:
         raise RordError(f"unknown turn '{c['turn']}' ({', '.join(MODES)})")
-    if c["mapper"] not in colmap.MAPPERS:
-        raise RordError(f"unknown mapper '{c['mapper']}' ({', '.join(colmap.MAPPERS)})")
+    if c["mapper"] not in ("auto", *colmap.MAPPERS):
+        raise RordError(f"unknown mapper '{c['mapper']}' (auto, {', '.join(colmap.MAPPERS)})")
+    if c["mapper"] == "auto" and c["mapper_options"]:
+        raise RordError(
+            "mapper options are one mapper's fields: name the mapper (incremental or global)"
+        )
     if c["single_camera"] not in (True, False, "colmap", "size"):
         raise RordError(f"unknown single_camera {c['single_camera']!r} (colmap, size, True, False)")
     if not isinstance(c["map_attempts"], int) or c["map_attempts"] < 1:

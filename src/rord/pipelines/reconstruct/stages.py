@@ -337,22 +337,33 @@ class Run:
         attempts, the other mapper after a bad start unless ``fallback`` is off; ``reference``:
         SIFT's models, whose largest the attempts should agree with)."""
         c = self.c
+        kind = mapper_for(c["mapper"], expected)
 
         def run() -> dict:
+            if c["mapper"] == "auto":
+                say(self.progress, f"{stage}: COLMAP's {kind} mapper ({expected} images)")
             rotations = colmap.model_rotations(reference[0]["path"]) if reference else None
             return map_attempts(
-                database, self.root, sparse, expected, c["mapper"], c["mapper_options"],
+                database, self.root, sparse, expected, kind, c["mapper_options"],
                 c["map_attempts"], refine=c["camera"] is None, fallback=fallback,
                 reference=rotations,
             )  # fmt: skip
 
         info = self.stage(stage, (sparse,), run)
-        if info.get("mapper", c["mapper"]) != c["mapper"]:
+        if info.get("mapper", kind) != kind:
             self.problems.append(
-                f"{stage}: COLMAP's {c['mapper']} mapper started badly; the model of its "
+                f"{stage}: COLMAP's {kind} mapper started badly; the model of its "
                 f"{info['mapper']} mapper was kept"
             )
         return info["models"]
+
+
+def mapper_for(mapper: str, expected: int) -> str:
+    """The mapper a ``mapper`` setting runs for ``expected`` images: 'auto' is COLMAP's global
+    mapper from ``colmap.GLOBAL_FROM`` images, its incremental one below."""
+    if mapper != "auto":
+        return mapper
+    return "global" if expected >= colmap.GLOBAL_FROM else "incremental"
 
 
 def second_round(
