@@ -57,11 +57,11 @@ MAPPERS = ("incremental", "global")
 # mapping takes seconds either way, so small collections keep COLMAP's options (docs/results.md)
 INCREMENTAL_CONF: dict[str, Any] = {"ba_global_frames_ratio": 1.4, "ba_global_points_ratio": 1.4}
 LARGE_COLLECTION = 100
-# ``rord reconstruct --mapper auto``: the global mapper from this many images. The incremental
-# mapper's time grows faster than N (7-Scenes, 640×480: 128 s at 200 frames as shot, 388 s
-# turned; at 500 frames not done after 25 min, where the global mapper took 315 s at AUC@10
-# 0.487 against COLMAP's 0.424); below, it is the more accurate of the two (docs/results.md)
-GLOBAL_FROM = 300
+# ``rord reconstruct --mapper auto``: the global mapper from this many images. On 7-Scenes
+# (640×480, as shot) the incremental mapper is the more accurate and no slower at 300 frames
+# (AUC@10 0.494 against 0.442, 228 s against 244 s), but at 500 it had not finished after
+# 25 min, where the global mapper took 315 s (docs/results.md)
+GLOBAL_FROM = 500
 
 
 def _pycolmap() -> Any:

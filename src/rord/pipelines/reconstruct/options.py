@@ -73,7 +73,7 @@ default_conf: dict[str, Any] = {
     "single_camera": "colmap",
     "min_matches": 15,
     # COLMAP's 'incremental' or 'global' mapper; 'auto': the global one from
-    # colmap.GLOBAL_FROM images (the incremental mapper's time grows faster than N)
+    # colmap.GLOBAL_FROM images (500; the incremental mapper's time grows faster than N)
     "mapper": "auto",
     # pycolmap.IncrementalPipelineOptions / GlobalPipelineOptions fields (of the mapper named)
     "mapper_options": None,
