@@ -341,9 +341,9 @@ def test_the_auto_mapper_is_the_global_one_for_large_collections(tmp_path, monke
 
     big = colmap.GLOBAL_FROM
     assert default_conf["mapper"] == "auto"
-    assert stages.mapper_for("auto", big) == "global"
-    assert stages.mapper_for("auto", big - 1) == "incremental"
-    assert stages.mapper_for("incremental", 10 * big) == "incremental"
+    assert mapping.mapper_for("auto", big) == "global"
+    assert mapping.mapper_for("auto", big - 1) == "incremental"
+    assert mapping.mapper_for("incremental", 10 * big) == "incremental"
     kinds = []
 
     def fake_map(database, root, sparse, kind, options, refine):

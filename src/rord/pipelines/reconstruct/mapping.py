@@ -49,6 +49,14 @@ def other_mapper(kind: str) -> str:
     return "global" if kind == "incremental" else "incremental"
 
 
+def mapper_for(mapper: str, expected: int) -> str:
+    """The mapper a ``mapper`` setting runs for ``expected`` images: 'auto' is COLMAP's global
+    mapper from ``colmap.GLOBAL_FROM`` images, its incremental one below."""
+    if mapper != "auto":
+        return mapper
+    return "global" if expected >= colmap.GLOBAL_FROM else "incremental"
+
+
 def map_attempts(
     database: Path,
     root: Path,

@@ -225,15 +225,15 @@ def _sift_first(run: Run) -> tuple[list[dict], str]:
         run.stage("verify", (database,), verify)
         union = run.map("map", database, out / "sparse_union", len(good), reference=sift_models)
         u, s = _score(union), _score(sift_models)
-        agrees = run.state.info("map").get("agrees", True)
-        if agrees and (u > s or (c["learned_pairs"] == "all" and u == s)):
-            chosen, models = "union", union
-        elif not agrees:
+        mapped = run.state.info("map")
+        if not mapped.get("agrees", True):
             run.problems.append(
                 f"map: the model with the learned matches disagrees with SIFT's own on the images "
-                f"both register ({run.state.info('map')['disagreement_deg']:.1f}° median relative "
-                "rotation): SIFT's model kept"
+                f"both register ({mapped['disagreement_deg']:.1f}° median relative rotation): "
+                "SIFT's model kept"
             )
+        elif u > s or (c["learned_pairs"] == "all" and u == s):
+            chosen, models = "union", union
     run.timings["learned_pairs"] = len(todo)
     place(out / ("sparse_union" if chosen == "union" else "sparse_sift"), out / "sparse", models)
     return models, chosen

@@ -15,8 +15,14 @@ from rord.io.pairs import read_pairs, write_pairs
 from rord.pipelines import colmap
 from rord.pipelines.cluster import check_scheduler
 from rord.pipelines.colmap import sift as colmap_sift
-from rord.pipelines.pairs import exhaustive, graph_problems, pair_graph, sequential
-from rord.pipelines.reconstruct.mapping import map_attempts
+from rord.pipelines.pairs import (
+    connected_groups,
+    exhaustive,
+    graph_problems,
+    pair_graph,
+    sequential,
+)
+from rord.pipelines.reconstruct.mapping import map_attempts, mapper_for
 from rord.pipelines.reconstruct.options import (
     LEARNED_STAGES,
     OUTPUTS,
@@ -358,14 +364,6 @@ class Run:
         return info["models"]
 
 
-def mapper_for(mapper: str, expected: int) -> str:
-    """The mapper a ``mapper`` setting runs for ``expected`` images: 'auto' is COLMAP's global
-    mapper from ``colmap.GLOBAL_FROM`` images, its incremental one below."""
-    if mapper != "auto":
-        return mapper
-    return "global" if expected >= colmap.GLOBAL_FROM else "incremental"
-
-
 def second_round(
     ranked: dict[str, list[tuple[str, str]]], first: int, counts: dict[frozenset, int], strong: int
 ) -> set[tuple[str, str]]:
@@ -377,15 +375,10 @@ def second_round(
     scene match each other well and still tie nothing to the model (duck-queen as shot: three
     such images, 114–316 inliers among themselves, 15–17 to the rest)."""
     pairs = [tuple(key) for key, n in counts.items() if n >= strong and len(key) == 2]
-    anchored: set[str] = set()
-    while True:
-        more = {
-            x for p in pairs for x, o in (p, p[::-1])
-            if x in ranked and x not in anchored and (o not in ranked or o in anchored)
-        }  # fmt: skip
-        if not more:
-            break
-        anchored |= more
+    names = sorted({x for p in pairs for x in p})
+    anchored = {
+        x for g in connected_groups(names, pairs) if any(o not in ranked for o in g) for x in g
+    }  # the left-out images that strong pairs tie to a registered one
     held: dict[str, int] = {}
     for p in pairs:
         for x, o in (p, p[::-1]):
