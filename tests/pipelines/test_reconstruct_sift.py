@@ -604,3 +604,73 @@ def test_a_cut_file_a_copy_and_a_pair_list_naming_missing_images(tmp_path, capsy
     assert main([*args[:3], str(tmp_path / "out3"), *args[4:], "--pairs", str(listed)]) == 2
     err = capsys.readouterr().err
     assert "names two images of the collection" in err and len(err.strip().splitlines()) == 1
+
+
+def _turned_canvases(tmp_path, angles):
+    """TUM frames (640×480) turned by ``angles`` onto enlarged canvases, as PNG files."""
+    import cv2
+
+    from rord.geometry.homography import rotation_homography
+
+    names = []
+    for i, (f, a) in enumerate(zip(sorted(TUM.glob("*.jpg")), angles, strict=False)):
+        im = cv2.imread(str(f))
+        H, size = rotation_homography(a, im.shape[1], im.shape[0])
+        cv2.imwrite(str(tmp_path / f"{i}.png"), cv2.warpPerspective(im, H, size))
+        names.append(f"{i}.png")
+    return names
+
+
+def test_the_photo_inside_a_turned_canvas_is_found_and_nothing_else_is(tmp_path):
+    """A turned canvas gives back its photo's size and centre within 1.5 px; a photo, a
+    letterboxed one, a vignetted one with black corners and a bright box on black do not pass
+    for a turned canvas."""
+    import cv2
+
+    from rord.geometry.homography import photo_in_canvas
+
+    names = _turned_canvases(tmp_path, [0, 37, 133, 250])
+    for n, a in zip(names, [0, 37, 133, 250], strict=True):
+        g = cv2.imread(str(tmp_path / n), cv2.IMREAD_GRAYSCALE)
+        got = photo_in_canvas(g)
+        if a == 0:
+            assert got is None
+            continue
+        cx, cy, w, h = got
+        assert abs(cx - (g.shape[1] - 1) / 2) < 1.5 and abs(cy - (g.shape[0] - 1) / 2) < 1.5
+        assert abs(max(w, h) - 640) < 3 and abs(min(w, h) - 480) < 3
+    g = cv2.imread(str(tmp_path / names[0]), cv2.IMREAD_GRAYSCALE)
+    box = np.zeros((600, 640), np.uint8)
+    box[60:540] = g
+    assert abs(max(photo_in_canvas(box)[2:]) - 639) < 2  # letterboxed: the photo's own size
+    yy, xx = np.mgrid[:480, :640]
+    r = np.hypot(xx - 320, yy - 240) / 400
+    vignette = (g * np.clip(1.3 - 1.3 * r**4, 0, 1)).astype(np.uint8)
+    assert vignette[0, 0] == 0 and photo_in_canvas(vignette) is None
+    thing = np.zeros((480, 640), np.uint8)
+    thing[100:300, 200:450] = 150
+    assert photo_in_canvas(thing) is None
+
+
+@needs_pycolmap
+def test_a_turned_canvas_gets_its_photos_camera_prior(tmp_path):
+    """COLMAP's prior focal length is 1.2 × the longer side: for a 640×480 photo turned 37° onto
+    an 800×769 canvas that is 960 px, 25 % too long. The SIFT database gives each turned canvas
+    the photo's 768 px (within 1 %) and its centre, and leaves the photo as shot alone."""
+    import pycolmap
+
+    from rord.pipelines.colmap.sift import sift_extract
+
+    names = _turned_canvases(tmp_path, [0, 37, 133])
+    info = sift_extract(tmp_path, names, tmp_path / "db.db", single_camera="colmap")
+    assert info["canvas_cameras"] == 2
+    db = pycolmap.Database.open(str(tmp_path / "db.db"))
+    try:
+        cams = {im.name: db.read_camera(im.camera_id) for im in db.read_all_images()}
+    finally:
+        db.close()
+    assert list(cams["0.png"].params[:3]) == [768.0, 320.0, 240.0]
+    for n in names[1:]:
+        f, cx, cy = cams[n].params[:3]
+        assert abs(f - 768) < 7.7, (n, f)
+        assert abs(cx - cams[n].width / 2) < 1.5 and abs(cy - cams[n].height / 2) < 1.5

@@ -64,6 +64,44 @@ def rotation_homography(
     return T1 @ R @ T0, (nw, nh)
 
 
+def photo_in_canvas(
+    gray: np.ndarray, black: int = 10, tol: float = 0.02
+) -> tuple[float, float, float, float] | None:
+    """The photo inside a black canvas, as a turned copy (``rotation_homography``) or a
+    letterboxed one leaves it: (cx, cy, width, height) of the lit rectangle in ``gray``'s
+    pixels (H×W uint8), or None for an image that is not one (no black margin, or the lit part
+    not a rectangle whose four corners touch the canvas's edges, e.g. an object on black).
+
+    Why: a camera's focal length follows the photo, not the canvas. COLMAP's prior is 1.2 × the
+    longer side, 25 % too long on a 45° turn of a 4:3 photo, and on 500 turned frames of 7-Scenes
+    that cost AUC@10 0.077 of the 0.100 it lost (docs/results.md)."""
+    g = np.asarray(gray)
+    if g.ndim != 2 or min(g.shape) < 16:
+        return None
+    H, W = g.shape
+    if max(g[0, 0], g[0, -1], g[-1, 0], g[-1, -1]) > black:
+        return None  # a lit corner: no canvas (the quick answer for most photos)
+    lit = (g > black).astype(np.uint8)
+    contours, _ = cv2.findContours(lit, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    if not contours:
+        return None
+    outline = max(contours, key=cv2.contourArea)
+    (cx, cy), (rw, rh), angle = cv2.minAreaRect(outline)
+    area = cv2.contourArea(outline)
+    if rw * rh <= 0 or rw * rh > (1 - tol) * W * H or area < 0.2 * W * H:
+        return None  # no margin worth the name, or a small thing on black
+    if area < (1 - 1.5 * tol) * rw * rh or lit.sum() > area + tol * W * H:
+        return None  # not a filled rectangle, or more lit outside it
+    corners = cv2.boxPoints(((cx, cy), (rw, rh), angle))
+    edge = tol * max(W, H)
+    gap = np.minimum.reduce(
+        [corners[:, 0], W - 1 - corners[:, 0], corners[:, 1], H - 1 - corners[:, 1]]
+    )
+    if (np.abs(gap) > edge).any():
+        return None  # its corners do not touch the canvas's edges
+    return float(cx), float(cy), float(rw), float(rh)
+
+
 def random_homography(
     rng: np.random.Generator,
     width: int,
