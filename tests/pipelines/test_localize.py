@@ -101,7 +101,8 @@ def test_sift_localizes_a_held_out_frame_as_shot_and_turned(scene, tmp_path):
     assert sorted(p.name for p in viz.glob("*.jpg")) == sorted(TURNS)
     assert res["q-asshot.jpg"]["camera"] == "model"  # same size as the model's camera
     assert res["q-090.jpg"]["camera"] == "model, turned"  # portrait: the model's, axes swapped
-    assert res["q-037.jpg"]["camera"] == "estimated"  # an enlarged canvas: no camera of its size
+    # an enlarged canvas: the model's camera of the photo inside it, centred there
+    assert res["q-037.jpg"]["camera"] == "model, canvas"
     err = errors(out, model)
     # measured: rotation 0.4° (median), centre 0.05-0.12 spacings
     for n, (rot, pos) in err.items():

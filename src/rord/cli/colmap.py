@@ -19,6 +19,7 @@ def cmd_colmap(args: argparse.Namespace) -> int:
         camera,
         args.single_camera,
         verify=not args.no_verify,
+        images=args.images,
     )
     print(
         f"{args.database}: {stats['images']} images, {stats['pairs']} matched pairs, "

@@ -21,11 +21,13 @@ import uuid
 from pathlib import Path
 from typing import Any
 
+import cv2
 import h5py
 import numpy as np
 
 from rord.conf import merge_conf
 from rord.errors import RordError
+from rord.geometry.homography import photo_in_canvas
 from rord.io.camera import read_camera
 from rord.io.h5store import FeatureStore, list_items
 
@@ -149,6 +151,64 @@ def _make_camera(pycolmap: Any, size: tuple[int, int], camera: tuple[str, list[f
     return cam
 
 
+def canvas_cameras(database: str | Path, root: Path) -> int:
+    """Each camera of one image that is a photo inside a black canvas (``photo_in_canvas``: a
+    turned or letterboxed copy) gets the focal length and principal point of that photo: COLMAP's
+    prior (1.2 × the longer side, or EXIF's) scaled from the canvas's longer side to the photo's.
+    Returns how many cameras changed."""
+    pycolmap = _pycolmap()
+    db = pycolmap.Database.open(str(database))
+    try:
+        images = db.read_all_images()
+        users: dict[int, int] = {}
+        for im in images:
+            users[im.camera_id] = users.get(im.camera_id, 0) + 1
+        changed = 0
+        for im in images:
+            if users[im.camera_id] != 1:
+                continue  # shared by several images: theirs, not one canvas's
+            cam = db.read_camera(im.camera_id)
+            photo = canvas_photo(root / im.name, cam.width, cam.height)
+            if photo is None:
+                continue
+            cx, cy, w, h = photo
+            params = np.array(cam.params, np.float64)
+            fi = list(cam.focal_length_idxs())
+            params[fi] *= max(w, h) / max(cam.width, cam.height)
+            params[list(cam.principal_point_idxs())] = (cx, cy)
+            cam.params = params
+            db.update_camera(cam)
+            changed += 1
+        return changed
+    finally:
+        db.close()
+
+
+def canvas_photo(path: Path, width: int, height: int) -> tuple[float, ...] | None:
+    """``photo_in_canvas`` of an image file in its full-size pixels (decoded at a quarter or half
+    size when large; None when OpenCV cannot decode it or it is not ``width`` × ``height``)."""
+    big = max(width, height)
+    flag = (
+        cv2.IMREAD_REDUCED_GRAYSCALE_4
+        if big > 3000
+        else cv2.IMREAD_REDUCED_GRAYSCALE_2
+        if big > 1500
+        else cv2.IMREAD_GRAYSCALE
+    )
+    try:
+        g = cv2.imdecode(np.fromfile(path, np.uint8), flag)
+    except (OSError, cv2.error):
+        return None
+    if g is None or abs(g.shape[1] * height - g.shape[0] * width) > 0.01 * width * height:
+        return None  # unreadable, or not the camera's shape (an EXIF turn, say)
+    photo = photo_in_canvas(g)
+    if photo is None:
+        return None
+    s = width / g.shape[1]  # OpenCV's pixel centres are whole numbers, COLMAP's at + 0.5
+    cx, cy, w, h = photo
+    return (cx + 0.5) * s, (cy + 0.5) * s, w * s, h * s
+
+
 def export_colmap(
     features: str | Path,
     matches: str | Path,
@@ -158,13 +218,15 @@ def export_colmap(
     verify: bool = True,
     min_matches: int = 15,
     camera_per_size: bool = False,
+    images: str | Path | None = None,
 ) -> dict:
     """Write ``database`` (replaced atomically) with cameras, keypoints, matches, two-view geometry.
 
     ``camera``: known intrinsics shared by all images (implies one camera); otherwise COLMAP's
     prior, one camera per image unless ``single_camera`` (or, with ``camera_per_size``, one per
     image size, as COLMAP's AUTO camera mode does for images without EXIF). Pairs with fewer than ``min_matches``
-    matches are left out (COLMAP would reject them anyway). Self-pairs are skipped.
+    matches are left out (COLMAP would reject them anyway). Self-pairs are skipped. ``images``:
+    the folder of the store's images, for ``canvas_cameras`` (without ``camera``).
     """
     pycolmap = _pycolmap()
     database = Path(database)
@@ -231,6 +293,8 @@ def export_colmap(
                 done.add(pair)
                 lines.append(f"{n0} {n1}\n")
             db.close()
+        if images is not None and camera is None:
+            stats["canvas_cameras"] = canvas_cameras(tmp, Path(images))
         stats["pairs"] = len(lines)
         if verify and lines:
             pairs_txt.write_text("".join(lines))

@@ -16,10 +16,9 @@ import h5py
 import numpy as np
 
 from rord.errors import RordError
-from rord.geometry.homography import photo_in_canvas
 from rord.io.h5store import FeatureStore, list_items
 from rord.io.images import image_header
-from rord.pipelines.colmap import _pycolmap, database_in_place, quiet
+from rord.pipelines.colmap import _pycolmap, canvas_cameras, database_in_place, quiet
 
 
 def camera_groups(root: Path, names: list[str], single: Any) -> list[list[str]]:
@@ -98,64 +97,6 @@ def sift_extract(
         "unread": [n for n in names if n not in have],
         "canvas_cameras": canvases,
     }
-
-
-def canvas_cameras(database: str | Path, root: Path) -> int:
-    """Each camera of one image that is a photo inside a black canvas (``photo_in_canvas``: a
-    turned or letterboxed copy) gets the focal length and principal point of that photo: COLMAP's
-    prior (1.2 × the longer side, or EXIF's) scaled from the canvas's longer side to the photo's.
-    Returns how many cameras changed."""
-    pycolmap = _pycolmap()
-    db = pycolmap.Database.open(str(database))
-    try:
-        images = db.read_all_images()
-        users: dict[int, int] = {}
-        for im in images:
-            users[im.camera_id] = users.get(im.camera_id, 0) + 1
-        changed = 0
-        for im in images:
-            if users[im.camera_id] != 1:
-                continue  # shared by several images: theirs, not one canvas's
-            cam = db.read_camera(im.camera_id)
-            photo = _photo_of(root / im.name, cam.width, cam.height)
-            if photo is None:
-                continue
-            cx, cy, w, h = photo
-            params = np.array(cam.params, np.float64)
-            fi = list(cam.focal_length_idxs())
-            params[fi] *= max(w, h) / max(cam.width, cam.height)
-            params[list(cam.principal_point_idxs())] = (cx, cy)
-            cam.params = params
-            db.update_camera(cam)
-            changed += 1
-        return changed
-    finally:
-        db.close()
-
-
-def _photo_of(path: Path, width: int, height: int) -> tuple[float, ...] | None:
-    """``photo_in_canvas`` of an image file in its full-size pixels (decoded at a quarter or half
-    size when large; None when OpenCV cannot decode it)."""
-    big = max(width, height)
-    flag = (
-        cv2.IMREAD_REDUCED_GRAYSCALE_4
-        if big > 3000
-        else cv2.IMREAD_REDUCED_GRAYSCALE_2
-        if big > 1500
-        else cv2.IMREAD_GRAYSCALE
-    )
-    try:
-        g = cv2.imdecode(np.fromfile(path, np.uint8), flag)
-    except (OSError, cv2.error):
-        return None
-    if g is None:
-        return None
-    photo = photo_in_canvas(g)
-    if photo is None:
-        return None
-    s = width / g.shape[1]  # OpenCV's pixel centres are whole numbers, COLMAP's at + 0.5
-    cx, cy, w, h = photo
-    return (cx + 0.5) * s, (cy + 0.5) * s, w * s, h * s
 
 
 def database_images(database: str | Path) -> dict[str, int]:

@@ -16,7 +16,7 @@ from rord.conf import atomic_write_bytes, atomic_write_json, merge_conf
 from rord.errors import RordError
 from rord.io.images import list_images, read_image
 from rord.matching.mnn import mutual_nn
-from rord.pipelines.colmap import _pycolmap, parse_camera
+from rord.pipelines.colmap import _pycolmap, canvas_photo, parse_camera
 from rord.pipelines.colmap.sift import sift_features
 from rord.pipelines.localize.learned import LearnedMatcher
 from rord.pipelines.localize.map import LocalizationMap, find_model
@@ -44,7 +44,8 @@ default_conf: dict[str, Any] = {
     "ratio": 0.8,  # SIFT's ratio test
     "lift_px": 4.0,  # a matched database pixel this close to a track observation gets 3D
     # 'auto': the model's camera for a query of its size (the median of its cameras of that size
-    # and model; of the transposed size: a query turned a quarter), else the EXIF focal length
+    # and model; of the transposed size: a query turned a quarter; of the size of the photo inside
+    # a black canvas: a query turned onto one, colmap.canvas_photo), else the EXIF focal length
     # refined, else the focal length estimated; 'estimate'; or
     # 'MODEL p1 p2 …' / a camera file (rord.pipelines.colmap.parse_camera) for every query
     "camera": "auto",
@@ -197,20 +198,29 @@ def query_camera(
         cam.params = given[1]
         return cam, False, "given"
     if lmap.conf["camera"] == "auto":
-        for size, how in (((width, height), "model"), ((height, width), "model, turned")):
-            same = [c for c in lmap.rec.cameras.values() if (c.width, c.height) == size]
+        photo = canvas_photo(path, width, height)
+        sizes = [((width, height), "model"), ((height, width), "model, turned")]
+        if photo is not None:  # a photo turned onto a canvas: the camera of a photo its size
+            pw, ph = (int(round(v)) for v in photo[2:])
+            sizes += [((pw, ph), "model, canvas"), ((ph, pw), "model, canvas")]
+        for size, how in sizes:
+            same = [c for c in lmap.rec.cameras.values() if _near(c.width, c.height, *size, how)]
             if len({c.model.name for c in same}) != 1:
                 continue
             # one camera, or one per image (COLMAP without EXIF): their median
             cam = pycolmap.Camera(same[0].todict())
             cam.params = np.median(np.stack([c.params for c in same]), 0)
-            if how != "model":  # a query turned a quarter (portrait against landscape): the
-                # lens is the same, the axes swap, the principal point at the centre
+            if how != "model":  # a query turned (portrait against landscape, or on a canvas):
+                # the lens is the same, the principal point at the photo's centre
                 fx, fy = cam.focal_length_x, cam.focal_length_y
                 cam.width, cam.height = width, height
-                if len(cam.focal_length_idxs()) == 2:
-                    cam.focal_length_x, cam.focal_length_y = fy, fx
-                cam.principal_point_x, cam.principal_point_y = width / 2, height / 2
+                if len(cam.focal_length_idxs()) == 2:  # axes swapped, or mixed on a canvas
+                    swap = how == "model, turned"
+                    cam.focal_length_x, cam.focal_length_y = (
+                        (fy, fx) if swap else ((fx + fy) / 2, (fx + fy) / 2)
+                    )
+                cx, cy = (width / 2, height / 2) if how == "model, turned" else photo[:2]
+                cam.principal_point_x, cam.principal_point_y = cx, cy
             return cam, False, how
         focal = _exif_focal(path, width, height)
         if focal is not None:
@@ -219,6 +229,14 @@ def query_camera(
     focal = 1.2 * max(width, height)  # COLMAP's prior without EXIF
     cam = pycolmap.Camera.create_from_model_name(0, "SIMPLE_RADIAL", focal, width, height)
     return cam, True, "estimated"
+
+
+def _near(w: int, h: int, qw: int, qh: int, how: str) -> bool:
+    """A model camera of size (w, h) fits a query of (qw, qh): exactly, or within 1 % for the
+    photo found inside a canvas (its size is measured on the pixels, to a pixel or so)."""
+    if how != "model, canvas":
+        return (w, h) == (qw, qh)
+    return abs(w - qw) <= 0.01 * w + 2 and abs(h - qh) <= 0.01 * h + 2
 
 
 def _exif_focal(path: Path, width: int, height: int) -> float | None:

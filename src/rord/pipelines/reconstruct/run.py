@@ -166,7 +166,7 @@ def _learned_only(run: Run) -> tuple[list[dict], str]:
         single = c["single_camera"]
         return colmap.export_colmap(
             features, matches, database, camera, single is True, True, c["min_matches"],
-            camera_per_size=single == "size",
+            camera_per_size=single == "size", images=run.root,
         )  # fmt: skip
 
     run.stage("verify", (database,), verify)
