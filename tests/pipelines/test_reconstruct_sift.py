@@ -127,6 +127,7 @@ def test_lightglue_on_turned_frames_keeps_the_poses(tmp_path):
     s = json.loads((out / "summary.json").read_text())
     assert s["registered"] == 6 and len(s["models"]) == 1 and s["model_from"] == "union", s
     assert set(s["turned"]) == {n for n, a in turns.items() if a}, s["turned"]
+    assert s["canvas_cameras"] == 1  # the 37° turn: an enlarged canvas, the photo's camera
     err, rot = pose_errors(out, tum_gt(), {n: float(a) for n, a in turns.items()})
     assert np.median(err) < 5.0 and err.max() < 10.0, err
     assert rot.max() < 1.5, rot
@@ -353,6 +354,7 @@ def test_the_auto_mapper_is_the_global_one_for_large_collections(tmp_path, monke
         return [{"registered": [f"i{k}" for k in range(n)], "points3D": 1, "path": str(sparse)}]
 
     monkeypatch.setattr(mapping, "map_models", fake_map)
+    monkeypatch.setattr(mapping.colmap, "bogus_cameras", lambda path: 0)
     monkeypatch.setattr(mapping, "verified_groups", lambda db: [])
     run = stages.Run.__new__(stages.Run)
     run.c = dict(default_conf)
@@ -399,6 +401,7 @@ def test_a_model_that_bends_sifts_poses_ranks_below_one_that_agrees(tmp_path, mo
                  "points3D": 10, "path": str(sparse), "rot": rot}]  # fmt: skip
 
     monkeypatch.setattr(mapping, "map_models", fake_map)
+    monkeypatch.setattr(mapping.colmap, "bogus_cameras", lambda path: 0)
     monkeypatch.setattr(mapping, "verified_groups", lambda db: [])
     rotations_of = {}
     monkeypatch.setattr(mapping.colmap, "model_rotations", lambda path: rotations_of[path])
@@ -467,6 +470,7 @@ def test_the_mapper_runs_again_while_images_are_left_out(tmp_path, monkeypatch):
         return (folder / "sparse" / "images.bin").read_text()
 
     monkeypatch.setattr(mapping, "map_models", fake_map)
+    monkeypatch.setattr(mapping.colmap, "bogus_cameras", lambda path: 0)
     monkeypatch.setattr(mapping, "verified_groups", lambda db: [])  # one scene: nothing to add
     run = stages.Run.__new__(stages.Run)
     run.c = dict(default_conf) | {"map_attempts": 3}
@@ -515,6 +519,7 @@ def test_a_scene_the_mapping_left_out_is_mapped_alone(tmp_path, monkeypatch):
 
     groups = [[f"s{k}" for k in range(30)], [f"t{k}" for k in range(20)], ["u0", "u1", "u2"]]
     monkeypatch.setattr(mapping, "map_models", fake_map)
+    monkeypatch.setattr(mapping.colmap, "bogus_cameras", lambda path: 0)
     monkeypatch.setattr(mapping, "verified_groups", lambda db: groups)
     info = mapping.map_attempts(
         tmp_path / "db", tmp_path, tmp_path / "sparse", 53, "incremental", None, 1, True
@@ -674,3 +679,39 @@ def test_a_turned_canvas_gets_its_photos_camera_prior(tmp_path):
         f, cx, cy = cams[n].params[:3]
         assert abs(f - 768) < 7.7, (n, f)
         assert abs(cx - cams[n].width / 2) < 1.5 and abs(cy - cams[n].height / 2) < 1.5
+
+
+def test_an_attempt_with_bogus_cameras_is_a_bad_start(tmp_path, monkeypatch):
+    """A start that trades the intrinsics for structure "registers" every image with focal
+    lengths 10× off or distortion above 1 (COLMAP's own bogus test): it counts as a bad start and
+    ranks below a start whose cameras are sane, even one with fewer images; a model with one
+    bogus camera in many is not held against."""
+    from rord.pipelines.reconstruct import mapping
+
+    plans, calls = [], []
+    bogus_of = {}
+
+    def fake_map(database, root, sparse, kind, options, refine):
+        calls.append(kind[0])
+        n, bogus = plans[len(calls) - 1]
+        sparse.mkdir(parents=True)
+        (sparse / "tag").write_text(f"{n}-{bogus}")
+        bogus_of[str(sparse)] = bogus
+        return [{"registered": [f"i{k}" for k in range(n)], "points3D": 10, "path": str(sparse)}]
+
+    monkeypatch.setattr(mapping, "map_models", fake_map)
+    monkeypatch.setattr(mapping, "verified_groups", lambda db: [])
+    monkeypatch.setattr(mapping.colmap, "bogus_cameras", lambda path: bogus_of[path])
+
+    def attempts(plan, expected=6):
+        calls.clear()
+        plans[:] = plan
+        out = tmp_path / f"m{len(list(tmp_path.iterdir()))}" / "sparse"
+        mapping.map_attempts(tmp_path / "db", tmp_path, out, expected, "incremental", None,
+                             3, True)  # fmt: skip
+        return (out / "tag").read_text()
+
+    assert attempts([(6, 5), (6, 0)]) == "6-0" and calls == ["i", "g"]
+    assert attempts([(6, 4), (5, 0), (6, 3)]) == "5-0" and calls == ["i", "g", "i"]
+    assert attempts([(6, 6), (6, 3), (6, 1)]) == "6-1"  # all bogus: the fewest bogus
+    assert attempts([(40, 1)], expected=40) == "40-1" and calls == ["i"]

@@ -330,6 +330,16 @@ def model_rotations(path: str | Path) -> dict[str, np.ndarray]:
     return out
 
 
+def bogus_cameras(path: str | Path) -> int:
+    """How many cameras of a model folder have parameters COLMAP itself calls bogus (focal length
+    off its prior by more than 10× either way, or a distortion term above 1): the sign of a
+    mapper start that traded the intrinsics for structure (6 TUM frames 2 cm apart, one seed:
+    focal lengths 436–2,616 px where the lens has 525, radial distortion 23.6, every image
+    "registered" at 55° median pose error)."""
+    rec = _pycolmap().Reconstruction(str(path))
+    return sum(bool(c.has_bogus_params(0.1, 10.0, 1.0)) for c in rec.cameras.values())
+
+
 def reconstruct(
     database: str | Path,
     image_dir: str | Path,

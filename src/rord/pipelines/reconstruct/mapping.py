@@ -26,6 +26,10 @@ CHEAP_MAP_S = 30.0  # a mapping this quick is worth another start whenever image
 # one whose weak learned links (15–19 inliers) bent it, 14/14 registered at AUC@10 0.232
 # against SIFT's 10/14 at 0.442 (duck-queen as shot), by 5.2°
 AGREE_DEG = 2.0
+# an attempt whose largest model has more than this share of its cameras bogus (COLMAP's own
+# test: colmap.bogus_cameras) traded the intrinsics for structure: on 6 TUM frames 2 cm apart
+# 4 of 6 seeds gave 3–6 bogus cameras of 6 at 50–75° median pose error, the other 2 none at 2.2°
+BOGUS_SHARE = 0.1
 
 
 def disagreement_deg(
@@ -82,7 +86,8 @@ def map_attempts(
     images the incremental one also takes ``colmap.INCREMENTAL_CONF``. ``reference`` (the
     rotations of SIFT's own model): an attempt whose largest model disagrees with it by more
     than ``AGREE_DEG`` ranks below every one that agrees and counts as a bad start; the result
-    says whether the kept one agrees (``agrees``)."""
+    says whether the kept one agrees (``agrees``). So does one whose cameras are bogus (more
+    than ``BOGUS_SHARE`` of them)."""
     best, tries, kind, seeds = None, 0, mapper, {}
     for tries in range(1, attempts + 1):
         tmp = sparse.with_name(f"{sparse.name}.try{tries}")
@@ -100,26 +105,29 @@ def map_attempts(
         if reference is not None and models:
             off = disagreement_deg(colmap.model_rotations(models[0]["path"]), reference)
         agrees = off is None or off <= AGREE_DEG
+        bogus = colmap.bogus_cameras(models[0]["path"]) if models else 0
+        sane = bogus <= BOGUS_SHARE * largest
         score = (
-            agrees,
+            agrees and sane,
             largest,
             len({n for m in models for n in m["registered"]}),
+            -bogus,
             models[0]["points3D"] if models else 0,
         )
         if best is None or score > best[0]:
             if best is not None:
                 shutil.rmtree(best[1], ignore_errors=True)
-            best = (score, tmp, models, kind, off)
+            best = (score, tmp, models, kind, off, agrees)
         else:
             shutil.rmtree(tmp, ignore_errors=True)
-        bad = largest < RETRY_BELOW * expected or not agrees
-        if (largest >= expected and agrees) or (not bad and took >= CHEAP_MAP_S):
+        bad = largest < RETRY_BELOW * expected or not agrees or not sane
+        if (largest >= expected and not bad) or (not bad and took >= CHEAP_MAP_S):
             break
         if bad and fallback and other_mapper(kind) not in seeds:
             kind = other_mapper(kind)
         elif kind != mapper:
             kind = mapper
-    (agrees, *_), tmp, models, used, off = best
+    _, tmp, models, used, off, agrees = best
     models, rescued = _map_groups(
         database, root, tmp, models, mapper, mapper_options, expected, refine, fallback
     )

@@ -290,6 +290,10 @@ def _summary(run: Run, models: list[dict], problems: list[str], chosen: str) -> 
         "copies": dict(run.copies),  # copy → the file it repeats (left out)
         "not_oriented": [n for n in run.not_oriented if n not in failed],
         "turned": {n: t for n, (t, _) in run.turns.items() if t},
+        # images that are a photo on a black canvas, given that photo's camera prior
+        "canvas_cameras": sum(
+            run.state.info(k).get("canvas_cameras") or 0 for k in ("pairs", "sift", "verify")
+        ),
         "timings": run.timings,
         "problems": problems,
     }
@@ -313,6 +317,11 @@ def summary_text(s: dict) -> str:
         lines.append("  no model: the images share too few verified matches")
     if s["turned"]:
         lines.append(f"  turned upright before extraction: {len(s['turned'])} image(s)")
+    if s.get("canvas_cameras"):
+        lines.append(
+            f"  {s['canvas_cameras']} image(s) a photo on a black canvas (turned or "
+            "letterboxed): each camera is that photo's"
+        )
     for key, label in (
         ("unreadable", "unreadable"),
         ("not_oriented", "not oriented"),

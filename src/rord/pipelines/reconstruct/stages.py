@@ -180,7 +180,7 @@ class Run:
         if self.pipe["sift"]:  # COLMAP's SIFT once: retrieval's, then the sift stage's to match
             extracted = self.out / SIFT_EXTRACTED
             say(self.progress, f"pairs: COLMAP's SIFT of {len(names)} images for retrieval")
-            colmap_sift.sift_extract(self.root, names, extracted, *self.sift_options())
+            ext = colmap_sift.sift_extract(self.root, names, extracted, *self.sift_options())
             ok, vectors = descriptor_vectors(
                 lambda: colmap_sift.database_descriptors(extracted),
                 counts=colmap_sift.database_images(extracted),
@@ -191,9 +191,11 @@ class Run:
             )
         pairs = retrieval_pairs(ok, vectors, k)
         info = {"mode": "retrieval"}
+        if self.pipe["sift"]:
+            info["canvas_cameras"] = ext["canvas_cameras"]
         if mode == "auto":
             ordered, share = is_ordered(vectors)
-            info = {"ordered_share": round(share, 3)}
+            info |= {"ordered_share": round(share, 3)}
             if ordered:
                 seq = sequential(names, self.c["window"])
                 have = set(seq)
