@@ -151,6 +151,15 @@ def _make_camera(pycolmap: Any, size: tuple[int, int], camera: tuple[str, list[f
     return cam
 
 
+def verification_options() -> Any:
+    """COLMAP's two-view verification options with its RANSAC seeded: unseeded, two runs on one
+    duck-queen database verified 3,894 and 3,931 inlier matches, and the mapper then registered
+    10 images on one and 6 on the other with every seed. Seeded, a rerun verifies alike."""
+    options = _pycolmap().TwoViewGeometryOptions()
+    options.ransac.random_seed = 0
+    return options
+
+
 def canvas_cameras(database: str | Path, root: Path) -> int:
     """Each camera of one image that is a photo inside a black canvas (``photo_in_canvas``: a
     turned or letterboxed copy) gets the focal length and principal point of that photo: COLMAP's
@@ -299,7 +308,7 @@ def export_colmap(
         if verify and lines:
             pairs_txt.write_text("".join(lines))
             with quiet(pycolmap):
-                pycolmap.verify_matches(str(tmp), str(pairs_txt))
+                pycolmap.verify_matches(str(tmp), str(pairs_txt), verification_options())
         db = pycolmap.Database.open(str(tmp))
         stats["verified_pairs"] = int(db.num_verified_image_pairs())
         db.close()

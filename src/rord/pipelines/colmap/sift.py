@@ -18,7 +18,13 @@ import numpy as np
 from rord.errors import RordError
 from rord.io.h5store import FeatureStore, list_items
 from rord.io.images import image_header
-from rord.pipelines.colmap import _pycolmap, canvas_cameras, database_in_place, quiet
+from rord.pipelines.colmap import (
+    _pycolmap,
+    canvas_cameras,
+    database_in_place,
+    quiet,
+    verification_options,
+)
 
 
 def camera_groups(root: Path, names: list[str], single: Any) -> list[list[str]]:
@@ -161,7 +167,7 @@ def sift_database(
                 pycolmap.match_image_pairs(
                     tmp, pairing_options=pycolmap.ImportedPairingOptions(
                         match_list_path=str(pairs_txt)
-                    ), device=dev,
+                    ), verification_options=verification_options(), device=dev,
                 )  # fmt: skip
         db = pycolmap.Database.open(str(tmp))
         try:
@@ -240,7 +246,7 @@ def add_store_matches(
         if lines:
             _write_pair_list(pairs_txt, lines)
             with quiet(pycolmap):
-                pycolmap.verify_matches(str(tmp), str(pairs_txt))
+                pycolmap.verify_matches(str(tmp), str(pairs_txt), verification_options())
     return stats
 
 
