@@ -440,9 +440,10 @@ def test_a_model_that_bends_sifts_poses_ranks_below_one_that_agrees(tmp_path, mo
 def test_the_mapper_runs_again_while_images_are_left_out(tmp_path, monkeypatch):
     """A mapper start that leaves most images out is followed by the other mapper (COLMAP's
     incremental start fails on forward motion, its global mapper does not); the better attempt
-    is kept and said; a complete attempt is not repeated, nor a slow one that holds two thirds
-    of the images; quick ones go on with the next seed, and among equal counts the one with
-    more points wins."""
+    is kept and said; a complete attempt is not repeated, nor one of a large collection that
+    holds two thirds of the images; a small collection's go on with the next seed (however long
+    they took: a loaded machine must not change the result), and among equal counts the one
+    with more points wins."""
     from rord.pipelines.reconstruct import mapping, stages
     from rord.pipelines.reconstruct.options import default_conf
 
@@ -457,11 +458,10 @@ def test_the_mapper_runs_again_while_images_are_left_out(tmp_path, monkeypatch):
         names = [f"i{k}" for k in range(n)]
         return [{"registered": names, "points3D": points, "path": str(sparse)}]
 
-    def mapped(expected, attempts, slow=False, fallback=True):
+    def mapped(expected, attempts, fallback=True):
         calls.clear()
         run.problems = []
         counts[:] = attempts
-        monkeypatch.setattr(mapping, "CHEAP_MAP_S", 0.0 if slow else 1e9)
         folder = tmp_path / f"run{len(list(tmp_path.iterdir()))}"
         run.state = stages.RunState(folder, {"x": 1}, ("map",))
         models = run.map("map", tmp_path / "db", folder / "sparse", expected, fallback)
@@ -479,22 +479,24 @@ def test_the_mapper_runs_again_while_images_are_left_out(tmp_path, monkeypatch):
     assert run.problems == [
         "map: COLMAP's incremental mapper started badly; the model of its global mapper was kept"
     ]
-    # slow and most images in: kept at once (a few left out are the learned matcher's)
-    assert mapped(3, [(2, 10)], slow=True) == "2 10" and calls == [("i", 0)]
-    assert mapped(6, [(2, 10), (3, 10), (6, 10)], slow=True) == "6 10"  # both started badly
+    # large and most images in: kept at once (a few left out are the learned matcher's)
+    big = mapping.colmap.LARGE_COLLECTION * 3
+    assert mapped(big, [(big - 3, 10)]) == f"{big - 3} 10" and calls == [("i", 0)]
+    bad = [(big // 2, 10), (big // 2 + 1, 10), (big, 10)]  # both started badly
+    assert mapped(big, bad) == f"{big} 10"
     assert calls == [("i", 0), ("g", 0), ("i", 1)] and run.problems == []
     # SIFT's mapping under a learned matcher keeps COLMAP's own mapper (its model says where the
     # learned matcher runs)
-    assert mapped(6, [(2, 10), (3, 10), (6, 10)], slow=True, fallback=False) == "6 10"
+    assert mapped(big, bad, fallback=False) == f"{big} 10"
     assert calls == [("i", 0), ("i", 1), ("i", 2)]
     # from LARGE_COLLECTION images the incremental mapper's global bundle adjustment runs less
     # often (COLMAP's options below); the user's mapper options go over both
-    assert "ba_global_frames_ratio" not in seen[-1]
+    assert mapped(5, [(5, 1)]) == "5 1" and "ba_global_frames_ratio" not in seen[-1]
     assert mapped(120, [(120, 1)]) == "120 1" and seen[-1]["ba_global_frames_ratio"] == 1.4
     run.c["mapper_options"] = {"ba_global_frames_ratio": 1.2}
     assert mapped(120, [(120, 1)]) == "120 1" and seen[-1]["ba_global_frames_ratio"] == 1.2
     run.c["mapper_options"] = None
-    # quick: every attempt while images are left out, the most points among equal counts
+    # small: every attempt while images are left out, the most points among equal counts
     assert mapped(4, [(3, 10), (3, 30), (3, 20)]) == "3 30"
     assert calls == [("i", 0), ("i", 1), ("i", 2)]
 

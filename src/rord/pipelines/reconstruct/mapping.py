@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import time
 import uuid
 from pathlib import Path
 
@@ -20,7 +19,10 @@ from rord.pipelines.pairs import connected_groups
 # what a new start rarely changes, and one more mapping costs 315 s at 500 images
 RETRY_BELOW = 2 / 3
 MIN_GROUP = 10  # COLMAP's min_model_size: a smaller group gives no model of its own anyway
-CHEAP_MAP_S = 30.0  # a mapping this quick is worth another start whenever images are left out
+# below colmap.LARGE_COLLECTION images a mapping takes seconds and is worth another start
+# whenever images are left out; larger ones start again only after a bad start. (It was a time,
+# 30 s: on a loaded machine SIFT's mapping of KITTI 01 with quarter turns took 42 s, was not
+# repeated, and its 22 of 26 images at AUC@10 0.119 were kept, where COLMAP had 26 at 0.824.)
 # a model with the learned matches may disagree with SIFT's own on the images both register by
 # this much (median relative rotation) at most: runs that kept SIFT's poses agreed to 0.01–0.9°;
 # one whose weak learned links (15–19 inliers) bent it, 14/14 registered at AUC@10 0.232
@@ -75,8 +77,8 @@ def map_attempts(
 ) -> dict:
     """COLMAP's ``mapper`` on ``database`` into ``sparse``, each attempt with its own random
     seed (a rerun maps alike) → {models, attempts, mapper used}. While images are left out it
-    runs again, up to ``attempts`` times, if the attempt was cheap (under ``CHEAP_MAP_S``) or
-    its largest model holds less than ``RETRY_BELOW`` of the ``expected`` images (a bad start);
+    runs again, up to ``attempts`` times, if the collection is small (under
+    ``colmap.LARGE_COLLECTION`` images) or its largest model holds less than ``RETRY_BELOW`` of the ``expected`` images (a bad start);
     after a bad start the next attempt is the other mapper (incremental ↔ global) unless
     ``fallback`` is off. The best attempt is kept: most images in the largest model, then in
     all, then the most points. The start decides whole collections: on KITTI 01 (forward motion,
@@ -97,9 +99,7 @@ def map_attempts(
             options |= colmap.INCREMENTAL_CONF
         if kind == mapper:  # the user's options are for the mapper named
             options |= dict(mapper_options or {})
-        t0 = time.perf_counter()
         models = map_models(database, root, tmp, kind, options, refine=refine)
-        took = time.perf_counter() - t0
         largest = len(models[0]["registered"]) if models else 0
         off = None
         if reference is not None and models:
@@ -121,7 +121,8 @@ def map_attempts(
         else:
             shutil.rmtree(tmp, ignore_errors=True)
         bad = largest < RETRY_BELOW * expected or not agrees or not sane
-        if (largest >= expected and not bad) or (not bad and took >= CHEAP_MAP_S):
+        large = expected >= colmap.LARGE_COLLECTION
+        if (largest >= expected and not bad) or (not bad and large):
             break
         if bad and fallback and other_mapper(kind) not in seeds:
             kind = other_mapper(kind)
