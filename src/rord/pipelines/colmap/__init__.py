@@ -5,7 +5,9 @@ Keypoints move by +0.5 px on the way: rord and hloc's features.h5 put the centre
 pixel at (0, 0), COLMAP at (0.5, 0.5). The database follows COLMAP ≥ 3.12 (one rig per camera,
 one frame per image). Geometric verification is COLMAP's own (``pycolmap.verify_matches``: E, F
 or H with the right two-view configuration), which is what the incremental mapper needs, even
-when the matches were already filtered by rord's ``--geometry``.
+when the matches were already filtered by rord's ``--geometry``; its RANSAC is seeded
+(``verification_options``). A photo turned onto a black canvas gets that photo's camera prior
+(``canvas_cameras``).
 
 Intrinsics given to ``export_colmap`` (``camera``) stay fixed in ``reconstruct`` unless asked
 to be refined: bundle adjustment on a short or narrow sequence otherwise trades focal length
