@@ -20,6 +20,7 @@ import contextlib
 import os
 import shutil
 import uuid
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -171,9 +172,7 @@ def canvas_cameras(database: str | Path, root: Path) -> int:
     db = pycolmap.Database.open(str(database))
     try:
         images = db.read_all_images()
-        users: dict[int, int] = {}
-        for im in images:
-            users[im.camera_id] = users.get(im.camera_id, 0) + 1
+        users = Counter(im.camera_id for im in images)
         changed = 0
         for im in images:
             if users[im.camera_id] != 1:

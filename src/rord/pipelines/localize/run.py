@@ -198,12 +198,19 @@ def query_camera(
         cam.params = given[1]
         return cam, False, "given"
     if lmap.conf["camera"] == "auto":
-        photo = canvas_photo(path, width, height)
-        sizes = [((width, height), "model"), ((height, width), "model, turned")]
-        if photo is not None:  # a photo turned onto a canvas: the camera of a photo its size
-            pw, ph = (int(round(v)) for v in photo[2:])
-            sizes += [((pw, ph), "model, canvas"), ((ph, pw), "model, canvas")]
-        for size, how in sizes:
+        photo = None
+
+        def sizes():
+            nonlocal photo
+            yield (width, height), "model"
+            yield (height, width), "model, turned"
+            photo = canvas_photo(path, width, height)  # decoded only when neither size fits
+            if photo is not None:  # a photo turned onto a canvas: the camera of a photo its size
+                pw, ph = (int(round(v)) for v in photo[2:])
+                yield (pw, ph), "model, canvas"
+                yield (ph, pw), "model, canvas"
+
+        for size, how in sizes():
             same = [c for c in lmap.rec.cameras.values() if _near(c.width, c.height, *size, how)]
             if len({c.model.name for c in same}) != 1:
                 continue

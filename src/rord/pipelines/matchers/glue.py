@@ -111,11 +111,10 @@ def _cross_forward(block, x0: torch.Tensor, x1: torch.Tensor, mask: torch.Tensor
     shared ``to_qk`` projection), ``to_out``, then the feed-forward on [x, message]."""
     if mask is not None or x0.device.type != "cpu":
         return type(block).forward(block, x0, x1, mask)
-    heads = [
+    qk0, qk1, v0, v1 = (
         t.unflatten(-1, (block.heads, -1)).transpose(1, 2)
         for t in (block.to_qk(x0), block.to_qk(x1), block.to_v(x0), block.to_v(x1))
-    ]
-    qk0, qk1, v0, v1 = heads
+    )
     out = []
     for x, q, k, v in ((x0, qk0, qk1, v1), (x1, qk1, qk0, v0)):
         m = F.scaled_dot_product_attention(q, k, v).transpose(1, 2).flatten(start_dim=-2)

@@ -78,7 +78,8 @@ def map_attempts(
     """COLMAP's ``mapper`` on ``database`` into ``sparse``, each attempt with its own random
     seed (a rerun maps alike) → {models, attempts, mapper used}. While images are left out it
     runs again, up to ``attempts`` times, if the collection is small (under
-    ``colmap.LARGE_COLLECTION`` images) or its largest model holds less than ``RETRY_BELOW`` of the ``expected`` images (a bad start);
+    ``colmap.LARGE_COLLECTION`` images) or its largest model holds less than ``RETRY_BELOW`` of
+    the ``expected`` images (a bad start);
     after a bad start the next attempt is the other mapper (incremental ↔ global) unless
     ``fallback`` is off. The best attempt is kept: most images in the largest model, then in
     all, then the most points. The start decides whole collections: on KITTI 01 (forward motion,
@@ -91,11 +92,12 @@ def map_attempts(
     says whether the kept one agrees (``agrees``). So does one whose cameras are bogus (more
     than ``BOGUS_SHARE`` of them)."""
     best, tries, kind, seeds = None, 0, mapper, {}
+    large = expected >= colmap.LARGE_COLLECTION
     for tries in range(1, attempts + 1):
         tmp = sparse.with_name(f"{sparse.name}.try{tries}")
         seed = seeds[kind] = seeds.get(kind, -1) + 1
         options = {"random_seed": seed}
-        if kind == "incremental" and expected >= colmap.LARGE_COLLECTION:
+        if kind == "incremental" and large:
             options |= colmap.INCREMENTAL_CONF
         if kind == mapper:  # the user's options are for the mapper named
             options |= dict(mapper_options or {})
@@ -121,8 +123,7 @@ def map_attempts(
         else:
             shutil.rmtree(tmp, ignore_errors=True)
         bad = largest < RETRY_BELOW * expected or not agrees or not sane
-        large = expected >= colmap.LARGE_COLLECTION
-        if (largest >= expected and not bad) or (not bad and large):
+        if not bad and (largest >= expected or large):
             break
         if bad and fallback and other_mapper(kind) not in seeds:
             kind = other_mapper(kind)
