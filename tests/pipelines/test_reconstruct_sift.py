@@ -354,7 +354,7 @@ def test_the_auto_mapper_is_the_global_one_for_large_collections(tmp_path, monke
         return [{"registered": [f"i{k}" for k in range(n)], "points3D": 1, "path": str(sparse)}]
 
     monkeypatch.setattr(mapping, "map_models", fake_map)
-    monkeypatch.setattr(mapping.colmap, "bogus_cameras", lambda path: 0)
+    monkeypatch.setattr(mapping.colmap, "camera_faults", lambda path, db: (0, 1.0))
     monkeypatch.setattr(mapping, "verified_groups", lambda db: [])
     run = stages.Run.__new__(stages.Run)
     run.c = dict(default_conf)
@@ -401,7 +401,7 @@ def test_a_model_that_bends_sifts_poses_ranks_below_one_that_agrees(tmp_path, mo
                  "points3D": 10, "path": str(sparse), "rot": rot}]  # fmt: skip
 
     monkeypatch.setattr(mapping, "map_models", fake_map)
-    monkeypatch.setattr(mapping.colmap, "bogus_cameras", lambda path: 0)
+    monkeypatch.setattr(mapping.colmap, "camera_faults", lambda path, db: (0, 1.0))
     monkeypatch.setattr(mapping, "verified_groups", lambda db: [])
     rotations_of = {}
     monkeypatch.setattr(mapping.colmap, "model_rotations", lambda path: rotations_of[path])
@@ -470,7 +470,7 @@ def test_the_mapper_runs_again_while_images_are_left_out(tmp_path, monkeypatch):
         return (folder / "sparse" / "images.bin").read_text()
 
     monkeypatch.setattr(mapping, "map_models", fake_map)
-    monkeypatch.setattr(mapping.colmap, "bogus_cameras", lambda path: 0)
+    monkeypatch.setattr(mapping.colmap, "camera_faults", lambda path, db: (0, 1.0))
     monkeypatch.setattr(mapping, "verified_groups", lambda db: [])  # one scene: nothing to add
     run = stages.Run.__new__(stages.Run)
     run.c = dict(default_conf) | {"map_attempts": 3}
@@ -521,7 +521,7 @@ def test_a_scene_the_mapping_left_out_is_mapped_alone(tmp_path, monkeypatch):
 
     groups = [[f"s{k}" for k in range(30)], [f"t{k}" for k in range(20)], ["u0", "u1", "u2"]]
     monkeypatch.setattr(mapping, "map_models", fake_map)
-    monkeypatch.setattr(mapping.colmap, "bogus_cameras", lambda path: 0)
+    monkeypatch.setattr(mapping.colmap, "camera_faults", lambda path, db: (0, 1.0))
     monkeypatch.setattr(mapping, "verified_groups", lambda db: groups)
     info = mapping.map_attempts(
         tmp_path / "db", tmp_path, tmp_path / "sparse", 53, "incremental", None, 1, True
@@ -691,19 +691,19 @@ def test_an_attempt_with_bogus_cameras_is_a_bad_start(tmp_path, monkeypatch):
     from rord.pipelines.reconstruct import mapping
 
     plans, calls = [], []
-    bogus_of = {}
+    faults_of = {}
 
     def fake_map(database, root, sparse, kind, options, refine):
         calls.append(kind[0])
-        n, bogus = plans[len(calls) - 1]
+        n, bogus, *spread = plans[len(calls) - 1]
         sparse.mkdir(parents=True)
-        (sparse / "tag").write_text(f"{n}-{bogus}")
-        bogus_of[str(sparse)] = bogus
+        (sparse / "tag").write_text("-".join(map(str, plans[len(calls) - 1])))
+        faults_of[str(sparse)] = (bogus, spread[0] if spread else 1.0)
         return [{"registered": [f"i{k}" for k in range(n)], "points3D": 10, "path": str(sparse)}]
 
     monkeypatch.setattr(mapping, "map_models", fake_map)
     monkeypatch.setattr(mapping, "verified_groups", lambda db: [])
-    monkeypatch.setattr(mapping.colmap, "bogus_cameras", lambda path: bogus_of[path])
+    monkeypatch.setattr(mapping.colmap, "camera_faults", lambda path, db: faults_of[path])
 
     def attempts(plan, expected=6):
         calls.clear()
@@ -717,3 +717,51 @@ def test_an_attempt_with_bogus_cameras_is_a_bad_start(tmp_path, monkeypatch):
     assert attempts([(6, 4), (5, 0), (6, 3)]) == "5-0" and calls == ["i", "g", "i"]
     assert attempts([(6, 6), (6, 3), (6, 1)]) == "6-1"  # all bogus: the fewest bogus
     assert attempts([(40, 1)], expected=40) == "40-1" and calls == ["i"]
+    # focal lengths of one lens that drift apart: a bad start, below a sane one with fewer images
+    assert attempts([(6, 0, 1.5), (6, 0, 1.05)]) == "6-0-1.05" and calls == ["i", "g"]
+    assert attempts([(6, 0, 1.5), (5, 0, 1.02), (6, 0, 1.4)]) == "5-0-1.02"
+    assert attempts([(6, 0, 1.3), (6, 0, 1.6), (6, 0, 1.5)]) == "6-0-1.3"  # all drift: the least
+
+
+@needs_pycolmap
+def test_focal_lengths_of_one_lens_that_drift_apart_are_a_fault(tmp_path):
+    """``camera_faults`` on a real model (COLMAP's SIFT pipeline on the 6 TUM frames, one camera
+    each): its focal lengths agree; made to drift along the sequence they are a fault, unless the
+    cameras started from different priors (other lenses, or turned canvases of other photos)."""
+    import pycolmap
+
+    from rord.pipelines import colmap
+    from rord.pipelines.colmap.sift import sift_database
+
+    names = sorted(p.name for p in TUM.glob("*.jpg"))
+    db = tmp_path / "sift.db"
+    sift_database(TUM, names, [(a, b) for i, a in enumerate(names) for b in names[i + 1 :]], db)
+    models = colmap.reconstruct(db, TUM, tmp_path / "sparse", {"random_seed": 0})
+    path = models[0]["path"]
+    assert len(models[0]["registered"]) >= 5
+    bogus, spread = colmap.camera_faults(path, db)
+    assert bogus == 0 and spread < 1.1, spread
+
+    rec = pycolmap.Reconstruction(path)
+    ids = sorted(rec.cameras)
+    assert len(ids) >= 5  # one camera per image: nothing ties their focal lengths
+    for k, cid in enumerate(ids):
+        cam = rec.cameras[cid]
+        params = np.array(cam.params)
+        params[list(cam.focal_length_idxs())] *= 1 + 0.15 * k
+        cam.params = params
+    drifted = tmp_path / "drifted"
+    drifted.mkdir()
+    rec.write(str(drifted))
+    assert colmap.camera_faults(drifted, db)[1] > 1.3
+
+    database = pycolmap.Database.open(str(db))
+    try:
+        for k, cam in enumerate(database.read_all_cameras()):
+            params = np.array(cam.params)
+            params[list(cam.focal_length_idxs())] *= 1 + 0.15 * k
+            cam.params = params
+            database.update_camera(cam)
+    finally:
+        database.close()
+    assert colmap.camera_faults(drifted, db)[1] == 1.0

@@ -340,14 +340,39 @@ def model_rotations(path: str | Path) -> dict[str, np.ndarray]:
     return out
 
 
-def bogus_cameras(path: str | Path) -> int:
-    """How many cameras of a model folder have parameters COLMAP itself calls bogus (focal length
-    off its prior by more than 10× either way, or a distortion term above 1): the sign of a
-    mapper start that traded the intrinsics for structure (6 TUM frames 2 cm apart, one seed:
-    focal lengths 436–2,616 px where the lens has 525, radial distortion 23.6, every image
-    "registered" at 55° median pose error)."""
-    rec = _pycolmap().Reconstruction(str(path))
-    return sum(bool(c.has_bogus_params(0.1, 10.0, 1.0)) for c in rec.cameras.values())
+def camera_faults(path: str | Path, database: str | Path) -> tuple[int, float]:
+    """(bogus cameras, focal spread) of a model folder mapped from ``database``: the signs of a
+    mapper start that traded the intrinsics for structure.
+
+    * bogus: cameras whose parameters COLMAP itself calls bogus (focal length off its prior by
+      more than 10× either way, or a distortion term above 1). 6 TUM frames 2 cm apart, one
+      seed: focal lengths 436–2,616 px where the lens has 525, radial distortion 23.6, every
+      image "registered" at 55° median pose error.
+    * spread: how far the refined focal lengths of one lens (three or more registered cameras
+      that started from one prior) drift apart: the ratio of their 90th to their 10th
+      percentile. KITTI 01 with quarter turns, one seed: 274–738 px where the lens has 593,
+      spread 2.0, 22 of 26 images at AUC@10 0.119; the good models of the benchmark's
+      collections, 500 frames included, stay within 1.10 (docs/results.md)."""
+    pycolmap = _pycolmap()
+    rec = pycolmap.Reconstruction(str(path))
+    bogus = sum(bool(c.has_bogus_params(0.1, 10.0, 1.0)) for c in rec.cameras.values())
+    db = pycolmap.Database.open(str(database))
+    try:
+        priors = {c.camera_id: c for c in db.read_all_cameras()}
+    finally:
+        db.close()
+    lens: dict[float, list[float]] = {}
+    used = {rec.images[i].camera_id for i in rec.reg_image_ids()}
+    for cid in used:
+        prior = priors.get(cid)
+        if prior is None:
+            continue
+        f0 = float(np.mean([prior.params[i] for i in prior.focal_length_idxs()]))
+        cam = rec.cameras[cid]
+        f = float(np.mean([cam.params[i] for i in cam.focal_length_idxs()]))
+        lens.setdefault(round(f0, 1), []).append(f)
+    spread = [np.percentile(fs, 90) / np.percentile(fs, 10) for fs in lens.values() if len(fs) > 2]
+    return bogus, float(max(spread, default=1.0))
 
 
 def reconstruct(

@@ -29,9 +29,13 @@ MIN_GROUP = 10  # COLMAP's min_model_size: a smaller group gives no model of its
 # against SIFT's 10/14 at 0.442 (duck-queen as shot), by 5.2°
 AGREE_DEG = 2.0
 # an attempt whose largest model has more than this share of its cameras bogus (COLMAP's own
-# test: colmap.bogus_cameras) traded the intrinsics for structure: on 6 TUM frames 2 cm apart
+# test: colmap.camera_faults) traded the intrinsics for structure: on 6 TUM frames 2 cm apart
 # 4 of 6 seeds gave 3–6 bogus cameras of 6 at 50–75° median pose error, the other 2 none at 2.2°
 BOGUS_SHARE = 0.1
+# so did one whose focal lengths of one lens spread more than this (colmap.camera_faults): KITTI
+# 01 with quarter turns, SIFT's seeds 0–2 on one database: spread 1.36 at AUC@10 0.286 and 2.0
+# at 0.119, where COLMAP's global mapper on it gave 0.80 and good models stay within 1.10
+FOCAL_SPREAD = 1.2
 
 
 def disagreement_deg(
@@ -90,7 +94,7 @@ def map_attempts(
     rotations of SIFT's own model): an attempt whose largest model disagrees with it by more
     than ``AGREE_DEG`` ranks below every one that agrees and counts as a bad start; the result
     says whether the kept one agrees (``agrees``). So does one whose cameras are bogus (more
-    than ``BOGUS_SHARE`` of them)."""
+    than ``BOGUS_SHARE`` of them) or whose focal lengths drift (``FOCAL_SPREAD``)."""
     best, tries, kind, seeds = None, 0, mapper, {}
     large = expected >= colmap.LARGE_COLLECTION
     for tries in range(1, attempts + 1):
@@ -107,13 +111,14 @@ def map_attempts(
         if reference is not None and models:
             off = disagreement_deg(colmap.model_rotations(models[0]["path"]), reference)
         agrees = off is None or off <= AGREE_DEG
-        bogus = colmap.bogus_cameras(models[0]["path"]) if models else 0
-        sane = bogus <= BOGUS_SHARE * largest
+        bogus, spread = colmap.camera_faults(models[0]["path"], database) if models else (0, 1.0)
+        sane = bogus <= BOGUS_SHARE * largest and spread <= FOCAL_SPREAD
         score = (
             agrees and sane,
             largest,
             len({n for m in models for n in m["registered"]}),
             -bogus,
+            -spread,
             models[0]["points3D"] if models else 0,
         )
         if best is None or score > best[0]:
