@@ -705,12 +705,12 @@ def test_an_attempt_with_bogus_cameras_is_a_bad_start(tmp_path, monkeypatch):
     monkeypatch.setattr(mapping, "verified_groups", lambda db: [])
     monkeypatch.setattr(mapping.colmap, "camera_faults", lambda path, db: faults_of[path])
 
-    def attempts(plan, expected=6):
+    def attempts(plan, expected=6, fallback=True):
         calls.clear()
         plans[:] = plan
         out = tmp_path / f"m{len(list(tmp_path.iterdir()))}" / "sparse"
         mapping.map_attempts(tmp_path / "db", tmp_path, out, expected, "incremental", None,
-                             3, True)  # fmt: skip
+                             3, True, fallback=fallback)  # fmt: skip
         return (out / "tag").read_text()
 
     assert attempts([(6, 5), (6, 0)]) == "6-0" and calls == ["i", "g"]
@@ -721,6 +721,11 @@ def test_an_attempt_with_bogus_cameras_is_a_bad_start(tmp_path, monkeypatch):
     assert attempts([(6, 0, 1.5), (6, 0, 1.05)]) == "6-0-1.05" and calls == ["i", "g"]
     assert attempts([(6, 0, 1.5), (5, 0, 1.02), (6, 0, 1.4)]) == "5-0-1.02"
     assert attempts([(6, 0, 1.3), (6, 0, 1.6), (6, 0, 1.5)]) == "6-0-1.3"  # all drift: the least
+    # without the fallback (SIFT's mapping under a learned matcher) a few images left out keep
+    # the mapper, but faulty cameras still go to the other one
+    assert attempts([(4, 0), (4, 0), (4, 0)], fallback=False) == "4-0" and calls == ["i"] * 3
+    assert attempts([(6, 0, 1.9), (6, 0, 1.03)], fallback=False) == "6-0-1.03"
+    assert calls == ["i", "g"]
 
 
 @needs_pycolmap

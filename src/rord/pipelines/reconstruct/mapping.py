@@ -85,7 +85,7 @@ def map_attempts(
     ``colmap.LARGE_COLLECTION`` images) or its largest model holds less than ``RETRY_BELOW`` of
     the ``expected`` images (a bad start);
     after a bad start the next attempt is the other mapper (incremental ↔ global) unless
-    ``fallback`` is off. The best attempt is kept: most images in the largest model, then in
+    ``fallback`` is off and the cameras are sane. The best attempt is kept: most images in the largest model, then in
     all, then the most points. The start decides whole collections: on KITTI 01 (forward motion,
     26 frames) 3 of 5 incremental seeds registered 0–4 images (one database), where the global
     mapper registered all 26 with every seed (AUC@10 0.83, against 0.84 for the incremental runs
@@ -130,7 +130,9 @@ def map_attempts(
         bad = largest < RETRY_BELOW * expected or not agrees or not sane
         if not bad and (largest >= expected or large):
             break
-        if bad and fallback and other_mapper(kind) not in seeds:
+        # faulty cameras send even SIFT's mapping under a learned matcher to the other mapper
+        # (fallback off): there the learned matcher cannot help, SIFT registered the images
+        if bad and (fallback or not sane) and other_mapper(kind) not in seeds:
             kind = other_mapper(kind)
         elif kind != mapper:
             kind = mapper
