@@ -745,7 +745,7 @@ def test_focal_lengths_of_one_lens_that_drift_apart_are_a_fault(tmp_path):
     path = models[0]["path"]
     assert len(models[0]["registered"]) >= 5
     bogus, spread = colmap.camera_faults(path, db)
-    assert bogus == 0 and spread < 1.1, spread
+    assert bogus == 0 and spread < 1.05, spread
 
     rec = pycolmap.Reconstruction(path)
     ids = sorted(rec.cameras)
@@ -758,7 +758,7 @@ def test_focal_lengths_of_one_lens_that_drift_apart_are_a_fault(tmp_path):
     drifted = tmp_path / "drifted"
     drifted.mkdir()
     rec.write(str(drifted))
-    assert colmap.camera_faults(drifted, db)[1] > 1.3
+    assert colmap.camera_faults(drifted, db)[1] > 1.2
 
     database = pycolmap.Database.open(str(db))
     try:

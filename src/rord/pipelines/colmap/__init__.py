@@ -348,11 +348,13 @@ def camera_faults(path: str | Path, database: str | Path) -> tuple[int, float]:
       more than 10× either way, or a distortion term above 1). 6 TUM frames 2 cm apart, one
       seed: focal lengths 436–2,616 px where the lens has 525, radial distortion 23.6, every
       image "registered" at 55° median pose error.
-    * spread: how far the refined focal lengths of one lens (three or more registered cameras
-      that started from one prior) drift apart: the ratio of their 90th to their 10th
-      percentile. KITTI 01 with quarter turns, one seed: 274–738 px where the lens has 593,
-      spread 2.0, 22 of 26 images at AUC@10 0.119; the good models of the benchmark's
-      collections, 500 frames included, stay within 1.10 (docs/results.md)."""
+    * spread: how far the refined focal lengths of one lens drift apart: the ratio of the upper
+      to the lower quartile over five or more registered cameras that started from one prior
+      (within 2 %: a turned canvas's prior comes from its photo's size as found). KITTI 01
+      with quarter turns: SIFT's incremental starts drifted to 274–738 px or 373–974 px where
+      the lens has 593 (spread 1.40 and 1.33, AUC@10 0.119 and 0.206); the good models of the
+      benchmark's collections stay within 1.023, 500 frames included (docs/results.md). A few
+      wild cameras among many leave it alone: those are the bogus count's."""
     pycolmap = _pycolmap()
     rec = pycolmap.Reconstruction(str(path))
     bogus = sum(bool(c.has_bogus_params(0.1, 10.0, 1.0)) for c in rec.cameras.values())
@@ -361,17 +363,19 @@ def camera_faults(path: str | Path, database: str | Path) -> tuple[int, float]:
         priors = {c.camera_id: c for c in db.read_all_cameras()}
     finally:
         db.close()
-    lens: dict[float, list[float]] = {}
-    used = {rec.images[i].camera_id for i in rec.reg_image_ids()}
-    for cid in used:
-        prior = priors.get(cid)
-        if prior is None:
-            continue
-        f0 = float(np.mean([prior.params[i] for i in prior.focal_length_idxs()]))
-        cam = rec.cameras[cid]
-        f = float(np.mean([cam.params[i] for i in cam.focal_length_idxs()]))
-        lens.setdefault(round(f0, 1), []).append(f)
-    spread = [np.percentile(fs, 90) / np.percentile(fs, 10) for fs in lens.values() if len(fs) > 2]
+
+    def focal(cam: Any) -> float:
+        return float(np.mean([cam.params[i] for i in cam.focal_length_idxs()]))
+
+    used = {rec.images[i].camera_id for i in rec.reg_image_ids()} & set(priors)
+    lenses: list[list[float]] = []
+    start = None
+    for f0, f in sorted((focal(priors[c]), focal(rec.cameras[c])) for c in used):
+        if start is None or f0 > 1.02 * start:
+            start = f0
+            lenses.append([])
+        lenses[-1].append(f)
+    spread = [np.percentile(fs, 75) / np.percentile(fs, 25) for fs in lenses if len(fs) >= 5]
     return bogus, float(max(spread, default=1.0))
 
 

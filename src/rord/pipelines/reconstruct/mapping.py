@@ -33,9 +33,9 @@ AGREE_DEG = 2.0
 # 4 of 6 seeds gave 3–6 bogus cameras of 6 at 50–75° median pose error, the other 2 none at 2.2°
 BOGUS_SHARE = 0.1
 # so did one whose focal lengths of one lens spread more than this (colmap.camera_faults): KITTI
-# 01 with quarter turns, SIFT's seeds 0–2 on one database: spread 1.36 at AUC@10 0.286 and 2.0
-# at 0.119, where COLMAP's global mapper on it gave 0.80 and good models stay within 1.10
-FOCAL_SPREAD = 1.2
+# 01 with quarter turns, SIFT's incremental starts on one database: spread 1.22–1.40 at AUC@10
+# 0.119–0.286, where COLMAP's global mapper on it gave 0.80 at 1.02; good models within 1.023
+FOCAL_SPREAD = 1.1
 
 
 def disagreement_deg(
