@@ -726,6 +726,11 @@ def test_an_attempt_with_bogus_cameras_is_a_bad_start(tmp_path, monkeypatch):
     assert attempts([(4, 0), (4, 0), (4, 0)], fallback=False) == "4-0" and calls == ["i"] * 3
     assert attempts([(6, 0, 1.9), (6, 0, 1.03)], fallback=False) == "6-0-1.03"
     assert calls == ["i", "g"]
+    out = tmp_path / "kept" / "sparse"
+    calls.clear()
+    plans[:] = [(6, 0, 1.9), (6, 1, 1.5), (5, 0, 1.7)]
+    info = mapping.map_attempts(tmp_path / "db", tmp_path, out, 6, "incremental", None, 3, True)
+    assert (info["bogus_cameras"], info["focal_spread"]) == (0, 1.9)  # the run says why
 
 
 @needs_pycolmap

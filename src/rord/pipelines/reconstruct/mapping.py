@@ -94,7 +94,8 @@ def map_attempts(
     rotations of SIFT's own model): an attempt whose largest model disagrees with it by more
     than ``AGREE_DEG`` ranks below every one that agrees and counts as a bad start; the result
     says whether the kept one agrees (``agrees``). So does one whose cameras are bogus (more
-    than ``BOGUS_SHARE`` of them) or whose focal lengths drift (``FOCAL_SPREAD``)."""
+    than ``BOGUS_SHARE`` of them) or whose focal lengths drift (``FOCAL_SPREAD``); the result
+    holds the kept one's (``bogus_cameras``, ``focal_spread``)."""
     best, tries, kind, seeds = None, 0, mapper, {}
     large = expected >= colmap.LARGE_COLLECTION
     for tries in range(1, attempts + 1):
@@ -124,7 +125,7 @@ def map_attempts(
         if best is None or score > best[0]:
             if best is not None:
                 shutil.rmtree(best[1], ignore_errors=True)
-            best = (score, tmp, models, kind, off, agrees)
+            best = (score, tmp, models, kind, off, agrees, (bogus, spread))
         else:
             shutil.rmtree(tmp, ignore_errors=True)
         bad = largest < RETRY_BELOW * expected or not agrees or not sane
@@ -136,7 +137,7 @@ def map_attempts(
             kind = other_mapper(kind)
         elif kind != mapper:
             kind = mapper
-    _, tmp, models, used, off, agrees = best
+    _, tmp, models, used, off, agrees, (bogus, spread) = best
     models, rescued = _map_groups(
         database, root, tmp, models, mapper, mapper_options, expected, refine, fallback
     )
@@ -146,6 +147,7 @@ def map_attempts(
     for m in models:
         m["path"] = m["path"].replace(str(tmp), str(sparse), 1)
     info = {"models": models, "attempts": tries, "mapper": used, "groups_mapped": rescued}
+    info |= {"bogus_cameras": bogus, "focal_spread": round(spread, 4)}  # of the kept attempt
     if reference is not None:
         info |= {"agrees": agrees, "disagreement_deg": off}
     return info
