@@ -721,6 +721,9 @@ def test_an_attempt_with_bogus_cameras_is_a_bad_start(tmp_path, monkeypatch):
     assert attempts([(6, 0, 1.5), (6, 0, 1.05)]) == "6-0-1.05" and calls == ["i", "g"]
     assert attempts([(6, 0, 1.5), (5, 0, 1.02), (6, 0, 1.4)]) == "5-0-1.02"
     assert attempts([(6, 0, 1.3), (6, 0, 1.6), (6, 0, 1.5)]) == "6-0-1.3"  # all drift: the least
+    # among sane attempts the spread is no criterion: the most points decide (10 each here, so
+    # the first is kept)
+    assert attempts([(6, 0, 1.05), (6, 0, 1.01), (6, 0, 1.08)], expected=7) == "6-0-1.05"
     # without the fallback (SIFT's mapping under a learned matcher) a few images left out keep
     # the mapper, but faulty cameras still go to the other one
     assert attempts([(4, 0), (4, 0), (4, 0)], fallback=False) == "4-0" and calls == ["i"] * 3

@@ -119,7 +119,7 @@ def map_attempts(
             largest,
             len({n for m in models for n in m["registered"]}),
             -bogus,
-            -spread,
+            0.0 if sane else -spread,  # among sane attempts a spread of 1.004 or 1.011 is noise
             models[0]["points3D"] if models else 0,
         )
         if best is None or score > best[0]:
