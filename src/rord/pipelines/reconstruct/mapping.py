@@ -85,8 +85,8 @@ def map_attempts(
     ``colmap.LARGE_COLLECTION`` images) or its largest model holds less than ``RETRY_BELOW`` of
     the ``expected`` images (a bad start);
     after a bad start the next attempt is the other mapper (incremental ↔ global) unless
-    ``fallback`` is off and the cameras are sane. The best attempt is kept: most images in the largest model, then in
-    all, then the most points. The start decides whole collections: on KITTI 01 (forward motion,
+    ``fallback`` is off and the cameras are sane. The best attempt is kept: most images in the
+    largest model, then in all, then the most points. The start decides whole collections: on KITTI 01 (forward motion,
     26 frames) 3 of 5 incremental seeds registered 0–4 images (one database), where the global
     mapper registered all 26 with every seed (AUC@10 0.83, against 0.84 for the incremental runs
     that worked). ``mapper_options`` are the named mapper's; from ``colmap.LARGE_COLLECTION``
