@@ -363,14 +363,11 @@ def camera_faults(path: str | Path, database: str | Path) -> tuple[int, float]:
         priors = {c.camera_id: c for c in db.read_all_cameras()}
     finally:
         db.close()
-
-    def focal(cam: Any) -> float:
-        return float(np.mean([cam.params[i] for i in cam.focal_length_idxs()]))
-
     used = {rec.images[i].camera_id for i in rec.reg_image_ids()} & set(priors)
+    focals = ((priors[c].mean_focal_length(), rec.cameras[c].mean_focal_length()) for c in used)
     lenses: list[list[float]] = []
     start = None
-    for f0, f in sorted((focal(priors[c]), focal(rec.cameras[c])) for c in used):
+    for f0, f in sorted(focals):
         if start is None or f0 > 1.02 * start:
             start = f0
             lenses.append([])

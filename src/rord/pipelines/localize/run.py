@@ -198,19 +198,17 @@ def query_camera(
         cam.params = given[1]
         return cam, False, "given"
     if lmap.conf["camera"] == "auto":
-        photo = None
 
-        def sizes():
-            nonlocal photo
-            yield (width, height), "model"
-            yield (height, width), "model, turned"
+        def sizes():  # (size, how, the photo on a canvas)
+            yield (width, height), "model", None
+            yield (height, width), "model, turned", None
             photo = canvas_photo(path, width, height)  # decoded only when neither size fits
             if photo is not None:  # a photo turned onto a canvas: the camera of a photo its size
                 pw, ph = (int(round(v)) for v in photo[2:])
-                yield (pw, ph), "model, canvas"
-                yield (ph, pw), "model, canvas"
+                yield (pw, ph), "model, canvas", photo
+                yield (ph, pw), "model, canvas", photo
 
-        for size, how in sizes():
+        for size, how, photo in sizes():
             same = [c for c in lmap.rec.cameras.values() if _near(c.width, c.height, *size, how)]
             if len({c.model.name for c in same}) != 1:
                 continue

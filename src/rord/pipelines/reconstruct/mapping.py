@@ -86,10 +86,10 @@ def map_attempts(
     the ``expected`` images (a bad start);
     after a bad start the next attempt is the other mapper (incremental ↔ global) unless
     ``fallback`` is off and the cameras are sane. The best attempt is kept: most images in the
-    largest model, then in all, then the most points. The start decides whole collections: on KITTI 01 (forward motion,
-    26 frames) 3 of 5 incremental seeds registered 0–4 images (one database), where the global
-    mapper registered all 26 with every seed (AUC@10 0.83, against 0.84 for the incremental runs
-    that worked). ``mapper_options`` are the named mapper's; from ``colmap.LARGE_COLLECTION``
+    largest model, then in all, then the most points. The start decides whole collections: on
+    KITTI 01 (forward motion, 26 frames) 3 of 5 incremental seeds registered 0–4 images (one
+    database), where the global mapper registered all 26 with every seed (AUC@10 0.83, against
+    0.84 for the incremental runs that worked). ``mapper_options`` are the named mapper's; from ``colmap.LARGE_COLLECTION``
     images the incremental one also takes ``colmap.INCREMENTAL_CONF``. ``reference`` (the
     rotations of SIFT's own model): an attempt whose largest model disagrees with it by more
     than ``AGREE_DEG`` ranks below every one that agrees and counts as a bad start; the result

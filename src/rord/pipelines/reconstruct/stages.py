@@ -177,10 +177,12 @@ class Run:
         each other's retrieval neighbours) keeps its sequential pairs, retrieval's added as loop
         candidates."""
         k = int(self.c["num_matched"])
+        info: dict = {"mode": "retrieval"}
         if self.pipe["sift"]:  # COLMAP's SIFT once: retrieval's, then the sift stage's to match
             extracted = self.out / SIFT_EXTRACTED
             say(self.progress, f"pairs: COLMAP's SIFT of {len(names)} images for retrieval")
             ext = colmap_sift.sift_extract(self.root, names, extracted, *self.sift_options())
+            info["canvas_cameras"] = ext["canvas_cameras"]
             ok, vectors = descriptor_vectors(
                 lambda: colmap_sift.database_descriptors(extracted),
                 counts=colmap_sift.database_images(extracted),
@@ -190,9 +192,6 @@ class Run:
                 {n: self.root / n for n in names}, progress=self.progress
             )
         pairs = retrieval_pairs(ok, vectors, k)
-        info = {"mode": "retrieval"}
-        if self.pipe["sift"]:
-            info["canvas_cameras"] = ext["canvas_cameras"]
         if mode == "auto":
             ordered, share = is_ordered(vectors)
             info |= {"ordered_share": round(share, 3)}
