@@ -18,6 +18,7 @@ from rord.presets import load_model
 pycolmap = pytest.importorskip("pycolmap")
 from rord.cli.colmap import cmd_colmap  # noqa: E402
 from rord.pipelines.colmap import (  # noqa: E402
+    add_copies,
     export_colmap,
     given_intrinsics,
     parse_camera,
@@ -71,8 +72,18 @@ def test_reconstruction_of_ten_freiburg_frames(tmp_path, capsys):
     assert best["registered_images"] >= 9
     assert best["points3D"] > 300
     assert best["mean_reprojection_error"] < 1.5
-    rec = pycolmap.Reconstruction(str(tmp_path / "sparse" / str(best["model"])))
+    path = tmp_path / "sparse" / str(best["model"])
+    rec = pycolmap.Reconstruction(str(path))
     assert rec.num_reg_images() == best["registered_images"]
+    # copies at their original's pose; one of a file the model lacks is not; a second call: as is
+    n = best["registered_images"]
+    copies = {"copy.png": best["registered"][2], "other.png": "not-there.png"}
+    assert add_copies(path, copies) == ["copy.png"] == add_copies(path, copies)
+    rec = pycolmap.Reconstruction(str(path))
+    a, b = (rec.find_image_with_name(x) for x in (best["registered"][2], "copy.png"))
+    assert rec.num_reg_images() == n + 1 and rec.num_points3D() == best["points3D"]
+    assert np.allclose(a.cam_from_world().matrix(), b.cam_from_world().matrix())
+    assert b.camera_id == a.camera_id and b.num_points3D == 0
     # the same through `rord colmap` (one shared camera, COLMAP's default intrinsics prior)
     args = Namespace(
         features=str(feats),

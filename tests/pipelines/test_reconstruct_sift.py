@@ -577,8 +577,12 @@ def test_the_match_stage_runs_its_two_rounds_and_resumes(tmp_path, monkeypatch):
 def test_a_cut_file_a_copy_and_a_pair_list_naming_missing_images(tmp_path, capsys):
     """A JPEG cut short midway (COLMAP decodes what is there; the learned extractor refuses it),
     a byte-identical copy and a pair list naming an image that is not there: each named in one
-    line, the rest registered as without them. The cut file once stopped the default pipeline
-    ('not in the feature store') after SIFT left it out and the learned stages took it up."""
+    line, the rest registered as without them, and the copy at its original's pose (it was once
+    left out, so COLMAP's own pipeline registered more files). The cut file once stopped the
+    default pipeline ('not in the feature store') after SIFT left it out and the learned stages
+    took it up."""
+    import pycolmap
+
     from rord.cli import main
 
     folder = tmp_path / "img"
@@ -590,11 +594,21 @@ def test_a_cut_file_a_copy_and_a_pair_list_naming_missing_images(tmp_path, capsy
     assert main(["reconstruct", str(folder), "--out", str(out), "--quiet"]) == 0
     text = capsys.readouterr().out
     s = json.loads((out / "summary.json").read_text())
-    assert s["images"] == 7 and s["copies"] == {"copy.jpg": names[1]}, s
-    assert s["unreadable"] == ["cut.jpg"] and s["registered"] == 6, s
-    assert f"left out as copies: copy.jpg (= {names[1]})" in text and "unreadable: cut.jpg" in text
-    err, rot = pose_errors(out, tum_gt())
-    assert np.median(err) < 5.0 and err.max() < 10.0 and rot.max() < 1.5, (err, rot)
+    assert s["images"] == 8 and s["copies"] == {"copy.jpg": names[1]}, s
+    assert s["unreadable"] == ["cut.jpg"] and s["registered"] == 7, s
+    assert s["models"][0]["registered_images"] == 7 and s["not_registered"] == [], s
+    shown = f"copies, given the pose of the file they repeat: copy.jpg (= {names[1]})"
+    assert shown in text and "unreadable: cut.jpg" in text
+    rec = pycolmap.Reconstruction(str(out / "sparse"))
+    a, b = rec.find_image_with_name(names[1]), rec.find_image_with_name("copy.jpg")
+    assert b.has_pose and b.camera_id == a.camera_id and b.num_points3D == 0
+    assert np.allclose(b.cam_from_world().matrix(), a.cam_from_world().matrix())
+    gt = tum_gt()
+    err, rot = pose_errors(out, gt)
+    assert len(err) == 15 and np.median(err) < 5.0 and err.max() < 10.0 and rot.max() < 1.5
+    gt["copy.jpg"] = gt.pop(names[1])  # the copy in its original's place: as good
+    err2 = pose_errors(out, gt)[0]  # (pairs ordered by name: a direction can change frames)
+    assert len(err2) == 15 and abs(np.median(err2) - np.median(err)) < 0.5 and err2.max() < 10
 
     listed = tmp_path / "pairs.txt"
     chain = [f"{a} {b}" for a, b in zip(names, names[1:])]
@@ -606,7 +620,7 @@ def test_a_cut_file_a_copy_and_a_pair_list_naming_missing_images(tmp_path, capsy
     assert "1 pair(s) skipped: they name images not in the collection (gone.jpg)" in text
     assert "note: 1 image(s) in no pair, never matched: cut.jpg" in text  # the list left it out
     assert len((out2 / "pairs.txt").read_text().splitlines()) == 5  # the reversed pair: once
-    assert json.loads((out2 / "summary.json").read_text())["registered"] == 6
+    assert json.loads((out2 / "summary.json").read_text())["registered"] == 7
     listed.write_text("a.jpg b.jpg\n")
     assert main([*args[:3], str(tmp_path / "out3"), *args[4:], "--pairs", str(listed)]) == 2
     err = capsys.readouterr().err

@@ -82,7 +82,9 @@ class LocalizationMap:
             ) from None
         self.root, self.conf = root, conf
         imgs = sorted(
-            (im for im in self.rec.images.values() if im.has_pose), key=lambda im: im.name
+            # an image that observes no point (a copy posed as its original) gives no 2D–3D match
+            (im for im in self.rec.images.values() if im.has_pose and im.num_points3D > 0),
+            key=lambda im: im.name,
         )
         if len(imgs) < 2:
             raise RordError(f"{model} has {len(imgs)} registered image(s): nothing to localize on")

@@ -282,3 +282,20 @@ def map_models(
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return rows
+
+
+def pose_copies(models: list[dict], copies: dict[str, str]) -> list[str]:
+    """Each byte-identical copy (copy → the file it repeats) into the model that registered its
+    original, at the original's pose: the mapping leaves copies out (a pair of zero baseline, a
+    retrieval neighbour of no use), but a user asks for a pose per file, and COLMAP's own
+    pipeline registers both. ``models``' rows are updated; returns the copies posed."""
+    posed: list[str] = []
+    for m in models:
+        inside = set(m["registered"])
+        mine = {c: o for c, o in copies.items() if o in inside}
+        if mine:
+            held = colmap.add_copies(m["path"], mine)
+            m["registered"] = sorted(inside | set(held))
+            m["registered_images"] = len(m["registered"])
+            posed += held
+    return posed

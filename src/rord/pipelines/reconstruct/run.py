@@ -33,7 +33,7 @@ from rord.conf import atomic_write_bytes, atomic_write_json, merge_conf
 from rord.errors import RordError
 from rord.pipelines import colmap
 from rord.pipelines.colmap import sift as colmap_sift
-from rord.pipelines.reconstruct.mapping import place
+from rord.pipelines.reconstruct.mapping import place, pose_copies
 from rord.pipelines.reconstruct.options import LEARNED_PAIRS, default_conf
 from rord.pipelines.reconstruct.stages import SIFT_EXTRACTED, Run, say
 from rord.pipelines.rotation.orient import camera_pair_angles
@@ -89,6 +89,7 @@ def reconstruct(
         models, chosen = _sift_first(run)
     else:
         models, chosen = _learned_only(run)
+    pose_copies(models, run.copies)
     run.timings["total_this_run"] = time.perf_counter() - t_all
     problems = list(dict.fromkeys(run.problems))  # a file both stages could not read: once
     summary = _summary(run, models, problems, chosen)
@@ -263,7 +264,7 @@ def _summary(run: Run, models: list[dict], problems: list[str], chosen: str) -> 
     return {
         "matcher": run.pipe["name"],
         "model_from": chosen,  # 'sift' (COLMAP's SIFT alone), 'union' (with the learned), 'learned'
-        "images": len(names),
+        "images": len(names) + len(run.copies),
         "registered": len(registered),
         "sift_registered": _registered(sift),
         "learned_pairs": run.timings.get("learned_pairs", 0),
@@ -285,9 +286,12 @@ def _summary(run: Run, models: list[dict], problems: list[str], chosen: str) -> 
         ],
         "points3D": best["points3D"] if best else 0,
         "mean_reprojection_error": best["mean_reprojection_error"] if best else math.nan,
-        "not_registered": [n for n in names if n not in registered and n not in failed],
+        "not_registered": [
+            n for n in [*names, *run.copies] if n not in registered and n not in failed
+        ],
         "unreadable": sorted(failed),
-        "copies": dict(run.copies),  # copy → the file it repeats (left out)
+        # copy → the file it repeats: not mapped, given its original's pose
+        "copies": dict(run.copies),
         "not_oriented": [n for n in run.not_oriented if n not in failed],
         "turned": {n: t for n, (t, _) in run.turns.items() if t},
         # images that are a photo on a black canvas, given that photo's camera prior
@@ -332,7 +336,7 @@ def summary_text(s: dict) -> str:
             lines.append(f"  {label}: {', '.join(s[key][:8])}{more}")
     if s.get("copies"):
         lines.append(
-            "  left out as copies: "
+            "  copies, given the pose of the file they repeat: "
             + ", ".join(f"{a} (= {b})" for a, b in list(s["copies"].items())[:8])
         )
     shown = set(s["unreadable"]) | set(s.get("copies", {})) | set(s["not_oriented"])

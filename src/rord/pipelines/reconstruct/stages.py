@@ -71,7 +71,8 @@ class Run:
         if self.dask:
             check_scheduler(c["scheduler"], c["workers"])
         self.root, names = list_images(images)
-        # a byte-identical copy adds a pair of zero baseline and a retrieval neighbour of no use
+        # a byte-identical copy adds a pair of zero baseline and a retrieval neighbour of no use:
+        # mapped without it, then given its original's pose (mapping.pose_copies)
         self.copies = identical_files(self.root, names)
         self.names = [n for n in names if n not in self.copies]
         if len(self.names) < 2:
@@ -86,7 +87,7 @@ class Run:
         self.state = RunState(out, settings(c, self.names, self.root), order)
         self.timings: dict[str, float] = {}
         self.problems: list[str] = [
-            f"{n}: the same file as {first}; left out" for n, first in self.copies.items()
+            f"{n}: the same file as {first}; not mapped, given its pose" for n, first in self.copies.items()
         ]
         self.failed: dict[str, str] = {}
         self.not_oriented: list[str] = []
