@@ -16,13 +16,19 @@ so the turned copies and their names are the run's:
 Variants (``--variants``): ``colmap`` (COLMAP's incremental options), ``ratio1.4`` (global
 bundle adjustment after 40 % growth: rord's ``INCREMENTAL_CONF``), ``ratio2``, ``redundant``
 (``ba_global_ignore_redundant_points3D``), ``ratio1.4+redundant``, ``tri8`` / ``fwd0.99``
-(initial pair: ``init_min_tri_angle`` 8°, ``init_max_forward_motion`` 0.99) and ``global``
-(COLMAP 4's global mapper). Each run is timed alone, on ``--threads`` threads.
+(initial pair: ``init_min_tri_angle`` 8°, ``init_max_forward_motion`` 0.99); ``global``
+(COLMAP 4's global mapper), ``global-ba1`` (one round of its bundle adjustment and
+retriangulation, not three), ``global-tracks`` (its tracks chosen until each image has 300, not
+all of them), ``global-tracks+ba1``, ``global-tracks+iterative``, ``global-iterative`` (its bundle adjustment solved by iterative Schur
+with a Schur-Jacobi preconditioner, not sparse Cholesky), ``global-calibrated`` (COLMAP's view
+graph calibration first: focal lengths from the fundamental matrices, as COLMAP advises where
+the cameras have no focal-length prior) and ``global-calibrated+iterative``, ``global-tracks+calibrated+iterative``. Each run is timed alone, on ``--threads`` threads.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import shutil
 import sys
 import tempfile
@@ -32,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from rord.conf import merge_conf  # noqa: E402
 
 VARIANTS = {
     "colmap": {},
@@ -51,7 +58,31 @@ VARIANTS = {
         "structure_less_registration_fallback": True,
         "mapper": {"abs_pose_min_num_inliers": 15},
     },
-    "global": None,
+}
+# COLMAP 4's global mapper (GlobalPipelineOptions fields; ``mapper`` = GlobalMapperOptions),
+# each variant the union of its parts
+GLOBAL_PARTS = {
+    "ba1": {"mapper": {"ba_num_iterations": 1}},
+    "tracks": {"mapper": {"track_required_tracks_per_view": 300}},
+    "iterative": {"mapper": {"bundle_adjustment": {"ceres": {"solver_options": {
+        "linear_solver_type": "ITERATIVE_SCHUR", "preconditioner_type": "SCHUR_JACOBI"}}}}},
+    "calibrated": {"calibrate": True},
+}  # fmt: skip
+GLOBAL_VARIANTS = {
+    name: functools.reduce(
+        lambda a, b: merge_conf(a, b, strict=False), (GLOBAL_PARTS[k] for k in parts), {}
+    )
+    for name, parts in {
+        "global": (),
+        "global-ba1": ("ba1",),
+        "global-tracks": ("tracks",),
+        "global-tracks+ba1": ("tracks", "ba1"),
+        "global-iterative": ("iterative",),
+        "global-tracks+iterative": ("tracks", "iterative"),
+        "global-calibrated": ("calibrated",),
+        "global-calibrated+iterative": ("calibrated", "iterative"),
+        "global-tracks+calibrated+iterative": ("tracks", "calibrated", "iterative"),
+    }.items()
 }
 
 
@@ -82,27 +113,40 @@ def map_once(db: Path, images: Path, variant: str, seed: int, threads: int) -> t
     from rord.pipelines.colmap import quiet
 
     out = Path(tempfile.mkdtemp(prefix="mapper-"))
-    conf = VARIANTS[variant]
-    if conf is None:
-        opts = pycolmap.GlobalPipelineOptions()
-    else:
-        opts = pycolmap.IncrementalPipelineOptions({k: v for k, v in conf.items() if k != "mapper"})
-        for k, v in conf.get("mapper", {}).items():
-            setattr(opts.mapper, k, v)
+    glob = variant in GLOBAL_VARIANTS
+    conf = GLOBAL_VARIANTS[variant] if glob else VARIANTS[variant]
+    Options = pycolmap.GlobalPipelineOptions if glob else pycolmap.IncrementalPipelineOptions
+    conf = dict(conf)
+    calibrate = conf.pop("calibrate", False)
+    opts = Options(conf)
     opts.random_seed, opts.num_threads = seed, threads
     t0 = time.perf_counter()
     with quiet(pycolmap):
-        if conf is None:
-            pycolmap.global_mapping(str(db), str(images), str(out), options=opts)
-        else:
-            pycolmap.incremental_mapping(str(db), str(images), str(out), options=opts)
+        scratch = Path(tempfile.mkdtemp(prefix="mapper-db-"))
+        try:
+            if calibrate:  # COLMAP's focal lengths from the fundamental matrices, on a copy
+                db = Path(shutil.copy(db, scratch / "calibrated.db"))
+                cal = pycolmap.ViewGraphCalibrationOptions()
+                cal.random_seed = seed
+                pycolmap.calibrate_view_graph(str(db), cal)
+            if glob:
+                pycolmap.global_mapping(str(db), str(images), str(out), options=opts)
+            else:
+                pycolmap.incremental_mapping(str(db), str(images), str(out), options=opts)
+        finally:
+            shutil.rmtree(scratch, ignore_errors=True)
     return out, time.perf_counter() - t0
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--database", required=True, help="a run's sift.db or database.db")
-    ap.add_argument("--variants", nargs="+", default=["colmap", "ratio1.4"], choices=VARIANTS)
+    ap.add_argument(
+        "--variants",
+        nargs="+",
+        default=["colmap", "ratio1.4"],
+        choices=[*VARIANTS, *GLOBAL_VARIANTS],
+    )
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--max-edge", type=int, default=1024)

@@ -496,6 +496,16 @@ def test_the_mapper_runs_again_while_images_are_left_out(tmp_path, monkeypatch):
     run.c["mapper_options"] = {"ba_global_frames_ratio": 1.2}
     assert mapped(120, [(120, 1)]) == "120 1" and seen[-1]["ba_global_frames_ratio"] == 1.2
     run.c["mapper_options"] = None
+    # the global mapper's (from 500 images by itself): 300 tracks an image; a small
+    # collection's global mapping keeps COLMAP's options; the user's merge over them
+    assert mapped(600, [(600, 1)]) == "600 1" and calls == [("g", 0)]
+    assert seen[-1]["mapper"] == {"track_required_tracks_per_view": 300}, seen[-1]
+    run.c |= {"mapper": "global", "mapper_options": {"mapper": {"ba_num_iterations": 1}}}
+    assert mapped(5, [(5, 1)]) == "5 1" and seen[-1]["mapper"] == {"ba_num_iterations": 1}
+    assert mapped(120, [(120, 1)]) == "120 1"
+    assert seen[-1]["mapper"]["ba_num_iterations"] == 1
+    assert seen[-1]["mapper"]["track_required_tracks_per_view"] == 300
+    run.c |= {"mapper": "auto", "mapper_options": None}
     # small: every attempt while images are left out, the most points among equal counts
     assert mapped(4, [(3, 10), (3, 30), (3, 20)]) == "3 30"
     assert calls == [("i", 0), ("i", 1), ("i", 2)]

@@ -61,6 +61,11 @@ MAPPERS = ("incremental", "global")
 # 11–14 images of duck-queen neutral (mean AUC@10 over 10 seeds 0.533 against 0.539) and the
 # mapping takes seconds either way, so small collections keep COLMAP's options (docs/results.md)
 INCREMENTAL_CONF: dict[str, Any] = {"ba_global_frames_ratio": 1.4, "ba_global_points_ratio": 1.4}
+# the global mapper's, from LARGE_COLLECTION images: tracks chosen (longest first) until each
+# image has 300, not all of them, for global positioning and bundle adjustment (retriangulation
+# then completes them). On 7-Scenes 0.92× / 0.72× / 0.62× the mapping time at 400 / 500 / 910
+# frames and AUC@10 +0.015 / +0.024 / +0.067 (docs/results.md, "The global mapper's options")
+GLOBAL_CONF: dict[str, Any] = {"mapper": {"track_required_tracks_per_view": 300}}
 LARGE_COLLECTION = 100
 # ``rord reconstruct --mapper auto``: the global mapper from this many images. On 7-Scenes
 # (640×480, as shot) the incremental mapper is the more accurate and no slower at 300 frames

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from rord.conf import merge_conf
 from rord.geometry.pose import rotation_error_deg
 from rord.pipelines import colmap
 from rord.pipelines.pairs import connected_groups
@@ -90,7 +91,8 @@ def map_attempts(
     KITTI 01 (forward motion, 26 frames) 3 of 5 incremental seeds registered 0–4 images (one
     database), where the global mapper registered all 26 with every seed (AUC@10 0.83, against
     0.84 for the incremental runs that worked). ``mapper_options`` are the named mapper's; from ``colmap.LARGE_COLLECTION``
-    images the incremental one also takes ``colmap.INCREMENTAL_CONF``. ``reference`` (the
+    images the incremental one also takes ``colmap.INCREMENTAL_CONF``, the global one
+    ``colmap.GLOBAL_CONF``. ``reference`` (the
     rotations of SIFT's own model): an attempt whose largest model disagrees with it by more
     than ``AGREE_DEG`` ranks below every one that agrees and counts as a bad start; the result
     says whether the kept one agrees (``agrees``). So does one whose cameras are bogus (more
@@ -102,10 +104,11 @@ def map_attempts(
         tmp = sparse.with_name(f"{sparse.name}.try{tries}")
         seed = seeds[kind] = seeds.get(kind, -1) + 1
         options = {"random_seed": seed}
-        if kind == "incremental" and large:
-            options |= colmap.INCREMENTAL_CONF
+        if large:
+            large_conf = colmap.INCREMENTAL_CONF if kind == "incremental" else colmap.GLOBAL_CONF
+            options = merge_conf(options, large_conf, strict=False)
         if kind == mapper:  # the user's options are for the mapper named
-            options |= dict(mapper_options or {})
+            options = merge_conf(options, mapper_options, strict=False)
         models = map_models(database, root, tmp, kind, options, refine=refine)
         largest = len(models[0]["registered"]) if models else 0
         off = None

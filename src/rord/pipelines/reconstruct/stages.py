@@ -87,7 +87,8 @@ class Run:
         self.state = RunState(out, settings(c, self.names, self.root), order)
         self.timings: dict[str, float] = {}
         self.problems: list[str] = [
-            f"{n}: the same file as {first}; not mapped, given its pose" for n, first in self.copies.items()
+            f"{n}: the same file as {first}; not mapped, given its pose"
+            for n, first in self.copies.items()
         ]
         self.failed: dict[str, str] = {}
         self.not_oriented: list[str] = []
