@@ -18,12 +18,12 @@ from rord.presets import load_model
 pycolmap = pytest.importorskip("pycolmap")
 from rord.cli.colmap import cmd_colmap  # noqa: E402
 from rord.pipelines.colmap import (  # noqa: E402
-    add_copies,
     export_colmap,
     given_intrinsics,
     parse_camera,
     reconstruct,
 )
+from rord.pipelines.reconstruct.mapping import add_copies  # noqa: E402
 from tests.conftest import FREIBURG, SHARED  # noqa: E402
 
 torch.set_num_threads(1)

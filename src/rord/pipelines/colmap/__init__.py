@@ -345,36 +345,6 @@ def model_rotations(path: str | Path) -> dict[str, np.ndarray]:
     return out
 
 
-def add_copies(path: str | Path, copies: dict[str, str]) -> list[str]:
-    """Byte-identical copies (copy → the file it repeats) into a model folder, each with its
-    original's camera and pose, where the model registers the original; they observe no points.
-    The folder (one model's files) is rewritten beside itself and swapped in. Returns the copies the model holds
-    (ones already there included, so a second call changes nothing)."""
-    pycolmap = _pycolmap()
-    path = Path(path)
-    rec = pycolmap.Reconstruction(str(path))
-    posed = {im.name: im for im in rec.images.values() if im.has_pose}
-    held = [c for c in copies if c in posed]
-    todo = [(c, posed[o]) for c, o in copies.items() if c not in posed and o in posed]
-    if not todo:
-        return held
-    next_id = max(rec.images, default=0) + 1
-    for k, (name, src) in enumerate(todo):
-        image = pycolmap.Image(name=name, camera_id=src.camera_id, image_id=next_id + k)
-        rec.add_image_with_trivial_frame(image, src.cam_from_world())
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
-    old = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.old")
-    try:
-        tmp.mkdir()
-        rec.write(str(tmp))
-        os.replace(path, old)
-        os.replace(tmp, path)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-        shutil.rmtree(old, ignore_errors=True)
-    return held + [c for c, _ in todo]
-
-
 def camera_faults(path: str | Path, database: str | Path) -> tuple[int, float]:
     """(bogus cameras, focal spread) of a model folder mapped from ``database``: the signs of a
     mapper start that traded the intrinsics for structure.

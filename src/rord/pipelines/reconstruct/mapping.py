@@ -1,5 +1,6 @@
 """COLMAP's mapper into a model folder for ``reconstruct``: seeded attempts, the other mapper
-after a bad start, the best attempt kept; and the chosen model placed as ``OUT/sparse``."""
+after a bad start, the best attempt kept; the chosen model placed as ``OUT/sparse``, with the
+collection's byte-identical copies posed as their originals."""
 
 from __future__ import annotations
 
@@ -287,6 +288,37 @@ def map_models(
     return rows
 
 
+def add_copies(path: str | Path, copies: dict[str, str]) -> list[str]:
+    """Byte-identical copies (copy → the file it repeats) into a model folder, each with its
+    original's camera and pose, where the model registers the original; they observe no points.
+    The folder (one model's files) is rewritten beside itself and swapped in. Returns the copies the model holds
+    (ones already there included, so a second call changes nothing)."""
+    import pycolmap  # present: the model was mapped with it
+
+    path = Path(path)
+    rec = pycolmap.Reconstruction(str(path))
+    posed = {im.name: im for im in rec.images.values() if im.has_pose}
+    held = [c for c in copies if c in posed]
+    todo = [(c, posed[o]) for c, o in copies.items() if c not in posed and o in posed]
+    if not todo:
+        return held
+    next_id = max(rec.images, default=0) + 1
+    for k, (name, src) in enumerate(todo):
+        image = pycolmap.Image(name=name, camera_id=src.camera_id, image_id=next_id + k)
+        rec.add_image_with_trivial_frame(image, src.cam_from_world())
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
+    old = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.old")
+    try:
+        tmp.mkdir()
+        rec.write(str(tmp))
+        os.replace(path, old)
+        os.replace(tmp, path)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+        shutil.rmtree(old, ignore_errors=True)
+    return held + [c for c, _ in todo]
+
+
 def pose_copies(models: list[dict], copies: dict[str, str]) -> list[str]:
     """Each byte-identical copy (copy → the file it repeats) into the model that registered its
     original, at the original's pose: the mapping leaves copies out (a pair of zero baseline, a
@@ -297,7 +329,7 @@ def pose_copies(models: list[dict], copies: dict[str, str]) -> list[str]:
         inside = set(m["registered"])
         mine = {c: o for c, o in copies.items() if o in inside}
         if mine:
-            held = colmap.add_copies(m["path"], mine)
+            held = add_copies(m["path"], mine)
             m["registered"] = sorted(inside | set(held))
             m["registered_images"] = len(m["registered"])
             posed += held
