@@ -13,16 +13,17 @@ so the turned copies and their names are the run's:
         --variants colmap ratio1.4 --benchmark scale --collection DIR/scale-7scenes --n 200 \\
         --setting asshot --work W --stride 2
 
-Variants (``--variants``): ``colmap`` (COLMAP's incremental options), ``ratio1.4`` (global
-bundle adjustment after 40 % growth: rord's ``INCREMENTAL_CONF``), ``ratio2``, ``redundant``
-(``ba_global_ignore_redundant_points3D``), ``ratio1.4+redundant``, ``tri8`` / ``fwd0.99``
-(initial pair: ``init_min_tri_angle`` 8°, ``init_max_forward_motion`` 0.99); ``global``
-(COLMAP 4's global mapper), ``global-ba1`` (one round of its bundle adjustment and
-retriangulation, not three), ``global-tracks`` (its tracks chosen until each image has 300, not
-all of them), ``global-tracks+ba1``, ``global-tracks+iterative``, ``global-iterative`` (its bundle adjustment solved by iterative Schur
-with a Schur-Jacobi preconditioner, not sparse Cholesky), ``global-calibrated`` (COLMAP's view
-graph calibration first: focal lengths from the fundamental matrices, as COLMAP advises where
-the cameras have no focal-length prior) and ``global-calibrated+iterative``, ``global-tracks+calibrated+iterative``. Each run is timed alone, on ``--threads`` threads.
+Variants (``--variants``), the incremental mapper's: ``colmap`` (COLMAP's options),
+``ratio1.4`` (global bundle adjustment after 40 % growth: rord's ``INCREMENTAL_CONF``),
+``ratio2``, ``redundant`` (``ba_global_ignore_redundant_points3D``), ``ratio1.4+redundant``,
+``tri8`` / ``fwd0.99`` (initial pair: ``init_min_tri_angle`` 8°, ``init_max_forward_motion``
+0.99). COLMAP 4's global mapper: ``global`` (its options) and ``global-`` with parts joined by
+``+``: ``ba1`` (one round of bundle adjustment and retriangulation, not three), ``tracks``
+(tracks chosen until each image has 300, not all: rord's ``GLOBAL_CONF``), ``iterative``
+(bundle adjustment by iterative Schur with a Schur-Jacobi preconditioner, not sparse
+Cholesky), ``calibrated`` (COLMAP's view-graph calibration first: focal lengths from the
+fundamental matrices, as COLMAP advises where no camera has a focal-length prior). Each run is
+timed alone, on ``--threads`` threads.
 """
 
 from __future__ import annotations
@@ -114,27 +115,24 @@ def map_once(db: Path, images: Path, variant: str, seed: int, threads: int) -> t
 
     out = Path(tempfile.mkdtemp(prefix="mapper-"))
     glob = variant in GLOBAL_VARIANTS
-    conf = GLOBAL_VARIANTS[variant] if glob else VARIANTS[variant]
+    conf = dict(GLOBAL_VARIANTS[variant] if glob else VARIANTS[variant])
     Options = pycolmap.GlobalPipelineOptions if glob else pycolmap.IncrementalPipelineOptions
-    conf = dict(conf)
     calibrate = conf.pop("calibrate", False)
     opts = Options(conf)
     opts.random_seed, opts.num_threads = seed, threads
     t0 = time.perf_counter()
-    with quiet(pycolmap):
-        scratch = Path(tempfile.mkdtemp(prefix="mapper-db-"))
-        try:
+    scratch = Path(tempfile.mkdtemp(prefix="mapper-db-"))
+    try:
+        with quiet(pycolmap):
             if calibrate:  # COLMAP's focal lengths from the fundamental matrices, on a copy
                 db = Path(shutil.copy(db, scratch / "calibrated.db"))
                 cal = pycolmap.ViewGraphCalibrationOptions()
                 cal.random_seed = seed
                 pycolmap.calibrate_view_graph(str(db), cal)
-            if glob:
-                pycolmap.global_mapping(str(db), str(images), str(out), options=opts)
-            else:
-                pycolmap.incremental_mapping(str(db), str(images), str(out), options=opts)
-        finally:
-            shutil.rmtree(scratch, ignore_errors=True)
+            run = pycolmap.global_mapping if glob else pycolmap.incremental_mapping
+            run(str(db), str(images), str(out), options=opts)
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
     return out, time.perf_counter() - t0
 
 

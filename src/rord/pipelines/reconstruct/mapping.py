@@ -91,14 +91,15 @@ def map_attempts(
     largest model, then in all, then the most points. The start decides whole collections: on
     KITTI 01 (forward motion, 26 frames) 3 of 5 incremental seeds registered 0–4 images (one
     database), where the global mapper registered all 26 with every seed (AUC@10 0.83, against
-    0.84 for the incremental runs that worked). ``mapper_options`` are the named mapper's; from ``colmap.LARGE_COLLECTION``
-    images the incremental one also takes ``colmap.INCREMENTAL_CONF``, the global one
-    ``colmap.GLOBAL_CONF``. ``reference`` (the
-    rotations of SIFT's own model): an attempt whose largest model disagrees with it by more
-    than ``AGREE_DEG`` ranks below every one that agrees and counts as a bad start; the result
-    says whether the kept one agrees (``agrees``). So does one whose cameras are bogus (more
-    than ``BOGUS_SHARE`` of them) or whose focal lengths drift (``FOCAL_SPREAD``); the result
-    holds the kept one's (``bogus_cameras``, ``focal_spread``)."""
+    0.84 for the incremental runs that worked). ``mapper_options`` are the named mapper's,
+    merged over what a large collection (``colmap.LARGE_COLLECTION`` images) takes:
+    ``colmap.INCREMENTAL_CONF`` for the incremental mapper, ``colmap.GLOBAL_CONF`` for the
+    global one. ``reference`` (the rotations of SIFT's own model): an attempt whose largest
+    model disagrees with it by more than ``AGREE_DEG`` ranks below every one that agrees and
+    counts as a bad start; the result says whether the kept one agrees (``agrees``). So does
+    one whose cameras are bogus (more than ``BOGUS_SHARE`` of them) or whose focal lengths
+    drift (``FOCAL_SPREAD``); the result holds the kept one's (``bogus_cameras``,
+    ``focal_spread``)."""
     best, tries, kind, seeds = None, 0, mapper, {}
     large = expected >= colmap.LARGE_COLLECTION
     for tries in range(1, attempts + 1):
@@ -290,9 +291,10 @@ def map_models(
 
 def add_copies(path: str | Path, copies: dict[str, str]) -> list[str]:
     """Byte-identical copies (copy → the file it repeats) into a model folder, each with its
-    original's camera and pose, where the model registers the original; they observe no points.
-    The folder (one model's files) is rewritten beside itself and swapped in. Returns the copies the model holds
-    (ones already there included, so a second call changes nothing)."""
+    original's camera and pose, where the model registers the original; they observe no
+    points. The folder (one model's files) is written beside itself and moved into place.
+    Returns the copies the model holds (ones already there included: a second call changes
+    nothing)."""
     import pycolmap  # present: the model was mapped with it
 
     path = Path(path)
@@ -307,30 +309,24 @@ def add_copies(path: str | Path, copies: dict[str, str]) -> list[str]:
         image = pycolmap.Image(name=name, camera_id=src.camera_id, image_id=next_id + k)
         rec.add_image_with_trivial_frame(image, src.cam_from_world())
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
-    old = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.old")
     try:
         tmp.mkdir()
         rec.write(str(tmp))
-        os.replace(path, old)
+        shutil.rmtree(path)
         os.replace(tmp, path)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-        shutil.rmtree(old, ignore_errors=True)
     return held + [c for c, _ in todo]
 
 
-def pose_copies(models: list[dict], copies: dict[str, str]) -> list[str]:
+def pose_copies(models: list[dict], copies: dict[str, str]) -> None:
     """Each byte-identical copy (copy → the file it repeats) into the model that registered its
     original, at the original's pose: the mapping leaves copies out (a pair of zero baseline, a
     retrieval neighbour of no use), but a user asks for a pose per file, and COLMAP's own
-    pipeline registers both. ``models``' rows are updated; returns the copies posed."""
-    posed: list[str] = []
+    pipeline registers both. ``models``' rows are updated."""
     for m in models:
         inside = set(m["registered"])
         mine = {c: o for c, o in copies.items() if o in inside}
         if mine:
-            held = add_copies(m["path"], mine)
-            m["registered"] = sorted(inside | set(held))
+            m["registered"] = sorted(inside | set(add_copies(m["path"], mine)))
             m["registered_images"] = len(m["registered"])
-            posed += held
-    return posed
