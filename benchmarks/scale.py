@@ -311,7 +311,10 @@ def table(rows: list[dict], figure: Path | None, work: Path, k: int) -> None:
         if "error" in r:
             print(f"| {r['n']} | {r['setting']} | {r['method']} | failed: {r['error']} |")
             continue
-        a = anchor.get((r["n"], r["setting"], r["method"].endswith("-global")))
+        # the vocabulary-tree row with the same mapper, else the other one (``default`` picks
+        # its mapper by N)
+        key = (r["n"], r["setting"], r["method"].endswith("-global"))
+        a = anchor.get(key) or anchor.get((*key[:2], not key[2]))
         # COLMAP's users take a tree trained elsewhere: its wall time without building one
         base = a["wall"] - a["stage_seconds"].get("index", 0.0) if a and "wall" in a else None
         ratio = f"{r['wall'] / base:.2f}" if base else "-"

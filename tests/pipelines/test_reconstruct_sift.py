@@ -500,6 +500,17 @@ def test_the_mapper_runs_again_while_images_are_left_out(tmp_path, monkeypatch):
     # collection's global mapping keeps COLMAP's options; the user's merge over them
     assert mapped(600, [(600, 1)]) == "600 1" and calls == [("g", 0)]
     assert seen[-1]["mapper"] == {"track_required_tracks_per_view": 300}, seen[-1]
+    # whose cameras come out faulty: the global mapper again with COLMAP's options, before the
+    # incremental one (hours at this size)
+    faults = iter([(200, 1.14), (40, 1.02)])
+    monkeypatch.setattr(mapping.colmap, "camera_faults", lambda path, db: next(faults))
+    assert mapped(600, [(600, 1), (600, 2)]) == "600 2" and calls == [("g", 0), ("g", 1)]
+    assert "mapper" not in seen[-1]
+    assert run.problems == [
+        "map: the global mapper's cameras came out faulty with 300 tracks an image; it mapped "
+        "again with COLMAP's own options"
+    ]
+    monkeypatch.setattr(mapping.colmap, "camera_faults", lambda path, db: (0, 1.0))
     run.c |= {"mapper": "global", "mapper_options": {"mapper": {"ba_num_iterations": 1}}}
     assert mapped(5, [(5, 1)]) == "5 1" and seen[-1]["mapper"] == {"ba_num_iterations": 1}
     assert mapped(120, [(120, 1)]) == "120 1"

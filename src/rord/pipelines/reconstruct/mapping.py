@@ -94,20 +94,23 @@ def map_attempts(
     0.84 for the incremental runs that worked). ``mapper_options`` are the named mapper's,
     merged over what a large collection (``colmap.LARGE_COLLECTION`` images) takes:
     ``colmap.INCREMENTAL_CONF`` for the incremental mapper, ``colmap.GLOBAL_CONF`` for the
-    global one. ``reference`` (the rotations of SIFT's own model): an attempt whose largest
+    global one; a global attempt under ``GLOBAL_CONF`` whose cameras come out faulty is followed
+    by the global mapper with COLMAP's own options (1,000 video frames: 187 bogus cameras capped,
+    45 not). ``reference`` (the rotations of SIFT's own model): an attempt whose largest
     model disagrees with it by more than ``AGREE_DEG`` ranks below every one that agrees and
     counts as a bad start; the result says whether the kept one agrees (``agrees``). So does
     one whose cameras are bogus (more than ``BOGUS_SHARE`` of them) or whose focal lengths
     drift (``FOCAL_SPREAD``); the result holds the kept one's (``bogus_cameras``,
     ``focal_spread``)."""
     best, tries, kind, seeds = None, 0, mapper, {}
-    large = expected >= colmap.LARGE_COLLECTION
+    large = capped = expected >= colmap.LARGE_COLLECTION
     for tries in range(1, attempts + 1):
         tmp = sparse.with_name(f"{sparse.name}.try{tries}")
         seed = seeds[kind] = seeds.get(kind, -1) + 1
         options = {"random_seed": seed}
         if large:
-            large_conf = colmap.INCREMENTAL_CONF if kind == "incremental" else colmap.GLOBAL_CONF
+            global_conf = colmap.GLOBAL_CONF if capped else {}  # {}: a capped start was faulty
+            large_conf = colmap.INCREMENTAL_CONF if kind == "incremental" else global_conf
             options = merge_conf(options, large_conf, strict=False)
         if kind == mapper:  # the user's options are for the mapper named
             options = merge_conf(options, mapper_options, strict=False)
@@ -136,6 +139,9 @@ def map_attempts(
         bad = largest < RETRY_BELOW * expected or not agrees or not sane
         if not bad and (largest >= expected or large):
             break
+        if kind == "global" and capped and not sane:
+            capped = False  # the track cap's failure: the global mapper again, COLMAP's options
+            continue
         # faulty cameras send even SIFT's mapping under a learned matcher to the other mapper
         # (fallback off): there the learned matcher cannot help, SIFT registered the images
         if bad and (fallback or not sane) and other_mapper(kind) not in seeds:
@@ -152,6 +158,7 @@ def map_attempts(
     for m in models:
         m["path"] = m["path"].replace(str(tmp), str(sparse), 1)
     info = {"models": models, "attempts": tries, "mapper": used, "groups_mapped": rescued}
+    info["uncapped"] = large and not capped  # the global mapper ran again without the cap
     info |= {"bogus_cameras": bogus, "focal_spread": round(spread, 4)}  # of the kept attempt
     if reference is not None:
         info |= {"agrees": agrees, "disagreement_deg": off}

@@ -359,6 +359,12 @@ class Run:
             )  # fmt: skip
 
         info = self.stage(stage, (sparse,), run)
+        if info.get("uncapped"):
+            self.problems.append(
+                f"{stage}: the global mapper's cameras came out faulty with "
+                f"{colmap.GLOBAL_CONF['mapper']['track_required_tracks_per_view']} tracks an "
+                "image; it mapped again with COLMAP's own options"
+            )
         if info.get("mapper", kind) != kind:
             self.problems.append(
                 f"{stage}: COLMAP's {kind} mapper started badly; the model of its "
