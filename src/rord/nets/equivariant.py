@@ -37,7 +37,10 @@ class C4Conv(nn.Module):
         # stored 4-D (cout, cin·4, 3, 3) so that the usual memory-format conversions apply
         shape = (cout, cin if lifting else cin * GROUP, 3, 3)
         fan_in = shape[1] * 9
-        self.weight = nn.Parameter(torch.randn(shape) * math.sqrt(2.0 / fan_in))
+        weight = torch.empty(shape)
+        if weight.device.type != "meta":  # He init; on the meta device (a file's shapes checked)
+            weight.normal_(0.0, math.sqrt(2.0 / fan_in))  # it would import torch's compiler: 1.6 s
+        self.weight = nn.Parameter(weight)
         self._cache: torch.Tensor | None = None
 
     def full_weight(self) -> torch.Tensor:
