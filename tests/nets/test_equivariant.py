@@ -97,3 +97,24 @@ def test_rotated_view_is_paired_by_the_matcher():
     np.testing.assert_allclose(all1[m.idx1], m.pts1)
     correct = np.linalg.norm(warp_points(H, m.pts0) - m.pts1, axis=1) < 2.0
     assert correct.mean() > 0.8
+
+
+def test_checking_a_c4_files_shapes_stays_off_torchs_compiler(tmp_path):
+    """Loading a C4 model file checks its shapes on a meta-device skeleton; an initialiser run
+    there imported torch's compiler stack (1.6 s of every process that loads a rord model)."""
+    import subprocess
+    import sys
+
+    from rord.nets.weights import save_model
+
+    path = tmp_path / "c4.safetensors"
+    save_model(EquivariantNet(width=(16, 16, 32, 32), descriptor_dim=32), path)
+    code = (
+        "import sys\nfrom rord.nets.weights import load_model_file\n"
+        "net, _ = load_model_file(sys.argv[1])\n"
+        "print(type(net).__name__, 'torch._dynamo' in sys.modules)\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code, str(path)], capture_output=True, text=True, check=True
+    )
+    assert out.stdout.split() == ["EquivariantNet", "False"], out.stdout + out.stderr
