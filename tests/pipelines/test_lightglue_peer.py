@@ -106,3 +106,18 @@ def test_the_fused_cross_attention_gives_the_packages_matches(offline):
     np.testing.assert_array_equal(fused.idx0, plain.idx0)
     np.testing.assert_array_equal(fused.idx1, plain.idx1)
     np.testing.assert_allclose(fused.info["scores"], plain.info["scores"], atol=1e-4)
+
+
+def test_collections_prune_lightglue_points_sooner_than_pairs():
+    """A collection's store matcher prunes ALIKED + LightGlue's points at width 0.95 (many
+    pairs: 18–19 % less time), records it in the match store's settings, and a pair keeps
+    LightGlue's published 0.99; a given width wins over both."""
+    if lg.missing_requirement():
+        pytest.skip("LightGlue not installed")
+    from rord.pipelines.stores.glue import build_glue
+
+    assert build_glue("aliked+lightglue").net.conf.width_confidence == 0.95
+    assert lg.LightGlueMatcher("aliked").net.conf.width_confidence == 0.99
+    assert build_glue("disk+lightglue").net.conf.width_confidence == 0.99
+    given = build_glue("aliked+lightglue", {"width_confidence": 0.99})
+    assert given.net.conf.width_confidence == 0.99

@@ -44,6 +44,10 @@ GLUE_FEATURES = {
     "xfeat+lighterglue": "xfeat",
 }
 GLUE_CONF = {"device": "cpu"}
+# a collection matches many pairs: ALIKED + LightGlue prunes points a little sooner than its
+# published 0.99 (30 duck-queen and 30 castle-P19 pairs: 18–19 % less time, 1–2 % fewer inliers,
+# the same pairs with 100 or more; docs/results.md)
+STORE_GLUE_CONF = {"aliked+lightglue": {"width_confidence": 0.95}}
 
 
 def glue_missing(name: str) -> str | None:
@@ -58,12 +62,16 @@ def build_glue(name: str, conf: dict | None = None) -> Any:
     why = glue_missing(name)
     if why:
         raise RordError(f"'{name}' needs `pip install rord[peers]`: {why}")
-    c = GLUE_CONF | dict(conf or {})  # each matcher's own conf fills in the rest
+    c = _store_conf(name, conf)  # each matcher's own conf fills in the rest
     if name == "xfeat+lighterglue":
         return LighterGlueMatcher(c)
     if name == "rord+lightglue":
         return RordGlueMatcher(c)
     return LightGlueMatcher(name.split("+")[0], c)
+
+
+def _store_conf(name: str, conf: dict | None) -> dict:
+    return GLUE_CONF | STORE_GLUE_CONF.get(name, {}) | dict(conf or {})
 
 
 class GluePairs:
@@ -148,9 +156,7 @@ def store_matcher(
             f"'{matcher}' matches stores of '{want}' features; {features} holds '{model}'"
         )
     glue = _glue(matcher, glue_conf)  # built here too: a missing peer fails before any work
-    settings = (
-        {"filter_threshold": glue.conf["filter_threshold"]} | GLUE_CONF | dict(glue_conf or {})
-    )
+    settings = {"filter_threshold": glue.conf["filter_threshold"]} | _store_conf(matcher, glue_conf)
     settings.pop("device", None)  # where it runs is not what it gives: resumable on any device
     return {
         "kind": "glue",
