@@ -25,11 +25,12 @@ import numpy as np
 import torch
 
 from rord.extractors import load_peer
+from rord.extractors.dense import bounded_size
 from rord.extractors.detection import dog_keypoints
 from rord.extractors.registry import BUNDLED_WEIGHTS
 from rord.extractors.scale_views import ScaleViews
 from rord.geometry.homography import warp_points
-from rord.io.images import read_image
+from rord.io.images import list_images, read_image
 from rord.presets import load_model
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -55,15 +56,15 @@ def photos(limit: int) -> list[np.ndarray]:
 
 def folder_photos(folder: Path, max_edge: int, limit: int) -> list[np.ndarray]:
     """Up to ``limit`` photos of ``folder``, their longer edge cut to ``max_edge``."""
+    root, names = list_images(folder)
     imgs = []
-    for p in sorted(folder.iterdir())[:limit]:
-        if p.suffix.lower() in (".jpg", ".jpeg", ".png"):
-            img = read_image(p)
-            f = max_edge / max(img.shape[:2])
-            if f < 1:
-                size = (round(img.shape[1] * f), round(img.shape[0] * f))
-                img = cv2.resize(img, size, interpolation=cv2.INTER_AREA)
-            imgs.append(img)
+    for name in names[:limit]:
+        img = read_image(root / name)
+        f = bounded_size(img.shape[1], img.shape[0], max_edge, None)
+        if f < 1:
+            size = (round(img.shape[1] * f), round(img.shape[0] * f))
+            img = cv2.resize(img, size, interpolation=cv2.INTER_AREA)
+        imgs.append(img)
     if not imgs:
         raise SystemExit(f"no photos in {folder}")
     return imgs
@@ -177,20 +178,18 @@ def main() -> None:
     ap.add_argument("--folder", type=Path, help="photos of this folder instead of 640×480 frames")
     ap.add_argument("--max-edge", type=int, default=1024, help="with --folder: their longer edge")
     args = ap.parse_args()
-    imgs = folder_photos(args.folder, args.max_edge, args.photos) if args.folder else None
-    imgs = imgs or photos(args.photos)
+    imgs = (
+        folder_photos(args.folder, args.max_edge, args.photos)
+        if args.folder
+        else photos(args.photos)
+    )
     size = f"{imgs[0].shape[1]}×{imgs[0].shape[0]}"
     peer_conf = {"max_keypoints": 2048, "max_edge": max(imgs[0].shape[:2])}
     cv2.setNumThreads(1)  # OpenCV's own pool is measured through torch's count below
-    models = (
-        args.models
-        if args.models is not None
-        else (
-            ["rord-ce-union", "rord-ce", "rord-ce-d2", "vanilla"]
-            if BUNDLED_WEIGHTS.is_file()
-            else []
-        )
+    bundled = (
+        ["rord-ce-union", "rord-ce", "rord-ce-d2", "vanilla"] if BUNDLED_WEIGHTS.is_file() else []
     )
+    models = bundled if args.models is None else args.models
     for th in args.threads:
         torch.set_num_threads(th)
         cv2.setNumThreads(th)

@@ -110,8 +110,8 @@ def test_the_fused_cross_attention_gives_the_packages_matches(offline):
 
 def test_collections_prune_lightglue_points_sooner_than_pairs():
     """A collection's store matcher prunes ALIKED + LightGlue's points at width 0.95 (many
-    pairs: 18–19 % less time), records it in the match store's settings, and a pair keeps
-    LightGlue's published 0.99; a given width wins over both."""
+    pairs: 18–19 % less time); a pair and DISK keep LightGlue's published 0.99; a width given
+    to the store matcher wins."""
     if lg.missing_requirement():
         pytest.skip("LightGlue not installed")
     from rord.pipelines.stores.glue import build_glue
