@@ -304,6 +304,33 @@ def test_the_second_round_goes_only_to_images_the_first_did_not_tie_in():
     assert second_round(clique, 3, tied, 100) == set()
 
 
+def test_an_image_the_first_round_found_nothing_for_goes_on_only_where_sift_saw_matches():
+    """duck-queen's back-lit views: their best partners by SIFT gave 4–29 learned matches to the
+    model, and the 15–18 pairs of a second round, each a partner SIFT had no match with, gave no
+    more. Such an image goes on only to partners SIFT saw; one whose first round found a pair of
+    at least half `strong` goes on to all; one SIFT saw nothing of keeps all (no ranking)."""
+    from rord.pipelines.reconstruct.stages import second_round
+
+    ranked = {
+        "x": [("x", "k1"), ("x", "k2"), ("x", "k3"), ("x", "k4"), ("x", "k5")],
+        "y": [("y", "k1"), ("y", "k2"), ("y", "k3"), ("y", "k4")],
+        "z": [("z", "k1"), ("z", "k2"), ("z", "k3")],
+    }
+    counts = {
+        frozenset(("x", "k1")): 29,
+        frozenset(("x", "k2")): 4,
+        frozenset(("y", "k1")): 60,
+        frozenset(("z", "k1")): 12,
+    }
+    seen = {frozenset(p) for p in (("x", "k1"), ("x", "k2"), ("x", "k4"), ("y", "k1"))}
+    assert second_round(ranked, 2, counts, 100, seen) == {
+        ("x", "k4"), ("y", "k3"), ("y", "k4"), ("z", "k3")
+    }  # fmt: skip
+    assert second_round(ranked, 2, counts, 100) == {
+        ("x", "k3"), ("x", "k4"), ("x", "k5"), ("y", "k3"), ("y", "k4"), ("z", "k3")
+    }  # fmt: skip
+
+
 @needs_pycolmap
 def test_one_image_and_a_folder_where_nothing_overlaps(tmp_path, capsys):
     """One image is a one-line error; photos that share nothing give no model (exit 1) and a

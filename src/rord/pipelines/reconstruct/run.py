@@ -196,7 +196,7 @@ def _sift_first(run: Run) -> tuple[list[dict], str]:
     final = run.pipe["extractor"] is None
     sift_models = run.map("sift_map", sift_db, out / "sparse_sift", len(good), fallback=final)
     keep = _largest(sift_models)
-    ranked, links = None, []
+    ranked, links, seen = None, [], None
     if run.pipe["extractor"] is None:
         todo = []
     elif c["learned_pairs"] == "all":
@@ -205,6 +205,7 @@ def _sift_first(run: Run) -> tuple[list[dict], str]:
         counts = colmap_sift.pair_match_counts(sift_db)
         ranked = learned_partners(pairs, readable, keep, counts, c["learned_partners"])
         links = partner_links(pairs, ranked, c["learned_first"])
+        seen = {key for key, n in counts.items() if n > 0}
         todo = in_plan_order(pairs, [*(p for lst in ranked.values() for p in lst), *links])
     chosen, models = "sift", sift_models
     if todo:
@@ -215,7 +216,7 @@ def _sift_first(run: Run) -> tuple[list[dict], str]:
         # a file COLMAP decoded but the learned extractor could not (a JPEG cut short) is out
         todo = [(a, b) for a, b in todo if a not in run.failed and b not in run.failed]
     if todo:
-        matches, todo = run.match(features, todo, ranked, links)
+        matches, todo = run.match(features, todo, ranked, links, seen)
         database = out / "database.db"
 
         def verify() -> dict:

@@ -290,12 +290,13 @@ class Run:
         pairs: list[tuple[str, str]],
         ranked: dict[str, list[tuple[str, str]]] | None = None,
         links: list[tuple[str, str]] = (),
+        seen: set[frozenset] | None = None,
     ) -> tuple[Path, list[tuple[str, str]]]:
         """The ``match`` stage → (matches.h5, the pairs matched). With ``ranked`` (each image SIFT
         left out → its partners, best first) in two rounds: each image's ``learned_first`` best
         and the ``links`` among them, then the rest of its partners only for an image with fewer
         than two pairs of at least ``learned_strong`` matches, so an image the first round ties
-        in costs no more pairs."""
+        in costs no more pairs (``seen``: the pairs SIFT found matches for; ``second_round``)."""
         c, matches = self.c, self.out / "matches.h5"
         first = c["learned_first"] if ranked is not None else None
         allowed = set(pairs)
@@ -320,7 +321,7 @@ class Run:
             todo = [p for p in pairs if p in one]
             res = match(todo)
             counts = match_counts(matches, todo)
-            more = second_round(ranked, first, counts, c["learned_strong"]) & allowed
+            more = second_round(ranked, first, counts, c["learned_strong"], seen) & allowed
             rounds = [len(todo)]
             if more - one:
                 todo = [p for p in pairs if p in one or p in more]
@@ -374,7 +375,11 @@ class Run:
 
 
 def second_round(
-    ranked: dict[str, list[tuple[str, str]]], first: int, counts: dict[frozenset, int], strong: int
+    ranked: dict[str, list[tuple[str, str]]],
+    first: int,
+    counts: dict[frozenset, int],
+    strong: int,
+    seen: set[frozenset] | None = None,
 ) -> set[tuple[str, str]]:
     """The learned matcher's second round: the partners after the ``first`` of each image
     (``ranked``: image → its partners, best first) with fewer than two first-round pairs of at
@@ -382,15 +387,36 @@ def second_round(
     with another left-out image counts only when that one is tied to an image SIFT registered
     by strong pairs (directly or through other such images): left-out views of one side of a
     scene match each other well and still tie nothing to the model (duck-queen as shot: three
-    such images, 114–316 inliers among themselves, 15–17 to the rest)."""
+    such images, 114–316 inliers among themselves, 15–17 to the rest).
+
+    ``seen``: the pairs where SIFT found matches (None: not known). An image whose first round
+    found no pair of even ``strong / 2`` matches to the model goes on only to the partners in
+    ``seen``: SIFT ranked its partners, its best did not tie it in, and the ones SIFT saw
+    nothing of did no better on duck-queen (13–29 learned matches each, 15–18 pairs a run).
+    An image SIFT saw nothing of at all keeps every partner: its ranking said nothing."""
     pairs = [tuple(key) for key, n in counts.items() if n >= strong and len(key) == 2]
     names = sorted({x for p in pairs for x in p})
     anchored = {
         x for g in connected_groups(names, pairs) if any(o not in ranked for o in g) for x in g
     }  # the left-out images that strong pairs tie to a registered one
     held: dict[str, int] = {}
-    for p in pairs:
+    best: dict[str, int] = {}  # each left-out image's most matches with the model, first round
+    for key, n in counts.items():
+        if len(key) != 2:
+            continue
+        p = tuple(key)
         for x, o in (p, p[::-1]):
             if o not in ranked or o in anchored:
-                held[x] = held.get(x, 0) + 1
-    return {p for x, lst in ranked.items() if held.get(x, 0) < 2 for p in lst[first:]}
+                best[x] = max(best.get(x, 0), n)
+                if n >= strong:
+                    held[x] = held.get(x, 0) + 1
+    more = set()
+    for x, lst in ranked.items():
+        if held.get(x, 0) >= 2:
+            continue
+        rest = lst[first:]
+        if seen is not None and best.get(x, 0) < strong / 2:
+            if any(frozenset(p) in seen for p in lst):
+                rest = [p for p in rest if frozenset(p) in seen]
+        more |= set(rest)
+    return more
