@@ -547,6 +547,14 @@ def test_the_mapper_runs_again_while_images_are_left_out(tmp_path, monkeypatch):
     # small: every attempt while images are left out, the most points among equal counts
     assert mapped(4, [(3, 10), (3, 30), (3, 20)]) == "3 30"
     assert calls == [("i", 0), ("i", 1), ("i", 2)]
+    # the first incremental attempt is COLMAP's own; the later ones register an image on 15
+    # inliers instead of 30 (duck-queen turned: 6 of 14 with every seed at 30, 10 at 15)
+    assert "mapper" not in seen[-3]
+    assert [o["mapper"]["abs_pose_min_num_inliers"] for o in seen[-2:]] == [15, 15]
+    run.c["mapper_options"] = {"mapper": {"abs_pose_min_num_inliers": 40}}
+    run.c["mapper"] = "incremental"
+    assert mapped(4, [(3, 10), (3, 30), (3, 20)]) == "3 30"
+    assert [o["mapper"]["abs_pose_min_num_inliers"] for o in seen[-3:]] == [40, 40, 40]
 
 
 def test_a_scene_the_mapping_left_out_is_mapped_alone(tmp_path, monkeypatch):

@@ -38,6 +38,12 @@ BOGUS_SHARE = 0.1
 # 01 with quarter turns, SIFT's incremental starts on one database: spread 1.22–1.40 at AUC@10
 # 0.119–0.286, where COLMAP's global mapper on it gave 0.80 at 1.02; good models within 1.023
 FOCAL_SPREAD = 1.1
+# the incremental mapper's attempts after its first: an image is registered on 15 2D–3D inliers
+# (COLMAP's own 30 on the first). Each seed of COLMAP's options started duck-queen with uniform
+# turns at the same 6 of 14 images (6 of 6 seeds; its own unseeded runs 6, 7 or 10); 15 gave
+# 10 of 14 with each of 3 seeds. The first attempt stays COLMAP's, so a collection it maps whole
+# is mapped as COLMAP maps it
+RETRY_INCREMENTAL_CONF: dict = {"mapper": {"abs_pose_min_num_inliers": 15}}
 
 
 def disagreement_deg(
@@ -112,6 +118,8 @@ def map_attempts(
             global_conf = colmap.GLOBAL_CONF if capped else {}  # {}: a capped start was faulty
             large_conf = colmap.INCREMENTAL_CONF if kind == "incremental" else global_conf
             options = merge_conf(options, large_conf, strict=False)
+        if kind == "incremental" and seed > 0:
+            options = merge_conf(options, RETRY_INCREMENTAL_CONF, strict=False)
         if kind == mapper:  # the user's options are for the mapper named
             options = merge_conf(options, mapper_options, strict=False)
         models = map_models(database, root, tmp, kind, options, refine=refine)
