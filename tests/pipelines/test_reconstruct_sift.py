@@ -616,6 +616,15 @@ def test_the_match_stage_runs_its_two_rounds_and_resumes(tmp_path, monkeypatch):
     run.out, run.root, run.progress, run.timings, run.problems = tmp_path, tmp_path, False, {}, []
     run.pipe, run.device, run.dask = {"matcher": "aliked+lightglue"}, "cpu", False
     run.state = stages.RunState(tmp_path, {"x": 1}, ("match",))
+    # the first round's images are in the store; the second extracts the one it adds
+    run.extracted, run.failed, extracted = {"a", "b", "k1", "k2"}, {}, []
+    run.scope = ["a", "b", "k1", "k2", "k3"]
+    monkeypatch.setattr(
+        run,
+        "extract_into",
+        lambda f, names: extracted.append(names) or {"failed": {}},
+        raising=False,
+    )
     plan = [("a", "k1"), ("b", "k1"), ("a", "k2"), ("b", "k2"), ("a", "k3"), ("b", "k3")]
     ranked = {
         "a": [("a", "k1"), ("a", "k2"), ("a", "k3")],
@@ -624,7 +633,7 @@ def test_the_match_stage_runs_its_two_rounds_and_resumes(tmp_path, monkeypatch):
     _, matched = run.match(tmp_path / "f.h5", plan, ranked)
     assert calls[0] == [("a", "k1"), ("b", "k1"), ("a", "k2"), ("b", "k2")]
     assert calls[1] == [*calls[0], ("b", "k3")] and matched == calls[1]  # a: two strong pairs
-    assert run.state.info("match")["rounds"] == [4, 1]
+    assert run.state.info("match")["rounds"] == [4, 1] and extracted == [["k3"]]
     calls.clear()
     assert run.match(tmp_path / "f.h5", plan, ranked)[1] == matched and calls == []
 

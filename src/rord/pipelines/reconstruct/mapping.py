@@ -39,9 +39,9 @@ BOGUS_SHARE = 0.1
 # 0.119–0.286, where COLMAP's global mapper on it gave 0.80 at 1.02; good models within 1.023
 FOCAL_SPREAD = 1.1
 # the incremental mapper's attempts after its first: an image is registered on 15 2D–3D inliers
-# (COLMAP's own 30 on the first). Each seed of COLMAP's options started duck-queen with uniform
-# turns at the same 6 of 14 images (6 of 6 seeds; its own unseeded runs 6, 7 or 10); 15 gave
-# 10 of 14 with each of 3 seeds. The first attempt stays COLMAP's, so a collection it maps whole
+# (COLMAP's own 30 on the first). Each seed of COLMAP's options ended duck-queen with uniform
+# turns at the same 6 of 14 images (6 of 6 seeds; COLMAP's unseeded runs 6, 7, rarely 10); 15
+# gave 10 of 14 with each of 3 seeds. The first attempt stays COLMAP's, so a collection it maps whole
 # is mapped as COLMAP maps it
 RETRY_INCREMENTAL_CONF: dict = {"mapper": {"abs_pose_min_num_inliers": 15}}
 

@@ -212,7 +212,12 @@ def _sift_first(run: Run) -> tuple[list[dict], str]:
         say(run.progress, f"the learned matcher on up to {len(todo)} of {len(pairs)} pairs")
         run.orient(todo, model_pair_angles(sift_models, pairs))
         used = {n for p in todo for n in p}
-        features = run.extract([n for n in good if n in used])
+        # the first round's images now; a second round extracts what it adds (Run.match)
+        first = set(links) | {
+            p for lst in (ranked or {}).values() for p in lst[: c["learned_first"]]
+        }
+        now = {n for p in first for n in p} if ranked and c["learned_first"] else used
+        features = run.extract([n for n in good if n in now], scope=[n for n in good if n in used])
         # a file COLMAP decoded but the learned extractor could not (a JPEG cut short) is out
         todo = [(a, b) for a, b in todo if a not in run.failed and b not in run.failed]
     if todo:

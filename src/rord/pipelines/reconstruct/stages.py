@@ -242,47 +242,57 @@ class Run:
         self.not_oriented = info["not_oriented"]
         self.problems += info["problems"]
 
-    def extract(self, names: list[str]) -> Path:
-        c, features = self.c, self.out / "features.h5"
+    def extract(self, names: list[str], scope: list[str] | None = None) -> Path:
+        """The ``extract`` stage: the learned features of ``names`` → features.h5. ``scope``:
+        the images a later round may add (``extract_into``), whose turns the store records."""
+        features = self.out / "features.h5"
+        self.scope = list(scope or names)
 
         def run() -> dict:
-            model = self.pipe["extractor"]
-            wanted = set(names)
-            turns = {n: t for n, t in self.turns.items() if n in wanted}
-            ori = orientation_meta(turns, c["turn"], c["keep_deg"]) if turns else None
-            if self.dask:
-                spec = {
-                    "model": model,
-                    "weights": None,
-                    "device": self.device,
-                    "max_keypoints": c["max_keypoints"],
-                    "multiscale": None,
-                    "max_edge": c["max_edge"],
-                }
-                res = extract_distributed(
-                    self.root, names, features, spec, False, c["scheduler"], c["workers"],
-                    turns=turns or None, orientation=ori,
-                )  # fmt: skip
-            else:
-                ex_conf = extraction_conf(model, self.device, c["max_keypoints"], c["max_edge"])
-                ex = load_model(model, None, ex_conf)
-                meta = extractor_meta(ex, model, None, False)
-                meta.pop("device", None)  # where it ran is not what it gives: resumable anywhere
-                if turns:
-                    meta["orientation"] = ori
-                res = extract_to_store(
-                    ex, self.root, names, features, meta, show_progress=self.progress,
-                    turns=turns or None,
-                )  # fmt: skip
-            return {
-                "failed": res["failed"],
-                "turned": sum(1 for t, _ in turns.values() if t),
-                "images": len(names),
-            }
+            return self.extract_into(features, names)
 
         info = self.stage("extract", (features,), run)
         self.failed.update(info["failed"])
+        self.extracted = set(names)
         return features
+
+    def extract_into(self, features: Path, names: list[str]) -> dict:
+        """The learned features of ``names`` into ``features`` (upright by ``self.turns``, the
+        store's settings those of ``self.scope``, so a later call adds to it); the images
+        already there are skipped (the store resumes) → {failed, turned, images}."""
+        c, model = self.c, self.pipe["extractor"]
+        wanted = set(self.scope)
+        turns = {n: t for n, t in self.turns.items() if n in wanted}
+        ori = orientation_meta(turns, c["turn"], c["keep_deg"]) if turns else None
+        if self.dask:
+            spec = {
+                "model": model,
+                "weights": None,
+                "device": self.device,
+                "max_keypoints": c["max_keypoints"],
+                "multiscale": None,
+                "max_edge": c["max_edge"],
+            }
+            res = extract_distributed(
+                self.root, names, features, spec, False, c["scheduler"], c["workers"],
+                turns=turns or None, orientation=ori,
+            )  # fmt: skip
+        else:
+            ex_conf = extraction_conf(model, self.device, c["max_keypoints"], c["max_edge"])
+            ex = load_model(model, None, ex_conf)
+            meta = extractor_meta(ex, model, None, False)
+            meta.pop("device", None)  # where it ran is not what it gives: resumable anywhere
+            if turns:
+                meta["orientation"] = ori
+            res = extract_to_store(
+                ex, self.root, names, features, meta, show_progress=self.progress,
+                turns=turns or None,
+            )  # fmt: skip
+        return {
+            "failed": res["failed"],
+            "turned": sum(1 for t, _ in turns.values() if t),
+            "images": len(names),
+        }
 
     def match(
         self,
@@ -322,15 +332,26 @@ class Run:
             res = match(todo)
             counts = match_counts(matches, todo)
             more = second_round(ranked, first, counts, c["learned_strong"], seen) & allowed
-            rounds = [len(todo)]
+            rounds, failed = [len(todo)], {}
             if more - one:
+                # the second round's images the first did not need: extracted now
+                new = {x for p in more - one for x in p} - self.extracted
+                if new:
+                    failed = self.extract_into(features, [n for n in self.scope if n in new])
+                    failed = failed["failed"]
+                    self.extracted |= new
+                    more = {p for p in more if p[0] not in failed and p[1] not in failed}
                 todo = [p for p in pairs if p in one or p in more]
                 rounds.append(len(todo) - rounds[0])
                 say(self.progress, f"match: a second round of {rounds[1]} pairs")
                 res = match(todo)
-            return {"failed": res["failed"], "pairs": len(todo), "rounds": rounds, "matched": todo}
+            return {
+                "failed": res["failed"], "pairs": len(todo), "rounds": rounds, "matched": todo,
+                "extract_failed": failed,
+            }  # fmt: skip
 
         info = self.stage("match", (matches,), run)
+        self.failed.update(info.get("extract_failed", {}))
         self.problems += list(info["failed"].values())
         return matches, [tuple(p) for p in info["matched"]]
 
