@@ -93,6 +93,10 @@ class Run:
         self.failed: dict[str, str] = {}
         self.not_oriented: list[str] = []
         self.turns: dict[str, tuple[float, float]] = {}
+        # the learned extraction: its images (a second round adds to them) and its extractor
+        self.scope: list[str] = []
+        self.extracted: set[str] = set()
+        self.extractor = None
 
     def stage(self, name: str, outputs: tuple[Path, ...], fn) -> dict:
         """Run ``fn() -> info`` unless the stage is done with its outputs in place. A stage that
@@ -278,8 +282,10 @@ class Run:
                 turns=turns or None, orientation=ori,
             )  # fmt: skip
         else:
-            ex_conf = extraction_conf(model, self.device, c["max_keypoints"], c["max_edge"])
-            ex = load_model(model, None, ex_conf)
+            if self.extractor is None:  # loaded once: a second round reuses it
+                ex_conf = extraction_conf(model, self.device, c["max_keypoints"], c["max_edge"])
+                self.extractor = load_model(model, None, ex_conf)
+            ex = self.extractor
             meta = extractor_meta(ex, model, None, False)
             meta.pop("device", None)  # where it ran is not what it gives: resumable anywhere
             if turns:
@@ -337,8 +343,9 @@ class Run:
                 # the second round's images the first did not need: extracted now
                 new = {x for p in more - one for x in p} - self.extracted
                 if new:
-                    failed = self.extract_into(features, [n for n in self.scope if n in new])
-                    failed = failed["failed"]
+                    failed = self.extract_into(features, [n for n in self.scope if n in new])[
+                        "failed"
+                    ]
                     self.extracted |= new
                     more = {p for p in more if p[0] not in failed and p[1] not in failed}
                 todo = [p for p in pairs if p in one or p in more]
