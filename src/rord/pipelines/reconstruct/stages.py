@@ -312,7 +312,8 @@ class Run:
         left out → its partners, best first) in two rounds: each image's ``learned_first`` best
         and the ``links`` among them, then the rest of its partners only for an image with fewer
         than two pairs of at least ``learned_strong`` matches, so an image the first round ties
-        in costs no more pairs (``seen``: the pairs SIFT found matches for; ``second_round``)."""
+        in costs no more pairs (``seen``: the pairs SIFT found matches for; ``second_round``).
+        The second round's images that the first did not need are extracted then."""
         c, matches = self.c, self.out / "matches.h5"
         first = c["learned_first"] if ranked is not None else None
         allowed = set(pairs)
@@ -343,9 +344,8 @@ class Run:
                 # the second round's images the first did not need: extracted now
                 new = {x for p in more - one for x in p} - self.extracted
                 if new:
-                    failed = self.extract_into(features, [n for n in self.scope if n in new])[
-                        "failed"
-                    ]
+                    wanted = [n for n in self.scope if n in new]
+                    failed = self.extract_into(features, wanted)["failed"]
                     self.extracted |= new
                     more = {p for p in more if p[0] not in failed and p[1] not in failed}
                 todo = [p for p in pairs if p in one or p in more]
