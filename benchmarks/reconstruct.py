@@ -3,7 +3,9 @@ cameras of strecha_mvs (issue #21 part 5).
 
 Each scene's images are resized to ``--max-edge`` and written as JPEG (quality 95) as shot
 ("asshot"), each turned by a seeded random quarter turn ("quarter"), or by a seeded uniform
-0–360° angle on an enlarged canvas ("uniform"). Methods, on the same files:
+0–360° angle on an enlarged canvas ("uniform"). The copies carry no EXIF, so COLMAP's AUTO
+cameras give each image its own camera (``default-size``: one per image size). Methods, on the
+same files:
 
 * ``colmap-sift``: COLMAP's own pipeline through pycolmap (SIFT extraction, exhaustive matching
   with its verification, incremental mapping) — the anchor every SfM user knows;
@@ -55,6 +57,7 @@ METHODS = {
     "colmap-sift": None,
     "default": {"matcher": "auto", "orient": True},
     "default-global": {"matcher": "auto", "orient": True, "mapper": "global"},
+    "default-size": {"matcher": "auto", "orient": True, "single_camera": "size"},
     "sift": {"matcher": "sift", "orient": False},
     "sift+aliked-lg-all": {
         "matcher": "sift+aliked+lightglue",

@@ -210,6 +210,10 @@ def test_options_that_do_not_apply_are_one_line_errors(tmp_path, capsys):
             "applies only with --learned-pairs",
         ),
         (["--learned-partners", "0"], "--learned-partners must be at least 1"),
+        (
+            ["--camera", "PINHOLE 500 500 320 240", "--cameras", "each"],
+            "--cameras does not apply with --camera",
+        ),
     ):
         assert main(["reconstruct", str(folder), "--out", str(tmp_path / "o"), *argv]) == 2
         err = capsys.readouterr().err
@@ -760,6 +764,41 @@ def test_a_turned_canvas_gets_its_photos_camera_prior(tmp_path):
         f, cx, cy = cams[n].params[:3]
         assert abs(f - 768) < 7.7, (n, f)
         assert abs(cx - cams[n].width / 2) < 1.5 and abs(cy - cams[n].height / 2) < 1.5
+
+
+@needs_pycolmap
+def test_images_of_one_size_share_a_camera_and_canvases_of_one_size_their_photos(tmp_path):
+    """Without EXIF COLMAP's AUTO gives each image its own camera, whose focal length the
+    mapper then fits alone: on a drone grid of one lens 642–839 px, AUC@10 0.549 against
+    0.970 with one camera (docs/results.md). 'size' shares one camera per image size: the two
+    photos as shot share one, the canvases turned 37° and 143° (one canvas size) another, with
+    the photo's prior (768 px, not the canvas's 960). 'colmap' and False keep four."""
+    import pycolmap
+
+    from rord.pipelines.colmap.sift import sift_extract
+
+    names = _turned_canvases(tmp_path, [0, 37, 143, 0])
+
+    def cameras(db_name, **kw):
+        info = sift_extract(tmp_path, names, tmp_path / db_name, **kw)
+        db = pycolmap.Database.open(str(tmp_path / db_name))
+        try:
+            cams = {im.name: db.read_camera(im.camera_id) for im in db.read_all_images()}
+        finally:
+            db.close()
+        return info, cams
+
+    info, cams = cameras("size.db", single_camera="size")
+    ids = {n: c.camera_id for n, c in cams.items()}
+    assert ids["0.png"] == ids["3.png"] and ids["1.png"] == ids["2.png"] != ids["0.png"], ids
+    assert info["canvas_cameras"] == 1
+    f, cx, cy = cams["1.png"].params[:3]
+    assert abs(f - 768) < 7.7 and abs(cx - cams["1.png"].width / 2) < 1.5, cams["1.png"]
+    assert list(cams["0.png"].params[:3]) == [768.0, 320.0, 240.0]
+    for kw in ({"single_camera": "colmap"}, {"single_camera": False}):
+        info, cams = cameras("other.db", **kw)
+        assert len({c.camera_id for c in cams.values()}) == 4, kw
+        assert info["canvas_cameras"] == 2, kw
 
 
 def test_an_attempt_with_bogus_cameras_is_a_bad_start(tmp_path, monkeypatch):

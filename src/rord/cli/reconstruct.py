@@ -13,6 +13,9 @@ from rord.pipelines.colmap import GLOBAL_FROM
 from rord.pipelines.reconstruct import PIPELINES, pipeline, reconstruct, summary_text
 from rord.pipelines.stores.match import set_threads
 
+# --cameras → the single_camera setting (rord.pipelines.colmap.sift.camera_groups)
+CAMERAS = {"size": "size", "colmap": "colmap", "one": True, "each": False}
+
 
 def cmd_reconstruct(args: argparse.Namespace) -> int:
     check_outputs(args, inputs=(args.images, args.orientation, args.pairs), out="dir")
@@ -43,6 +46,8 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
         raise RordError(f"--learned-partners must be at least 1 (got {args.learned_partners})")
     if args.no_orient:
         refuse(args, ("orientation", "turn"), "does not apply with --no-orient")
+    if args.camera is not None:
+        refuse(args, ("cameras",), "does not apply with --camera (given intrinsics are shared)")
     if args.pairs is not None:
         refuse(args, ("pairs_mode", "window", "num_matched"), "does not apply with --pairs FILE")
     else:
@@ -65,6 +70,7 @@ def cmd_reconstruct(args: argparse.Namespace) -> int:
         "window": args.window,
         "num_matched": args.num_matched,
         "camera": args.camera,
+        "single_camera": CAMERAS[args.cameras],
         "scheduler": args.scheduler,
         "workers": args.workers,
     }
@@ -139,6 +145,14 @@ def register_cli(sub: argparse._SubParsersAction) -> None:
         f"{GLOBAL_FROM} images (the incremental one's time grows faster than the collection)",
     )
     r.add_argument("--camera", default=None, help="'MODEL p1 p2 …' or a camera file (fx fy cx cy)")
+    r.add_argument(
+        "--cameras",
+        choices=tuple(CAMERAS),
+        default="colmap",
+        help="which images share a camera: colmap (COLMAP's AUTO: one per image size and EXIF "
+        "camera, one per image without EXIF), size (one per image size and EXIF camera, also "
+        "without EXIF: photos of one camera that lost their EXIF), one, each",
+    )
     r.add_argument(
         "--pairs-mode",
         choices=("auto", "exhaustive", "sequential", "retrieval"),

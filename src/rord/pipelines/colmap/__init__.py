@@ -20,7 +20,6 @@ import contextlib
 import os
 import shutil
 import uuid
-from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -169,27 +168,32 @@ def verification_options() -> Any:
 
 
 def canvas_cameras(database: str | Path, root: Path) -> int:
-    """Each camera of one image that is a photo inside a black canvas (``photo_in_canvas``: a
-    turned or letterboxed copy) gets the focal length and principal point of that photo: COLMAP's
-    prior (1.2 × the longer side, or EXIF's) scaled from the canvas's longer side to the photo's.
-    Returns how many cameras changed."""
+    """Each camera whose images are all photos inside a black canvas (``photo_in_canvas``: a
+    turned or letterboxed copy) of one photo size and place gets the focal length and principal
+    point of that photo: COLMAP's prior (1.2 × the longer side, or EXIF's) scaled from the
+    canvas's longer side to the photo's. Several images share one camera where their canvases
+    have one size (turns by θ and 180° − θ do). Returns how many cameras changed."""
     pycolmap = _pycolmap()
     db = pycolmap.Database.open(str(database))
     try:
-        images = db.read_all_images()
-        users = Counter(im.camera_id for im in images)
+        users: dict[int, list[str]] = {}
+        for im in db.read_all_images():
+            users.setdefault(im.camera_id, []).append(im.name)
         changed = 0
-        for im in images:
-            if users[im.camera_id] != 1:
-                continue  # shared by several images: theirs, not one canvas's
-            cam = db.read_camera(im.camera_id)
-            photo = canvas_photo(root / im.name, cam.width, cam.height)
-            if photo is None:
-                continue
-            cx, cy, w, h = photo
+        for camera_id, names in users.items():
+            cam = db.read_camera(camera_id)
+            photos = []
+            for n in names:  # a photo as shot answers at its first (lit) corner
+                if (photo := canvas_photo(root / n, cam.width, cam.height)) is None:
+                    break
+                cx, cy, w, h = photo  # (a turn by 180° − θ swaps the rectangle's sides)
+                photos.append((cx, cy, max(w, h), min(w, h)))
+            p, big = np.array(photos), max(cam.width, cam.height)
+            if len(photos) < len(names) or np.ptp(p, axis=0).max() > 0.005 * big:
+                continue  # not all canvases, or canvases of other photos: no one prior fits
+            cx, cy, w, _ = p.mean(axis=0)
             params = np.array(cam.params, np.float64)
-            fi = list(cam.focal_length_idxs())
-            params[fi] *= max(w, h) / max(cam.width, cam.height)
+            params[list(cam.focal_length_idxs())] *= w / big
             params[list(cam.principal_point_idxs())] = (cx, cy)
             cam.params = params
             db.update_camera(cam)

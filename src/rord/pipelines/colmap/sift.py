@@ -29,11 +29,12 @@ from rord.pipelines.colmap import (
 
 def camera_groups(root: Path, names: list[str], single: Any) -> list[list[str]]:
     """The images that share one camera in ``sift_database``. 'colmap' (the default): COLMAP's
-    own AUTO mode (one group, COLMAP decides: images without EXIF each get their own camera);
-    'size': one camera per image size and EXIF camera (make, model, focal length); True: one for
-    all; False: one each. Measured on TUM fr2 desk (20 frames, 2 cm apart): COLMAP's AUTO gave
-    pose AUC@10 0.000 in three runs, 'size' 0.448 once and 0.000 once: on a short sequence
-    the mapper trades focal length for structure either way (benchmarks/reconstruct.py)."""
+    own AUTO mode (one group, COLMAP decides: one camera per image size and EXIF camera, and
+    each image without EXIF its own); 'size': one camera per image size and EXIF camera (make,
+    model, focal length) also without EXIF; True: one for all; False: one each. Measured without
+    EXIF (docs/results.md): 'size' lifts pose AUC@10 on photos of one camera (a drone grid
+    0.549 → 0.970, castle-P19 0.879 → 0.921), but on video frames (KITTI 00, TUM fr2 desk) a
+    shared camera hides the drifting focal lengths by which a bad mapper start is found."""
     if single is True or single == "colmap":
         return [list(names)]
     if single is False:
@@ -81,8 +82,15 @@ def sift_extract(
         if single_camera is False:
             raise RordError("given intrinsics are shared: they need one camera for all images")
         single_camera = True
-    mode = pycolmap.CameraMode.AUTO if single_camera == "colmap" else pycolmap.CameraMode.SINGLE
     groups = camera_groups(Path(root), list(names), single_camera)
+    # (images, mode) per call: SINGLE gives each call its camera, AUTO each image its own, so the
+    # images alone in their group share one AUTO call (one call each cost ~1 s an image)
+    alone = [g[0] for g in groups if len(g) == 1 and single_camera is not True]
+    calls = [(g, pycolmap.CameraMode.SINGLE) for g in groups if g[0] not in alone]
+    if single_camera == "colmap":
+        calls = [(list(names), pycolmap.CameraMode.AUTO)]
+    elif alone:
+        calls.append((alone, pycolmap.CameraMode.AUTO))
     ex = pycolmap.FeatureExtractionOptions()
     if max_edge:
         ex.max_image_size = int(max_edge)
@@ -90,7 +98,7 @@ def sift_extract(
         ex.sift.max_num_features = int(max_keypoints)
     dev = pycolmap.Device.cuda if device == "cuda" else pycolmap.Device.cpu
     with database_in_place(database, "COLMAP's SIFT extraction failed") as (tmp, _):
-        for group in groups:  # one call per camera group: SINGLE gives each call its camera
+        for group, mode in calls:
             with quiet(pycolmap, 2):  # COLMAP warns about its threads' memory on every call
                 pycolmap.extract_features(
                     tmp, root, image_names=group, camera_mode=mode, reader_options=reader,

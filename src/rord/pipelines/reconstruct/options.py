@@ -68,8 +68,9 @@ default_conf: dict[str, Any] = {
     "window": 10,
     "num_matched": 20,  # retrieval: each image with its k nearest by VLAD of SIFT
     "camera": None,  # 'MODEL p1 p2 …' or a camera file (rord.pipelines.colmap.parse_camera)
-    # cameras: 'colmap' COLMAP's AUTO (without EXIF: one per image); 'size' one per image size
-    # and EXIF camera; True one for all; False one per image (rord.pipelines.colmap.camera_groups)
+    # cameras: 'colmap' COLMAP's AUTO (one per image size and EXIF camera; without EXIF one per
+    # image); 'size' one per image size and EXIF camera also without EXIF; True one for all;
+    # False one per image (rord.pipelines.colmap.sift.camera_groups; measured in results.md)
     "single_camera": "colmap",
     "min_matches": 15,
     # COLMAP's 'incremental' or 'global' mapper; 'auto': the global one from
