@@ -82,15 +82,15 @@ def sift_extract(
         if single_camera is False:
             raise RordError("given intrinsics are shared: they need one camera for all images")
         single_camera = True
-    groups = camera_groups(Path(root), list(names), single_camera)
-    # (images, mode) per call: SINGLE gives each call its camera, AUTO each image its own, so the
-    # images alone in their group share one AUTO call (one call each cost ~1 s an image)
-    alone = [g[0] for g in groups if len(g) == 1 and single_camera is not True]
-    calls = [(g, pycolmap.CameraMode.SINGLE) for g in groups if g[0] not in alone]
-    if single_camera == "colmap":
-        calls = [(list(names), pycolmap.CameraMode.AUTO)]
-    elif alone:
-        calls.append((alone, pycolmap.CameraMode.AUTO))
+    # (images, mode) per call: SINGLE gives each call its camera, AUTO each image without EXIF
+    # its own, so the images alone in their group share one AUTO call (one each: ~1 s an image)
+    calls = [(list(names), pycolmap.CameraMode.AUTO)]
+    if single_camera != "colmap":
+        groups = camera_groups(Path(root), list(names), single_camera)
+        alone = single_camera is not True
+        calls = [(g, pycolmap.CameraMode.SINGLE) for g in groups if len(g) > 1 or not alone]
+        if singles := [g[0] for g in groups if len(g) == 1 and alone]:
+            calls.append((singles, pycolmap.CameraMode.AUTO))
     ex = pycolmap.FeatureExtractionOptions()
     if max_edge:
         ex.max_image_size = int(max_edge)
